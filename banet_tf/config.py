@@ -1,0 +1,129 @@
+"""Frozen configuration dataclasses, one per concern.
+
+Command-line flags and config files map onto the same fields. Every field is
+validated on construction, so a bad value fails at once with a message that
+names it, before any model is built or any file is read.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+VARIANTS = ("full", "vanilla", "forward", "backward", "markov", "local")
+BACKBONES = (
+    "densenet161",
+    "densenet121",
+    "densenet169",
+    "densenet201",
+    "resnet50",
+    "mobilenet_v2",
+)
+# The backbone's coarsest stage has stride 32, so both sides must divide by it.
+SIZE_MULTIPLE = 32
+
+
+def nearest_valid_size(size: int) -> int:
+    """Rounds a side length to the nearest positive multiple of 32."""
+    return max(SIZE_MULTIPLE, int(round(size / SIZE_MULTIPLE)) * SIZE_MULTIPLE)
+
+
+def parse_input_size(value: Any) -> tuple[int, int]:
+    """Parses `(h, w)`, `[h, w]` or the string `"HxW"` into a tuple of ints."""
+    if isinstance(value, str):
+        parts = value.lower().replace(",", "x").split("x")
+        try:
+            value = tuple(int(p) for p in parts)
+        except ValueError:
+            raise ValueError(
+                f"input_size must look like 'HxW', e.g. '192x608'. Received: input_size={value!r}"
+            ) from None
+    if (
+        not isinstance(value, (tuple, list))
+        or len(value) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
+    ):
+        raise ValueError(
+            f"input_size must be two integers (height, width). Received: input_size={value!r}"
+        )
+    return (int(value[0]), int(value[1]))
+
+
+def validate_input_size(input_size: Any) -> tuple[int, int]:
+    """Checks that both sides are positive multiples of 32, suggesting the nearest valid size."""
+    h, w = parse_input_size(input_size)
+    if h <= 0 or w <= 0 or h % SIZE_MULTIPLE or w % SIZE_MULTIPLE:
+        bad = [
+            f"{name} {v}" for name, v in (("height", h), ("width", w)) if v <= 0 or v % SIZE_MULTIPLE
+        ]
+        raise ValueError(
+            f"input_size must be positive multiples of {SIZE_MULTIPLE}; "
+            f"{' and '.join(bad)} {'is' if len(bad) == 1 else 'are'} not. "
+            f"Received: input_size=({h}, {w}). Nearest valid size: "
+            f"({nearest_valid_size(h)}, {nearest_valid_size(w)})."
+        )
+    return (h, w)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """What `build_banet` builds.
+
+    Args:
+        variant: One of `VARIANTS` (the paper's Section III-A list).
+        backbone: One of `BACKBONES`.
+        input_size: `(height, width)` of the network input, multiples of 32.
+        max_depth_m: Depth in metres that a sigmoid output of 1 maps to.
+        backbone_weights: `None` (random init), `"imagenet"` or a path to a
+            `.weights.h5` file of the backbone.
+    """
+
+    variant: str = "full"
+    backbone: str = "densenet161"
+    input_size: tuple[int, int] = (192, 608)
+    max_depth_m: float = 80.0
+    backbone_weights: str | None = None
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise ValueError(
+                f"Unknown variant {self.variant!r}. Valid variants: {', '.join(VARIANTS)}."
+            )
+        if self.backbone not in BACKBONES:
+            raise ValueError(
+                f"Unknown backbone {self.backbone!r}. Valid backbones: {', '.join(BACKBONES)}."
+            )
+        object.__setattr__(self, "input_size", validate_input_size(self.input_size))
+        if (
+            isinstance(self.max_depth_m, bool)
+            or not isinstance(self.max_depth_m, (int, float))
+            or not self.max_depth_m > 0
+            or self.max_depth_m == float("inf")
+        ):
+            raise ValueError(
+                f"max_depth must be a finite number > 0 (metres). Received: max_depth={self.max_depth_m!r}"
+            )
+        object.__setattr__(self, "max_depth_m", float(self.max_depth_m))
+        if self.backbone_weights is not None and not isinstance(self.backbone_weights, str):
+            raise ValueError(
+                "backbone_weights must be None, 'imagenet' or a path to a .weights.h5 file. "
+                f"Received: backbone_weights={self.backbone_weights!r}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["input_size"] = list(self.input_size)
+        return out
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "ModelConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(
+                f"Unknown model config field(s) {unknown}. Valid fields: {sorted(known)}."
+            )
+        values = dict(values)
+        if "input_size" in values:
+            values["input_size"] = parse_input_size(values["input_size"])
+        return cls(**values)

@@ -1,0 +1,120 @@
+"""The few layers BANet needs that Keras does not ship.
+
+Everything else in the model is a stock Keras layer, so that a saved model
+loads in Keras' safe mode and converts to builtin TFLite ops. Importing this
+module registers the layers; `banet_tf.load_model` does it for you.
+"""
+
+from __future__ import annotations
+
+import keras
+import tensorflow as tf
+
+PACKAGE = "banet_tf"
+
+# Per-backbone input normalisation, matching how each backbone's ImageNet
+# weights were trained (keras.applications' `preprocess_input` modes).
+PREPROCESSING_MODES = ("torch", "caffe", "tf")
+_IMAGENET_MEAN_RGB = (0.485, 0.456, 0.406)
+_IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
+_CAFFE_MEAN_BGR = (103.939, 116.779, 123.68)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class ImagePreprocessing(keras.layers.Layer):
+    """Maps RGB in [0, 255] to what the backbone was trained on.
+
+    Keeping this inside the model lets an exported model take a raw camera
+    frame (uint8 cast to float) with no host-side normalisation.
+
+    Args:
+        mode: `"torch"` (scale to [0, 1], ImageNet mean/std; DenseNets),
+            `"caffe"` (RGB to BGR, subtract the BGR mean; ResNet50) or
+            `"tf"` (scale to [-1, 1]; MobileNetV2).
+    """
+
+    def __init__(self, mode="torch", **kwargs):
+        super().__init__(**kwargs)
+        if mode not in PREPROCESSING_MODES:
+            raise ValueError(
+                f"Unknown preprocessing mode {mode!r}. Valid modes: {', '.join(PREPROCESSING_MODES)}."
+            )
+        self.mode = mode
+
+    def call(self, images):
+        images = tf.cast(images, self.compute_dtype)
+        if self.mode == "torch":
+            mean = tf.constant([m * 255.0 for m in _IMAGENET_MEAN_RGB], self.compute_dtype)
+            std = tf.constant([s * 255.0 for s in _IMAGENET_STD_RGB], self.compute_dtype)
+            return (images - mean) / std
+        if self.mode == "caffe":
+            return images[..., ::-1] - tf.constant(_CAFFE_MEAN_BGR, self.compute_dtype)
+        return images / 127.5 - 1.0
+
+    def compute_output_shape(self, input_shape):
+        return input_shape
+
+    def get_config(self):
+        return {**super().get_config(), "mode": self.mode}
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class DepthToSpace(keras.layers.Layer):
+    """`tf.nn.depth_to_space`: (H, W, b*b*C) to (b*H, b*W, C).
+
+    The paper's D2S transform (Section III-A): a stride-`b` stage becomes a
+    full-resolution map without any upsampling weights.
+
+    Args:
+        block_size: The spatial factor `b`, the stage's stride.
+    """
+
+    def __init__(self, block_size, **kwargs):
+        super().__init__(**kwargs)
+        if not isinstance(block_size, int) or block_size < 1:
+            raise ValueError(f"block_size must be a positive int. Received: block_size={block_size!r}")
+        self.block_size = block_size
+
+    def call(self, inputs):
+        if self.block_size == 1:
+            return inputs
+        return tf.nn.depth_to_space(inputs, self.block_size)
+
+    def compute_output_shape(self, input_shape):
+        b = self.block_size
+        n, h, w, c = input_shape
+        if c is not None and c % (b * b):
+            raise ValueError(
+                f"DepthToSpace({b}) needs channels divisible by {b * b}. Received: input_shape={input_shape}"
+            )
+        return (
+            n,
+            None if h is None else h * b,
+            None if w is None else w * b,
+            None if c is None else c // (b * b),
+        )
+
+    def get_config(self):
+        return {**super().get_config(), "block_size": self.block_size}
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class AttentionFusion(keras.layers.Layer):
+    """The paper's Eq. 3 before the sigmoid: `D_u = sum_i A_i * f_i` per pixel.
+
+    Called on `[A, F]`, two (B, H, W, N) tensors: the softmax attention
+    weights and the N stage-wise feature maps. Returns (B, H, W, 1).
+    """
+
+    def call(self, inputs):
+        attention, features = inputs
+        return tf.reduce_sum(attention * features, axis=-1, keepdims=True)
+
+    def compute_output_shape(self, input_shape):
+        attention_shape, features_shape = input_shape
+        if tuple(attention_shape) != tuple(features_shape):
+            raise ValueError(
+                "AttentionFusion needs attention and features of the same shape. "
+                f"Received: {attention_shape} and {features_shape}"
+            )
+        return (*attention_shape[:-1], 1)

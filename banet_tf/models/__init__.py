@@ -1,0 +1,1 @@
+"""Backbones, the BANet head and the depth-estimation task."""

@@ -1,0 +1,160 @@
+"""Five-stage feature extractors: images in, `[s1, ..., s5]` at strides 2-32 out.
+
+BANet treats a classification network as a "visual sentence" of five stages
+(paper Section III-A). Each backbone here is a `keras.Model` named
+`"backbone"` whose five outputs are those stages, so a weights file of the
+backbone alone can be loaded into it and the head never needs to know which
+network produced the stages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+from typing import Callable
+
+import keras
+
+from banet_tf.config import BACKBONES
+from banet_tf.models.densenet import DENSENET161, densenet_stages
+
+STAGE_STRIDES = (2, 4, 8, 16, 32)
+BACKBONE_NAME = "backbone"
+
+
+class BackboneWeightsError(RuntimeError):
+    """Backbone weights could not be found, fetched or matched to the network."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BackboneSpec:
+    """How to build one backbone and where its five stages are.
+
+    Args:
+        preprocessing: `ImagePreprocessing` mode its ImageNet weights expect.
+        application: `keras.applications` constructor, or None when built here.
+        stage_layers: Names of the layers whose outputs are `s1..s5`.
+    """
+
+    preprocessing: str
+    application: Callable | None = None
+    stage_layers: tuple[str, ...] = ()
+
+
+
+
+def _keras_densenet_stages(blocks):
+    b1, b2, b3, _ = blocks
+    return ("conv1_relu", f"conv2_block{b1}_concat", f"conv3_block{b2}_concat", f"conv4_block{b3}_concat", "relu")
+
+
+BACKBONE_SPECS = {
+    "densenet161": BackboneSpec(preprocessing="torch"),
+    "densenet121": BackboneSpec(
+        "torch", keras.applications.DenseNet121, _keras_densenet_stages((6, 12, 24, 16))
+    ),
+    "densenet169": BackboneSpec(
+        "torch", keras.applications.DenseNet169, _keras_densenet_stages((6, 12, 32, 32))
+    ),
+    "densenet201": BackboneSpec(
+        "torch", keras.applications.DenseNet201, _keras_densenet_stages((6, 12, 48, 32))
+    ),
+    "resnet50": BackboneSpec(
+        "caffe",
+        keras.applications.ResNet50,
+        ("conv1_relu", "conv2_block3_out", "conv3_block4_out", "conv4_block6_out", "conv5_block3_out"),
+    ),
+    # s5 is the final 1x1 expansion (1280 channels), the network's last feature map.
+    "mobilenet_v2": BackboneSpec(
+        "tf",
+        keras.applications.MobileNetV2,
+        ("block_1_expand_relu", "block_3_expand_relu", "block_6_expand_relu", "block_13_expand_relu", "out_relu"),
+    ),
+}
+assert tuple(BACKBONE_SPECS) == BACKBONES
+
+
+def _imagenet_application(spec: BackboneSpec, name: str, input_shape):
+    try:
+        return spec.application(include_top=False, weights="imagenet", input_shape=input_shape)
+    except Exception as error:  # keras raises a bare Exception for a failed fetch
+        message = str(error)
+        if "URL fetch failure" not in message and "fetch" not in message.lower():
+            raise
+        url = re.search(r"https?://\S+?(?=:? |$)", message)
+        raise BackboneWeightsError(
+            f"Could not fetch the ImageNet weights of backbone {name!r}: tried to download "
+            f"{url.group(0) if url else 'the keras.applications weights file'} and failed ({message}). "
+            "This machine looks offline. Download that file where there is network access and put it "
+            f"in {os.path.join(keras.config.keras_home() if hasattr(keras.config, 'keras_home') else '~/.keras', 'models')}"
+            ", or pass backbone_weights=None for random initialisation."
+        ) from error
+
+
+def build_backbone(name: str, input_size: tuple[int, int], weights: str | None = None) -> keras.Model:
+    """Builds a five-stage backbone for normalised images of `input_size`.
+
+    Args:
+        name: One of `BACKBONES`.
+        input_size: `(height, width)`, multiples of 32.
+        weights: None (random init), `"imagenet"` (keras.applications weights,
+            downloaded on first use) or the path to a `.weights.h5` file saved
+            from a backbone of the same name and input size.
+
+    Returns:
+        A `keras.Model` named `"backbone"` with five outputs `s1..s5`.
+
+    Raises:
+        BackboneWeightsError: the weights cannot be fetched, found or loaded.
+    """
+    if name not in BACKBONE_SPECS:
+        raise ValueError(f"Unknown backbone {name!r}. Valid backbones: {', '.join(BACKBONES)}.")
+    spec = BACKBONE_SPECS[name]
+    input_shape = (*input_size, 3)
+    if weights == "imagenet" and spec.application is None:
+        raise BackboneWeightsError(
+            f"ImageNet weights for backbone {name!r} are not available yet: keras.applications has "
+            "no DenseNet161. Use backbone_weights=None, a converted .weights.h5 file, or a backbone "
+            "with keras.applications weights (densenet121, densenet169, densenet201, resnet50, mobilenet_v2)."
+        )
+
+    if spec.application is None:
+        images = keras.Input(input_shape, name="normalized_images")
+        stages = densenet_stages(images, **DENSENET161)
+    else:
+        if weights == "imagenet":
+            application = _imagenet_application(spec, name, input_shape)
+        else:
+            application = spec.application(include_top=False, weights=None, input_shape=input_shape)
+        images = application.input
+        stages = [application.get_layer(layer).output for layer in spec.stage_layers]
+    backbone = keras.Model(images, stages, name=BACKBONE_NAME)
+
+    if weights not in (None, "imagenet"):
+        load_backbone_weights(backbone, weights, name)
+    return backbone
+
+
+def load_backbone_weights(backbone: keras.Model, path: str, name: str) -> None:
+    """Loads a `.weights.h5` file into `backbone`, naming the file on any failure."""
+    if not os.path.isfile(path):
+        raise BackboneWeightsError(
+            f"Backbone weights file not found: {path!r} (backbone {name!r}). "
+            "Expected a .weights.h5 file, or backbone_weights='imagenet' or None."
+        )
+    if not path.endswith(".weights.h5"):
+        raise BackboneWeightsError(
+            f"Backbone weights file {path!r} must end in '.weights.h5' (a Keras 3 weights file)."
+        )
+    try:
+        backbone.load_weights(path)
+    except Exception as error:
+        raise BackboneWeightsError(
+            f"Could not load backbone weights from {path!r} into backbone {name!r}: {error}"
+        ) from error
+
+
+def stage_channels(backbone: keras.Model) -> tuple[int, ...]:
+    """The channel count of each of the five stages."""
+    return tuple(int(s.shape[-1]) for s in backbone.outputs)
