@@ -1,0 +1,1 @@
+"""On-device side: numpy, cv2 and ai_edge_litert only. Nothing here imports TensorFlow."""

@@ -1,0 +1,154 @@
+"""Fitting camera images to a fixed network input, and writing depth maps.
+
+numpy and cv2 only, so that the device side shares it without TensorFlow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import cv2
+import numpy as np
+
+from banet_tf import fileio
+
+# KITTI's convention for depth PNGs: uint16, metres = value / 256, 0 = none.
+DEPTH_PNG_SCALE = 256.0
+_UINT16_MAX_M = 65535 / DEPTH_PNG_SCALE
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    """Where an image sits inside the padded network input.
+
+    Args:
+        image_size: `(h, w)` of the original image.
+        valid_size: `(h, w)` of the resized image inside the input; the rest
+            of the input, bottom and right, is zero padding.
+    """
+
+    image_size: tuple[int, int]
+    valid_size: tuple[int, int]
+
+
+def fit_to_input(image: np.ndarray, input_size: tuple[int, int]) -> tuple[np.ndarray, Placement]:
+    """Resizes an RGB image to fit `input_size` (aspect kept) and zero-pads it.
+
+    Args:
+        image: (h, w, 3) uint8 or float RGB.
+        input_size: `(H, W)` of the network.
+
+    Returns:
+        `(network_input, placement)`: (H, W, 3) float32 in [0, 255], and what
+        `restore_to_image` needs to map a prediction back.
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"Expected an (h, w, 3) RGB image. Received: shape={image.shape}")
+    h, w = image.shape[:2]
+    in_h, in_w = input_size
+    scale = min(in_h / h, in_w / w)
+    valid = (max(1, min(in_h, round(h * scale))), max(1, min(in_w, round(w * scale))))
+    resized = cv2.resize(image, (valid[1], valid[0]), interpolation=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR)
+    padded = np.zeros((in_h, in_w, 3), np.float32)
+    padded[: valid[0], : valid[1]] = resized
+    return padded, Placement(image_size=(h, w), valid_size=valid)
+
+
+def restore_to_image(depth: np.ndarray, placement: Placement) -> np.ndarray:
+    """Crops the padding off a (H, W) or (H, W, 1) prediction and resizes it bilinearly to the image."""
+    depth = np.asarray(depth, np.float32).reshape(depth.shape[0], depth.shape[1])
+    crop = depth[: placement.valid_size[0], : placement.valid_size[1]]
+    h, w = placement.image_size
+    return cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def depth_to_png16(depth_m: np.ndarray) -> np.ndarray:
+    """Depth in metres to KITTI's uint16 encoding (x256, 0 = no depth)."""
+    depth_m = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    if depth_m.max(initial=0.0) > _UINT16_MAX_M:
+        raise ValueError(
+            f"Depth up to {depth_m.max():.1f} m does not fit a uint16 PNG at x{DEPTH_PNG_SCALE:g} "
+            f"(max {_UINT16_MAX_M:.1f} m)."
+        )
+    return np.round(np.clip(depth_m, 0.0, None) * DEPTH_PNG_SCALE).astype(np.uint16)
+
+
+def colorize_depth(depth_m: np.ndarray, max_depth_m: float | None = None) -> np.ndarray:
+    """A colour-mapped depth image with a legend bar in metres on its right.
+
+    Near is bright, far is dark (magma, reversed). Pixels without depth
+    (0, NaN, inf) are black.
+
+    Args:
+        depth_m: (h, w) depth in metres.
+        max_depth_m: Top of the colour scale; default the 99th percentile.
+
+    Returns:
+        (h, w + legend, 3) uint8 BGR image, ready for `cv2.imwrite`.
+    """
+    depth_m = np.asarray(depth_m, np.float32)
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if max_depth_m is None:
+        max_depth_m = float(np.percentile(depth_m[valid], 99)) if valid.any() else 1.0
+    max_depth_m = max(float(max_depth_m), 1e-3)
+    normalized = np.clip(np.where(valid, depth_m, 0) / max_depth_m, 0, 1)
+    colored = cv2.applyColorMap(np.uint8(255 - normalized * 255), cv2.COLORMAP_MAGMA)
+    colored[~valid] = 0
+    return np.concatenate([colored, _legend(depth_m.shape[0], max_depth_m)], axis=1)
+
+
+def _legend(height: int, max_depth_m: float, ticks: int = 5) -> np.ndarray:
+    font_scale = max(0.35, min(1.0, height / 600))
+    bar_w, text_w = max(12, height // 25), int(70 * font_scale) + 10
+    legend = np.full((height, bar_w + text_w + 8, 3), 255, np.uint8)
+    ramp = np.linspace(255, 0, height, dtype=np.float32)[:, None].repeat(bar_w, axis=1)
+    # Top of the bar is far (dark), bottom is near (bright), as in the image.
+    legend[:, 4 : 4 + bar_w] = cv2.applyColorMap(np.uint8(255 - ramp), cv2.COLORMAP_MAGMA)
+    for k in range(ticks):
+        frac = k / (ticks - 1)
+        y = int(round((1 - frac) * (height - 1)))
+        label = f"{frac * max_depth_m:.0f} m" if max_depth_m >= 10 else f"{frac * max_depth_m:.1f} m"
+        (_, text_h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)
+        text_y = min(max(y + text_h // 2, text_h + 1), height - baseline - 1)
+        cv2.line(legend, (4 + bar_w, y), (8 + bar_w, y), (0, 0, 0), 1)
+        cv2.putText(
+            legend, label, (10 + bar_w, text_y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 1, cv2.LINE_AA
+        )
+    return legend
+
+
+def write_image(path: str, image: np.ndarray) -> None:
+    """cv2.imwrite, atomically, raising on failure instead of returning False."""
+    ext = os.path.splitext(path)[1] or ".png"
+    ok, encoded = cv2.imencode(ext, image)
+    if not ok:
+        raise OSError(f"Could not encode an image of shape {image.shape} as {ext} for {path}")
+    fileio.write_bytes(path, encoded.tobytes())
+
+
+def write_depth_outputs(out_dir: str, stem: str, depth_m: np.ndarray, max_depth_m: float | None = None) -> dict:
+    """Writes `<stem>_depth.npy` (metres), `<stem>_depth.png` (uint16 x256) and `<stem>_depth_color.png`.
+
+    Returns:
+        The three paths, by kind: `{"npy", "png16", "color"}`.
+    """
+    paths = {
+        "npy": os.path.join(out_dir, f"{stem}_depth.npy"),
+        "png16": os.path.join(out_dir, f"{stem}_depth.png"),
+        "color": os.path.join(out_dir, f"{stem}_depth_color.png"),
+    }
+    fileio.write_npy(paths["npy"], depth_m.astype(np.float32))
+    write_image(paths["png16"], depth_to_png16(depth_m))
+    write_image(paths["color"], colorize_depth(depth_m, max_depth_m))
+    return paths
+
+
+def read_rgb(path: str) -> np.ndarray:
+    """Reads an image file as (h, w, 3) uint8 RGB, naming the file if it cannot."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Image not found: {path}")
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"Could not decode {path} as an image (unreadable, truncated or not an image file).")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
