@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import warnings
 from typing import Callable
 
 import keras
@@ -147,12 +148,22 @@ def load_backbone_weights(backbone: keras.Model, path: str, name: str) -> None:
         raise BackboneWeightsError(
             f"Backbone weights file {path!r} must end in '.weights.h5' (a Keras 3 weights file)."
         )
-    try:
-        backbone.load_weights(path)
-    except Exception as error:
+    # Keras only warns when parts of a file do not match and keeps the fresh
+    # weights there; a backbone that is silently half-initialised is an error.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            backbone.load_weights(path)
+        except Exception as error:
+            raise BackboneWeightsError(
+                f"Could not load backbone weights from {path!r} into backbone {name!r}: {error}"
+            ) from error
+    mismatches = [str(w.message) for w in caught if issubclass(w.category, UserWarning)]
+    if mismatches:
         raise BackboneWeightsError(
-            f"Could not load backbone weights from {path!r} into backbone {name!r}: {error}"
-        ) from error
+            f"Could not load backbone weights from {path!r} into backbone {name!r}: the file does not "
+            f"match the network ({len(mismatches)} mismatch(es); first: {mismatches[0]})"
+        )
 
 
 def stage_channels(backbone: keras.Model) -> tuple[int, ...]:

@@ -1,0 +1,69 @@
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from banet_tf import fileio
+from banet_tf.runtime import imaging
+
+
+def test_fit_and_restore_geometry():
+    image = np.zeros((375, 1242, 3), np.uint8)
+    image[:, :621] = 200
+    network_input, placement = imaging.fit_to_input(image, (192, 608))
+    assert network_input.shape == (192, 608, 3) and network_input.dtype == np.float32
+    assert placement.valid_size == (184, 608)
+    assert np.all(network_input[184:] == 0)
+    depth = np.where(np.arange(608) < 304, 10.0, 20.0)[None, :].repeat(192, 0)
+    restored = imaging.restore_to_image(depth, placement)
+    assert restored.shape == (375, 1242)
+    assert restored[:, :600].max() == pytest.approx(10.0) and restored[:, 650:].min() == pytest.approx(20.0)
+
+
+def test_png16_encoding_round_trip(tmp_path):
+    depth = np.array([[0.0, 1.0], [12.345, 255.99]], np.float32)
+    paths = imaging.write_depth_outputs(str(tmp_path), "x", depth, max_depth_m=80)
+    png = cv2.imread(paths["png16"], cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16
+    np.testing.assert_allclose(png / 256.0, depth, atol=0.5 / 256)
+    np.testing.assert_array_equal(np.load(paths["npy"], allow_pickle=False), depth)
+    color = cv2.imread(paths["color"])
+    assert color.shape[0] == 2 and color.shape[1] > 2
+    with pytest.raises(ValueError, match="does not fit a uint16 PNG"):
+        imaging.depth_to_png16(np.array([300.0]))
+
+
+def test_colorize_legend_and_invalid_pixels():
+    depth = np.linspace(1, 40, 200 * 300, dtype=np.float32).reshape(200, 300)
+    depth[0, 0] = 0
+    color = imaging.colorize_depth(depth, max_depth_m=40)
+    assert color.shape[0] == 200 and color.shape[1] > 300 and color.dtype == np.uint8
+    assert np.all(color[0, 0] == 0)
+    # Near is bright, far is dark.
+    assert color[199, 299].sum() < color[1, 1].sum()
+    # The legend is white with dark text: it holds both.
+    legend = color[:, 300:]
+    assert legend.max() == 255 and (legend.sum(-1) < 100).any()
+
+
+def test_read_rgb_names_bad_files(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.png"):
+        imaging.read_rgb(str(tmp_path / "missing.png"))
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    with pytest.raises(ValueError, match="Could not decode .*broken.png"):
+        imaging.read_rgb(str(broken))
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    path = str(tmp_path / "summary.json")
+    fileio.write_json(path, {"a": 1})
+
+    class Unserializable:
+        pass
+
+    with pytest.raises(TypeError):
+        fileio.write_json(path, {"a": Unserializable()})
+    assert open(path).read().strip() == '{\n  "a": 1\n}'
+    assert os.listdir(tmp_path) == ["summary.json"]

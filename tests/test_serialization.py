@@ -1,0 +1,59 @@
+import json
+import zipfile
+
+import keras
+import numpy as np
+import pytest
+
+from banet_tf import VARIANTS, build_banet, load_model
+from banet_tf.layers import AttentionFusion, DepthToSpace, ImagePreprocessing
+from conftest import random_images
+
+
+@pytest.mark.parametrize(
+    "layer",
+    [ImagePreprocessing(mode="caffe", name="pre"), DepthToSpace(4, name="d2s"), AttentionFusion(name="fusion")],
+    ids=lambda layer: type(layer).__name__,
+)
+def test_layer_config_round_trip(layer):
+    config = layer.get_config()
+    clone = type(layer).from_config(config)
+    assert clone.get_config() == config
+    restored = keras.saving.deserialize_keras_object(keras.saving.serialize_keras_object(layer))
+    assert type(restored) is type(layer) and restored.get_config() == config
+
+
+def test_layers_compute_what_they_say(rng):
+    x = rng.uniform(0, 255, size=(1, 4, 4, 3)).astype("float32")
+    np.testing.assert_allclose(ImagePreprocessing("tf")(x), x / 127.5 - 1, rtol=1e-6)
+    np.testing.assert_allclose(
+        ImagePreprocessing("torch")(x), (x / 255 - [0.485, 0.456, 0.406]) / [0.229, 0.224, 0.225], rtol=1e-5, atol=1e-5
+    )
+    np.testing.assert_allclose(ImagePreprocessing("caffe")(x), x[..., ::-1] - [103.939, 116.779, 123.68], atol=1e-4)
+    # DCR order: channel c of pixel (y, x) goes to (y * b + c // b, x * b + c % b).
+    y = np.arange(16, dtype="float32").reshape(1, 1, 1, 16)
+    np.testing.assert_array_equal(np.asarray(DepthToSpace(4)(y))[0, :, :, 0], np.arange(16).reshape(4, 4))
+    with pytest.raises(ValueError, match="mode 'bgr'"):
+        ImagePreprocessing("bgr")
+    with pytest.raises(ValueError, match="channels divisible by 16"):
+        DepthToSpace(4)(keras.Input((2, 2, 8)))
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_keras_round_trip_reproduces_outputs(variant, tmp_path, rng):
+    model = build_banet(variant, backbone="mobilenet_v2", input_size=(64, 96), max_depth=50.0)
+    # Non-trivial BN statistics, so that a weight that failed to load would show.
+    for variable in model.non_trainable_weights:
+        if "moving_variance" in variable.path:
+            variable.assign(rng.uniform(0.5, 2.0, size=variable.shape).astype("float32"))
+    images = random_images(rng, size=(64, 96))
+    expected = np.asarray(model(images, training=False))
+    path = str(tmp_path / f"{variant}.keras")
+    model.save(path)
+    with zipfile.ZipFile(path) as archive:
+        config = json.loads(archive.read("config.json"))
+    assert "Lambda" not in json.dumps(config)
+    # Safe mode, no custom_objects: the project's layers are registered.
+    restored = keras.saving.load_model(path, safe_mode=True)
+    np.testing.assert_allclose(np.asarray(restored(images, training=False)), expected, atol=1e-6, rtol=1e-6)
+    assert load_model(path).name == model.name
