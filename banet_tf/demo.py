@@ -78,6 +78,8 @@ def run(args) -> dict:
     from banet_tf.models.estimator import build_banet_from_config, load_model
     from banet_tf.summary import summarize
 
+    if args.model and not os.path.isfile(args.model):
+        raise FileNotFoundError(f"Model file not found: {args.model}")
     if args.image:
         rgb = imaging.read_rgb(args.image)
         image_name = args.image
@@ -88,8 +90,6 @@ def run(args) -> dict:
         image_name = "skimage.data.stereo_motorcycle (Middlebury 2014 Motorcycle, left view)"
 
     if args.model:
-        if not os.path.isfile(args.model):
-            raise FileNotFoundError(f"Model file not found: {args.model}")
         model = load_model(args.model)
         weights = f"trained ({args.model})"
     else:

@@ -57,3 +57,21 @@ def test_keras_round_trip_reproduces_outputs(variant, tmp_path, rng):
     restored = keras.saving.load_model(path, safe_mode=True)
     np.testing.assert_allclose(np.asarray(restored(images, training=False)), expected, atol=1e-6, rtol=1e-6)
     assert load_model(path).name == model.name
+
+
+@pytest.mark.parametrize(
+    "loader",
+    ["import banet_tf; m = banet_tf.load_model(path)",
+     "import keras, banet_tf.layers; m = keras.saving.load_model(path)"],
+    ids=["banet_tf.load_model", "keras.saving.load_model"],
+)
+def test_fresh_process_loads_without_custom_objects(loader, tmp_path):
+    import subprocess
+    import sys
+
+    path = str(tmp_path / "model.keras")
+    build_banet("markov", backbone="mobilenet_v2", input_size=(64, 64)).save(path)
+    code = f"path = {path!r}; {loader}; print(m.name, m.output.shape)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "banet_markov_mobilenet_v2 (None, 64, 64, 1)" in result.stdout

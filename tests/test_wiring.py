@@ -105,3 +105,8 @@ def test_expose_intermediates_shares_weights_with_the_model(rng):
     assert set(intermediates.output) == {
         "depth", "stages", "features", "forward_attention", "attention_logits", "attention", "depth_logits"
     }
+
+
+def test_head_rejects_stages_at_wrong_strides():
+    with pytest.raises(ValueError, match=r"five stages at strides \(2, 4, 8, 16, 32\).*\(8, 8, 6\)"):
+        build_banet_head("full", ((32, 32, 3), (16, 16, 4), (8, 8, 5), (8, 8, 6), (2, 2, 7)))

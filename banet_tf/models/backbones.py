@@ -19,8 +19,7 @@ import keras
 
 from banet_tf.config import BACKBONES
 from banet_tf.models.densenet import DENSENET161, densenet_stages
-
-STAGE_STRIDES = (2, 4, 8, 16, 32)
+from banet_tf.models.head import STAGE_STRIDES
 BACKBONE_NAME = "backbone"
 
 
@@ -79,17 +78,17 @@ assert tuple(BACKBONE_SPECS) == BACKBONES
 def _imagenet_application(spec: BackboneSpec, name: str, input_shape):
     try:
         return spec.application(include_top=False, weights="imagenet", input_shape=input_shape)
-    except Exception as error:  # keras raises a bare Exception for a failed fetch
+    except Exception as error:  # keras.utils.get_file raises a bare Exception on a failed fetch
         message = str(error)
-        if "URL fetch failure" not in message and "fetch" not in message.lower():
+        if "URL fetch failure" not in message:
             raise
         url = re.search(r"https?://\S+?(?=:? |$)", message)
         raise BackboneWeightsError(
             f"Could not fetch the ImageNet weights of backbone {name!r}: tried to download "
-            f"{url.group(0) if url else 'the keras.applications weights file'} and failed ({message}). "
+            f"{url.group(0) if url else 'its keras.applications weights file'} and failed ({message}). "
             "This machine looks offline. Download that file where there is network access and put it "
-            f"in {os.path.join(keras.config.keras_home() if hasattr(keras.config, 'keras_home') else '~/.keras', 'models')}"
-            ", or pass backbone_weights=None for random initialisation."
+            "in Keras' cache folder ($KERAS_HOME/models, by default ~/.keras/models), or pass "
+            "backbone_weights=None for random initialisation."
         ) from error
 
 

@@ -33,6 +33,8 @@ import keras
 from banet_tf.config import VARIANTS
 from banet_tf.layers import AttentionFusion, DepthToSpace
 
+STAGE_STRIDES = (2, 4, 8, 16, 32)
+
 # The global context pools 32x32 windows of the full-resolution map.
 GLOBAL_CONTEXT_POOL = 32
 ATTENTION_KERNEL = 9
@@ -180,7 +182,14 @@ def banet_head(stages, variant="full"):
     if variant not in VARIANTS:
         raise ValueError(f"Unknown variant {variant!r}. Valid variants: {', '.join(VARIANTS)}.")
     height, width = stages[0].shape[1] * 2, stages[0].shape[2] * 2
-    strides = [height // int(s.shape[1]) for s in stages]
+    if len(stages) != len(STAGE_STRIDES) or any(
+        (s.shape[1] * stride, s.shape[2] * stride) != (height, width) for s, stride in zip(stages, STAGE_STRIDES)
+    ):
+        raise ValueError(
+            f"banet_head needs five stages at strides {STAGE_STRIDES} of an input whose sides are "
+            f"multiples of 32. Received stage shapes: {[tuple(s.shape[1:]) for s in stages]}"
+        )
+    strides = list(STAGE_STRIDES)
 
     if variant == "vanilla":
         s5 = stages[-1]
