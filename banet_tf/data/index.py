@@ -1,0 +1,409 @@
+"""The index of a dataset: which files make up each sample, checked before training.
+
+Building an index finds the files, pairs each image with its depth (and
+mask), and validates every file, so that a bad download fails at once with the
+file and the reason, not hours into training. A pipeline is then built from
+the index (`banet_tf.data.pipeline`).
+
+Two levels of validation:
+
+- `"headers"` reads only what identifies a file: the PNG header and trailer
+  (size, bit depth, truncation) and the `.npy` header (dtype, shape, size).
+  It catches missing counterparts, truncated PNGs, 8-bit depth PNGs, size
+  mismatches and pickled arrays while reading a few hundred bytes per file.
+- `"full"` also decodes every file and checks the depth values (NaN, inf,
+  negative). This is the default and what `python -m banet_tf.data.check` runs.
+
+numpy, cv2 and the standard library only: no TensorFlow.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import os
+import struct
+import sys
+import time
+import zipfile
+
+import cv2
+import numpy as np
+
+from banet_tf import fileio
+
+VALIDATION_LEVELS = ("full", "headers")
+
+# How a depth or mask file is decoded in the graph (`banet_tf.data.pipeline`).
+PNG, NPY = "png", "npy"
+_NPY_DTYPES = {"<f4": "float32", "<f8": "float64", "|u1": "uint8", "|b1": "bool", "<u2": "uint16"}
+_DEPTH_DTYPES = ("float32", "float64")
+_MASK_DTYPES = ("float32", "float64", "uint8", "bool")
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+
+
+class DatasetError(ValueError):
+    """A dataset on disk is missing, empty or has bad samples."""
+
+
+@dataclasses.dataclass(frozen=True)
+class ArrayFile:
+    """Where the raw array of a `.npy` (or an uncompressed `.npz` member) lies in its file.
+
+    Args:
+        path: The file.
+        offset: Byte offset of the array data.
+        dtype: One of the supported dtype names (`float32`, `uint16`, ...).
+        shape: The array's shape.
+    """
+
+    path: str
+    offset: int
+    dtype: str
+    shape: tuple[int, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class Sample:
+    """One image with its ground truth.
+
+    Args:
+        name: Identifier, unique within a split (e.g. `<drive>/image_02/<frame>`).
+        image: RGB image file (PNG or JPEG).
+        depth: Depth file (16-bit PNG in metres x 256, `.npy` or `.npz`), or
+            None for a test image.
+        mask: Optional validity mask file (PNG, `.npy` or `.npz`; nonzero = valid).
+        max_depth_m: Ground truth beyond this is invalid (DIODE: 50 m indoors,
+            300 m outdoors).
+        depth_array: For `.npy`/`.npz` depth: where its data lies.
+        mask_array: Likewise for the mask.
+    """
+
+    name: str
+    image: str
+    depth: str | None
+    mask: str | None = None
+    max_depth_m: float = 80.0
+    depth_array: ArrayFile | None = None
+    mask_array: ArrayFile | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class BadSample:
+    file: str
+    reason: str
+
+
+@dataclasses.dataclass
+class SampleStats:
+    """What full validation measures of one sample (for `banet_tf.data.check`)."""
+
+    image_size: tuple[int, int]
+    depth_size: tuple[int, int] | None = None
+    density: float | None = None
+    depth_min_m: float | None = None
+    depth_max_m: float | None = None
+
+
+@dataclasses.dataclass
+class DatasetIndex:
+    """The validated samples of one split, and the bad ones that were skipped."""
+
+    dataset: str
+    split: str
+    root: str
+    samples: list[Sample]
+    bad: list[BadSample] = dataclasses.field(default_factory=list)
+    stats: list[SampleStats] = dataclasses.field(default_factory=list)
+
+    def __len__(self):
+        return len(self.samples)
+
+    def describe(self) -> str:
+        text = f"{self.dataset} {self.split}: {len(self.samples)} samples under {self.root}"
+        if self.bad:
+            text += f", {len(self.bad)} bad sample(s) skipped"
+        return text
+
+    def write_bad_list(self, path: str) -> None:
+        """Writes the skipped samples as JSON lines of `{"file", "reason"}`, atomically."""
+        import json
+
+        fileio.write_text(path, "".join(json.dumps(dataclasses.asdict(b)) + "\n" for b in self.bad))
+
+
+# --- File inspection -------------------------------------------------------------------------------
+
+
+def png_header(path: str) -> tuple[int, int, int, int]:
+    """`(height, width, bit_depth, colour_type)` of a PNG from its IHDR chunk; checks the trailer.
+
+    Raises:
+        ValueError: not a PNG, or truncated (no IEND chunk at the end).
+    """
+    with open(path, "rb") as f:
+        head = f.read(33)
+        if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+            raise ValueError("not a PNG file (bad signature or header)")
+        width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
+        f.seek(0, os.SEEK_END)
+        size = f.tell()
+        f.seek(max(0, size - 12))
+        if not f.read(12).endswith(_PNG_IEND):
+            raise ValueError(f"truncated PNG: no IEND chunk at the end of its {size} bytes")
+    return height, width, bit_depth, colour_type
+
+
+def array_file(path: str) -> ArrayFile:
+    """Locates the array data of a `.npy`, or of the array in an uncompressed `.npz`.
+
+    Never unpickles: an object array is refused, since loading it would run code.
+
+    Raises:
+        ValueError: pickled objects, unsupported dtype or layout, a compressed
+            `.npz`, or a file shorter than its header says.
+    """
+    if path.endswith(".npz"):
+        with zipfile.ZipFile(path) as archive:
+            members = [m for m in archive.infolist() if m.filename.endswith(".npy")]
+            names = [m.filename[:-4] for m in members]
+            if not members:
+                raise ValueError("no array inside the .npz")
+            if len(members) > 1 and "depth" not in names and "mask" not in names:
+                raise ValueError(f"several arrays {names} in the .npz and none named 'depth' or 'mask'")
+            member = members[names.index("depth")] if "depth" in names else (
+                members[names.index("mask")] if "mask" in names else members[0])
+            if member.compress_type != zipfile.ZIP_STORED:
+                raise ValueError(
+                    f"array {member.filename!r} is compressed (np.savez_compressed); save it with np.savez "
+                    "or as .npy so that it can be read without decompressing"
+                )
+        with open(path, "rb") as f:
+            f.seek(member.header_offset)
+            local = f.read(30)
+            if local[:4] != b"PK\x03\x04":
+                raise ValueError("corrupt .npz: bad local file header")
+            name_len, extra_len = struct.unpack("<HH", local[26:30])
+            start = member.header_offset + 30 + name_len + extra_len
+            return _npy_header(path, start, member.file_size)
+    return _npy_header(path, 0, os.path.getsize(path))
+
+
+def _npy_header(path: str, start: int, length: int) -> ArrayFile:
+    with open(path, "rb") as f:
+        f.seek(start)
+        try:
+            version = np.lib.format.read_magic(f)
+            readers = {(1, 0): np.lib.format.read_array_header_1_0, (2, 0): np.lib.format.read_array_header_2_0}
+            if version not in readers:
+                raise ValueError(f"unsupported .npy format version {version}")
+            shape, fortran_order, dtype = readers[version](f)
+        except ValueError as error:
+            raise ValueError(f"not a valid .npy array ({error})") from None
+        offset = f.tell()
+    if dtype.hasobject:
+        raise ValueError(
+            "holds pickled Python objects (dtype=object); refused, since loading it would run code"
+        )
+    if fortran_order:
+        raise ValueError("Fortran-ordered array; save it C-ordered (np.ascontiguousarray)")
+    name = _NPY_DTYPES.get(dtype.str)
+    if name is None:
+        raise ValueError(f"unsupported dtype {dtype} (supported: {', '.join(sorted(set(_NPY_DTYPES.values())))})")
+    expected = int(np.prod(shape)) * dtype.itemsize
+    if start + length - offset < expected:
+        raise ValueError(f"truncated: the header promises {expected} bytes of data, the file has {start + length - offset}")
+    return ArrayFile(path=path, offset=offset, dtype=name, shape=tuple(int(s) for s in shape))
+
+
+def _image_size(path: str, full: bool) -> tuple[int, int]:
+    if path.lower().endswith(".png") and not full:
+        height, width, _, _ = png_header(path)
+        return height, width
+    if path.lower().endswith(".png"):
+        png_header(path)
+    image = cv2.imread(path, cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError("cannot be decoded as an image (unreadable or corrupt)")
+    return image.shape[:2]
+
+
+def _map_size(shape: tuple[int, ...], what: str) -> tuple[int, int]:
+    if len(shape) == 2 or (len(shape) == 3 and shape[2] == 1):
+        return shape[0], shape[1]
+    raise ValueError(f"{what} array has shape {shape}; expected (h, w) or (h, w, 1)")
+
+
+def _load_array(info: ArrayFile) -> np.ndarray:
+    with open(info.path, "rb") as f:
+        f.seek(info.offset)
+        count = int(np.prod(info.shape))
+        data = np.fromfile(f, dtype=np.dtype(info.dtype), count=count)
+    return data.reshape(info.shape[:2])
+
+
+def read_depth(sample: Sample) -> np.ndarray:
+    """Depth of a sample in metres, (h, w) float32, 0 = none (before masking). For tests and checks."""
+    if sample.depth_array is not None:
+        return _load_array(sample.depth_array).astype(np.float32)
+    depth = cv2.imread(sample.depth, cv2.IMREAD_UNCHANGED)
+    return depth.astype(np.float32) / 256.0
+
+
+def read_mask(sample: Sample) -> np.ndarray | None:
+    if sample.mask is None:
+        return None
+    if sample.mask_array is not None:
+        return _load_array(sample.mask_array) != 0
+    mask = cv2.imread(sample.mask, cv2.IMREAD_UNCHANGED)
+    return (mask if mask.ndim == 2 else mask[..., 0]) != 0
+
+
+def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleStats | None, BadSample | None]:
+    """Validates one sample's files; returns it completed with array locations, or why it is bad."""
+    current = sample.image
+    try:
+        if not os.path.isfile(sample.image):
+            raise FileNotFoundError(f"image file missing: {sample.image}")
+        image_size = _image_size(sample.image, full)
+        stats = SampleStats(image_size=image_size)
+        if sample.depth is None:
+            return sample, stats, None
+
+        current = sample.depth
+        if not os.path.isfile(sample.depth):
+            raise FileNotFoundError(f"depth file missing: {sample.depth}")
+        depth_array = None
+        if sample.depth.lower().endswith(".png"):
+            height, width, bit_depth, colour_type = png_header(sample.depth)
+            if bit_depth != 16:
+                raise ValueError(
+                    f"{bit_depth}-bit depth PNG; depth PNGs must be 16-bit (uint16, metres x 256)"
+                )
+            if colour_type != 0:
+                raise ValueError(f"depth PNG has colour type {colour_type}; expected single-channel grayscale (0)")
+            depth_size = (height, width)
+        elif sample.depth.lower().endswith((".npy", ".npz")):
+            depth_array = array_file(sample.depth)
+            if depth_array.dtype not in _DEPTH_DTYPES:
+                raise ValueError(f"depth dtype {depth_array.dtype}; expected one of {', '.join(_DEPTH_DTYPES)}")
+            depth_size = _map_size(depth_array.shape, "depth")
+        else:
+            raise ValueError("unsupported depth format; expected a 16-bit .png, .npy or .npz")
+        if depth_size != image_size:
+            raise ValueError(
+                f"depth is {depth_size[0]}x{depth_size[1]} but its image {sample.image} is {image_size[0]}x{image_size[1]}"
+            )
+
+        mask_array = None
+        if sample.mask is not None:
+            current = sample.mask
+            if not os.path.isfile(sample.mask):
+                raise FileNotFoundError(f"mask file missing: {sample.mask}")
+            if sample.mask.lower().endswith(".png"):
+                height, width, _, _ = png_header(sample.mask)
+                mask_size = (height, width)
+            else:
+                mask_array = array_file(sample.mask)
+                if mask_array.dtype not in _MASK_DTYPES:
+                    raise ValueError(f"mask dtype {mask_array.dtype}; expected one of {', '.join(_MASK_DTYPES)}")
+                mask_size = _map_size(mask_array.shape, "mask")
+            if mask_size != image_size:
+                raise ValueError(
+                    f"mask is {mask_size[0]}x{mask_size[1]} but its image {sample.image} is {image_size[0]}x{image_size[1]}"
+                )
+
+        sample = dataclasses.replace(sample, depth_array=depth_array, mask_array=mask_array)
+        stats.depth_size = depth_size
+        if full:
+            current = sample.depth
+            depth = read_depth(sample)
+            if depth.shape != depth_size:
+                raise ValueError("depth PNG cannot be decoded (corrupt data)")
+            finite = np.isfinite(depth)
+            if not finite.all():
+                raise ValueError(f"depth has {int((~finite).sum())} NaN/inf value(s)")
+            if (depth < 0).any():
+                raise ValueError(f"depth has {int((depth < 0).sum())} negative value(s) (min {depth.min():.3f} m)")
+            valid = (depth > 0) & (depth <= sample.max_depth_m)
+            if sample.mask is not None:
+                current = sample.mask
+                valid &= read_mask(sample)
+            stats.density = float(valid.mean())
+            if valid.any():
+                stats.depth_min_m, stats.depth_max_m = float(depth[valid].min()), float(depth[valid].max())
+        return sample, stats, None
+    except (OSError, ValueError, zipfile.BadZipFile) as error:
+        return sample, None, BadSample(file=current, reason=str(error))
+
+
+class Progress:
+    """Prints `label: done/total (pct) ETA` to stderr at most every `interval_s` seconds."""
+
+    def __init__(self, label: str, total: int, interval_s: float = 2.0, stream=None):
+        self.label, self.total, self.interval_s = label, total, interval_s
+        self.stream = stream or sys.stderr
+        self.start = self.last = time.perf_counter()
+        self.done = 0
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if now - self.last >= self.interval_s or self.done == self.total:
+            self.last = now
+            elapsed = now - self.start
+            eta = elapsed / max(self.done, 1) * (self.total - self.done)
+            pct = 100.0 * self.done / max(self.total, 1)
+            print(f"\r{self.label}: {self.done}/{self.total} ({pct:.0f}%), ETA {eta:.0f} s",
+                  end="\n" if self.done == self.total else "", file=self.stream, flush=True)
+
+
+def validate(dataset: str, split: str, root: str, candidates: list[Sample], missing: list[BadSample],
+             level: str = "full", skip_bad: bool = False, workers: int | None = None,
+             progress: bool = True) -> DatasetIndex:
+    """Validates candidate samples and builds the index.
+
+    Args:
+        dataset, split, root: What is indexed, for messages.
+        candidates: Samples whose files were found by the layout's rules.
+        missing: Samples already known to be bad (e.g. a missing counterpart).
+        level: `"full"` or `"headers"` (see the module docstring).
+        skip_bad: Leave bad samples out (they are listed in `index.bad`)
+            instead of raising.
+
+    Raises:
+        DatasetError: a bad sample when `skip_bad` is False (naming its file
+            and the reason, and how many others are bad), or no samples at all.
+    """
+    if level not in VALIDATION_LEVELS:
+        raise ValueError(f"Unknown validation level {level!r}. Valid levels: {', '.join(VALIDATION_LEVELS)}.")
+    workers = workers or min(8, 2 * (os.cpu_count() or 1))
+    full = level == "full"
+    tracker = Progress(f"validating {dataset} {split}", len(candidates)) if progress and len(candidates) > 200 else None
+    samples, stats, bad = [], [], list(missing)
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        for sample, sample_stats, problem in pool.map(lambda s: inspect_sample(s, full), candidates):
+            if tracker:
+                tracker.update()
+            if problem is None:
+                samples.append(sample)
+                stats.append(sample_stats)
+            else:
+                bad.append(problem)
+    bad.sort(key=lambda b: b.file)
+    if bad and not skip_bad:
+        first = bad[0]
+        others = f" ({len(bad) - 1} more bad sample(s); pass --skip-bad to skip and list them)" if len(bad) > 1 else (
+            " (pass --skip-bad to skip and list it)")
+        raise DatasetError(f"{dataset} {split}: bad sample {first.file}: {first.reason}{others}")
+    if not samples:
+        raise DatasetError(f"{dataset} {split}: no usable samples under {root}" + (
+            f" ({len(bad)} bad)" if bad else ""))
+    return DatasetIndex(dataset=dataset, split=split, root=root, samples=samples, bad=bad, stats=stats)
+
+
+def require_folder(path: str, dataset: str, what: str) -> None:
+    """Fails with a message that says what the folder should hold."""
+    if not os.path.isdir(path):
+        raise DatasetError(f"{dataset}: folder not found: {path} (expected {what})")
