@@ -127,3 +127,86 @@ class ModelConfig:
         if "input_size" in values:
             values["input_size"] = parse_input_size(values["input_size"])
         return cls(**values)
+
+
+DATASETS = ("kitti", "diode", "csv")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """What the data pipeline reads and how it prepares samples.
+
+    Args:
+        dataset: `"kitti"`, `"diode"` or `"csv"`.
+        data_root: Folder holding the dataset (a `.csv` file for csv).
+        split: Split to read (KITTI: train, val, val_selection, test; DIODE:
+            train, val; csv: the `<split>.csv` name).
+        scene_type: DIODE only: indoors, outdoor or all.
+        input_size: `(H, W)` network input: the half-sampled image is
+            zero-padded to it (KITTI 192x608, DIODE 384x512).
+        crop_size: Full-resolution crop before half-sampling, random in
+            training and bottom-centred in evaluation (KITTI 352x1216), or None.
+        downsample: Half-sampling factor (2 in the paper).
+        max_depth_m: Ground truth beyond this is invalid (DIODE sets 50/300 m
+            per scene type itself).
+        flip: Random horizontal flip in training.
+        brightness, contrast, saturation, hue: Colour jitter in training:
+            factors drawn from [1 - x, 1 + x] (hue: a shift in [-x, x]).
+        shuffle_buffer: Training shuffle buffer (0 = the whole split).
+        cache: Keep decoded samples in memory after the first epoch.
+        deterministic: Keep element order fixed under parallel decoding.
+        seed: Seed of shuffling and augmentation.
+        validation: `"full"` or `"headers"` (see `banet_tf.data.index`).
+        skip_bad: Skip bad samples (listed) instead of failing.
+        raw_root, annotated_root, selection_root: KITTI parts stored elsewhere.
+    """
+
+    dataset: str = "kitti"
+    data_root: str = ""
+    split: str = "train"
+    scene_type: str = "all"
+    input_size: tuple[int, int] = (192, 608)
+    crop_size: tuple[int, int] | None = (352, 1216)
+    downsample: int = 2
+    max_depth_m: float = 80.0
+    flip: bool = True
+    brightness: float = 0.2
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.02
+    shuffle_buffer: int = 0
+    cache: bool = False
+    deterministic: bool = False
+    seed: int = 0
+    validation: str = "full"
+    skip_bad: bool = False
+    raw_root: str | None = None
+    annotated_root: str | None = None
+    selection_root: str | None = None
+
+    def __post_init__(self):
+        if self.dataset not in DATASETS:
+            raise ValueError(f"Unknown dataset {self.dataset!r}. Valid datasets: {', '.join(DATASETS)}.")
+        object.__setattr__(self, "input_size", validate_input_size(self.input_size))
+        if self.crop_size is not None:
+            crop = parse_input_size(self.crop_size)
+            if min(crop) <= 0:
+                raise ValueError(f"crop_size must be positive. Received: crop_size={self.crop_size!r}")
+            object.__setattr__(self, "crop_size", crop)
+        if not isinstance(self.downsample, int) or self.downsample < 1:
+            raise ValueError(f"downsample must be an int >= 1. Received: downsample={self.downsample!r}")
+        if not self.max_depth_m > 0:
+            raise ValueError(f"max_depth_m must be > 0. Received: max_depth_m={self.max_depth_m!r}")
+        for name in ("brightness", "contrast", "saturation"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ValueError(f"{name} must be in [0, 1). Received: {name}={getattr(self, name)!r}")
+        if not 0 <= self.hue <= 0.5:
+            raise ValueError(f"hue must be in [0, 0.5]. Received: hue={self.hue!r}")
+        if self.validation not in ("full", "headers"):
+            raise ValueError(f"validation must be 'full' or 'headers'. Received: validation={self.validation!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        out["input_size"] = list(self.input_size)
+        out["crop_size"] = None if self.crop_size is None else list(self.crop_size)
+        return out
