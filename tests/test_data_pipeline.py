@@ -1,0 +1,173 @@
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from banet_tf.config import DataConfig
+from banet_tf.data.index import read_depth, read_mask
+from banet_tf.data.pipeline import build_dataset
+from banet_tf.data.registry import index_dataset
+
+
+def _kitti(root, split="train", **overrides):
+    config = DataConfig(dataset="kitti", data_root=str(root), split=split, deterministic=True, **overrides)
+    return index_dataset(config, progress=False), config
+
+
+def _batches(dataset):
+    return [{k: v.numpy() for k, v in b.items()} for b in dataset]
+
+
+def test_kitti_train_batches(kitti_root):
+    index, config = _kitti(kitti_root[0])
+    batches = _batches(build_dataset(index, config, "train", batch_size=2))
+    assert len(batches) == len(index) // 2
+    batch = batches[0]
+    assert batch["image"].shape == (2, 192, 608, 3) and batch["image"].dtype == np.float32
+    assert batch["depth"].shape == batch["mask"].shape == (2, 192, 608, 1)
+    assert 0 <= batch["image"].min() and batch["image"].max() <= 255
+    # 176 real rows (352 / 2), then 16 rows of padding: zero and invalid.
+    assert not batch["mask"][:, 176:].any() and not batch["image"][:, 176:].any() and not batch["depth"][:, 176:].any()
+    assert batch["mask"][:, :176].mean() > 0.15
+    valid = batch["mask"] > 0
+    assert np.all(batch["depth"][valid] > 0) and np.all(batch["depth"][valid] <= 80) and not batch["depth"][~valid].any()
+
+
+def test_half_sampling_never_averages_invalid_zeros(tmp_path):
+    # Checkerboard ground truth: every 2x2 block holds two valid pixels of 10 m and two zeros.
+    image = np.full((64, 96, 3), 100, np.uint8)
+    depth = np.zeros((64, 96), np.uint16)
+    depth[::2, ::2] = depth[1::2, 1::2] = 10 * 256
+    depth[:32, :2] = 0  # one fully invalid block column in the top rows
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    cv2.imwrite(str(tmp_path / "a_depth.png"), depth)
+    (tmp_path / "train.csv").write_text("a.png,a_depth.png\n")
+    config = DataConfig(dataset="csv", data_root=str(tmp_path), split="train", input_size=(32, 64),
+                        crop_size=None, deterministic=True)
+    batch = _batches(build_dataset(index_dataset(config, progress=False), config, "eval"))[0]
+    small, mask = batch["depth"][0, ..., 0], batch["mask"][0, ..., 0]
+    assert np.all(small[mask > 0] == 10.0)
+    assert not mask[:16, 0].any() and mask[16:, 0].all() and not mask[:, 48:].any()
+
+
+def _asymmetric_sample(folder):
+    """The left half is bright with ground truth, the right half dark without."""
+    image = np.zeros((64, 128, 3), np.uint8)
+    image[:, :64] = 220
+    depth = np.zeros((64, 128), np.uint16)
+    depth[:, :64] = 5 * 256
+    cv2.imwrite(str(folder / "a.png"), image)
+    cv2.imwrite(str(folder / "a_depth.png"), depth)
+    (folder / "train.csv").write_text("image,depth\na.png,a_depth.png\n")
+
+
+def test_flips_move_image_depth_and_mask_together(tmp_path):
+    _asymmetric_sample(tmp_path)
+    config = DataConfig(dataset="csv", data_root=str(tmp_path), input_size=(32, 64), crop_size=None,
+                        brightness=0.0, contrast=0.0, saturation=0.0, hue=0.0, deterministic=True, seed=7)
+    index = index_dataset(config, progress=False)
+    flipped = 0
+    for batch in _batches(build_dataset(index, config, "train", repeat=16)):
+        image, depth, mask = batch["image"][0, ..., 0], batch["depth"][0, ..., 0], batch["mask"][0, ..., 0]
+        bright = image > 100
+        assert np.array_equal(bright, mask > 0) and np.array_equal(depth > 0, mask > 0)
+        flipped += bool(bright[:, -1].all())
+    assert 0 < flipped < 16
+
+
+def test_colour_jitter_touches_the_image_only(tmp_path):
+    _asymmetric_sample(tmp_path)
+    config = DataConfig(dataset="csv", data_root=str(tmp_path), input_size=(32, 64), crop_size=None,
+                        flip=False, deterministic=True)
+    index = index_dataset(config, progress=False)
+    batches = _batches(build_dataset(index, config, "train", repeat=4))
+    means = {round(float(b["image"][0, :, :32].mean()), 3) for b in batches}
+    assert len(means) > 1
+    for b in batches:
+        assert np.all(b["depth"][0, :, :32] == 5.0) and not b["depth"][0, :, 32:].any()
+
+
+def test_deterministic_by_seed(kitti_root):
+    index, config = _kitti(kitti_root[0])
+    first = _batches(build_dataset(index, config, "train", batch_size=2))
+    again = _batches(build_dataset(index, config, "train", batch_size=2))
+    other = _batches(build_dataset(index, dataclasses.replace(config, seed=1), "train", batch_size=2))
+    for a, b in zip(first, again):
+        assert list(a["name"]) == list(b["name"])
+        np.testing.assert_array_equal(a["image"], b["image"])
+    assert any(not np.array_equal(a["image"], b["image"]) for a, b in zip(first, other))
+    # Each epoch is a new order and new augmentation.
+    two = _batches(build_dataset(index, config, "train", batch_size=len(index), repeat=2))
+    assert not np.array_equal(two[0]["image"], two[1]["image"])
+
+
+def test_eval_keeps_full_resolution_ground_truth(kitti_root):
+    index, config = _kitti(kitti_root[0], "val_selection")
+    batch = _batches(build_dataset(index, config, "eval", batch_size=len(index)))[0]
+    assert batch["depth_full"].shape == (len(index), 384, 1216, 1)
+    assert batch["valid_size"].tolist() == [[176, 608]] * len(index)
+    assert batch["full_size"].tolist() == [[352, 1216]] * len(index)
+    for i, sample in enumerate(index.samples):
+        assert batch["name"][i].decode() == sample.name
+        gt = read_depth(sample)
+        np.testing.assert_array_equal(batch["depth_full"][i, :352, :, 0], gt)
+        np.testing.assert_array_equal(batch["mask_full"][i, :352, :, 0], (gt > 0).astype(np.float32))
+        assert not batch["mask_full"][i, 352:].any()
+        # No augmentation: the input is the plain 2x2 block average of the photo.
+        rgb = cv2.cvtColor(cv2.imread(sample.image), cv2.COLOR_BGR2RGB).astype(np.float32)
+        np.testing.assert_allclose(batch["image"][i, :176], rgb.reshape(176, 2, 608, 2, 3).mean((1, 3)), atol=1e-3)
+
+
+def test_eval_crop_is_kitti_bottom_centre(kitti_root):
+    index, config = _kitti(kitti_root[0], "val")
+    batch = _batches(build_dataset(index, config, "eval", batch_size=1))[0]
+    gt = read_depth(index.samples[0])
+    np.testing.assert_array_equal(batch["depth_full"][0, :352, :, 0], gt[375 - 352 :, 13 : 13 + 1216])
+
+
+def test_diode_validity_uses_mask_and_range(diode_root):
+    config = DataConfig(dataset="diode", data_root=str(diode_root[0]), split="val", input_size=(384, 512),
+                        crop_size=None, deterministic=True)
+    index = index_dataset(config, progress=False)
+    batch = _batches(build_dataset(index, config, "eval", batch_size=len(index)))[0]
+    for i, sample in enumerate(index.samples):
+        depth, mask = read_depth(sample), read_mask(sample)
+        expected = mask & (depth > 0) & (depth <= sample.max_depth_m)
+        np.testing.assert_array_equal(batch["mask_full"][i, ..., 0] > 0, expected)
+        assert batch["mask"][i].mean() > 0.5
+
+
+def test_calibration_mode_reads_images_only(kitti_root):
+    index, config = _kitti(kitti_root[0], "test")
+    batches = _batches(build_dataset(index, config, "calibration"))
+    assert len(batches) == len(index) and set(batches[0]) == {"name", "image"}
+    assert batches[0]["image"].shape == (1, 192, 608, 3)
+    with pytest.raises(ValueError, match="has no ground truth: only mode='calibration'"):
+        build_dataset(index, config, "eval")
+
+
+def test_middlebury_through_the_diode_loader(tmp_path):
+    from banet_tf.data.sample import write_middlebury_sample
+
+    write_middlebury_sample(str(tmp_path))
+    config = DataConfig(dataset="diode", data_root=str(tmp_path), split="val", scene_type="indoors",
+                        input_size=(256, 384), crop_size=None)
+    batch = _batches(build_dataset(index_dataset(config, progress=False), config, "eval"))[0]
+    assert batch["valid_size"].tolist() == [[250, 371]] and batch["full_size"].tolist() == [[500, 741]]
+    assert not batch["mask"][0, 250:].any() and not batch["mask"][0, :, 371:].any()
+    depth = batch["depth"][0][batch["mask"][0] > 0]
+    assert 2.0 < depth.min() and depth.max() < 5.1
+
+
+def test_samples_too_large_for_the_input_fail_before_training(kitti_root, tmp_path):
+    from banet_tf.data.sample import write_middlebury_sample
+
+    write_middlebury_sample(str(tmp_path))
+    config = DataConfig(dataset="diode", data_root=str(tmp_path), split="val", input_size=(192, 352), crop_size=None)
+    with pytest.raises(ValueError, match=r"00000_00000_indoors_000_000.png is 500x741: after half-sampling it is "
+                                         r"250x371, larger than input_size=\(192, 352\). Use input_size of at least \(256, 384\)"):
+        build_dataset(index_dataset(config, progress=False), config, "eval")
+    index, kitti = _kitti(kitti_root[0], "val_selection", crop_size=(360, 1216))
+    with pytest.raises(ValueError, match=r"is 352x1216, smaller than crop_size=\(360, 1216\)"):
+        build_dataset(index, kitti, "eval")
