@@ -210,3 +210,109 @@ class DataConfig:
         out["input_size"] = list(self.input_size)
         out["crop_size"] = None if self.crop_size is None else list(self.crop_size)
         return out
+
+
+MIXED_PRECISION = ("float32", "mixed_float16", "mixed_bfloat16")
+STRATEGIES = ("auto", "default", "mirrored", "multi_worker")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """How a model is trained, checkpointed and logged.
+
+    Args:
+        out_dir: Folder of run folders; the run writes `<out_dir>/<name>/`.
+        name: Run name (default: dataset, variant and backbone).
+        epochs: Training epochs (50 in the paper).
+        steps_per_epoch: Steps per epoch; None = one pass over the split.
+        batch_size: Global batch size, over all replicas (32 in the paper).
+        learning_rate: Adam's initial learning rate (1e-4).
+        min_learning_rate: The plateau schedule never goes below it (1e-5).
+        plateau_patience: Epochs without a better validation loss before the
+            learning rate is multiplied by `plateau_factor` (10 and 0.1).
+        weight_decay: Adam's (decoupled) weight decay (0).
+        loss: `"silog"` (KITTI) or `"l1"` (DIODE).
+        variance_focus: SILog's lambda.
+        val_split: Split evaluated after each epoch.
+        eval_batch_size: Batch size of evaluation.
+        max_val_samples: Evaluate on the first N validation samples only.
+        checkpoint_every_steps: Also checkpoint every N steps (0: per epoch only).
+        keep_checkpoints: How many checkpoints to keep.
+        seed: Seed of weights, data order and augmentation.
+        mixed_precision: `"float32"`, `"mixed_float16"` or `"mixed_bfloat16"`.
+        strategy: `"auto"` (multi-worker under a TF_CONFIG cluster, mirrored
+            with several GPUs, else default), or one of those by name.
+        resume: Continue the run in the run folder from its last checkpoint.
+        batchnorm_momentum: If set, the momentum of every BatchNormalization
+            layer's moving statistics during training. keras.applications'
+            MobileNetV2 uses 0.999, too slow for a short run from random
+            init: its inference-mode statistics would still be the initial ones.
+    """
+
+    out_dir: str = "runs"
+    name: str | None = None
+    epochs: int = 50
+    steps_per_epoch: int | None = None
+    batch_size: int = 32
+    learning_rate: float = 1e-4
+    min_learning_rate: float = 1e-5
+    plateau_patience: int = 10
+    plateau_factor: float = 0.1
+    weight_decay: float = 0.0
+    loss: str = "silog"
+    variance_focus: float = 0.85
+    val_split: str = "val"
+    eval_batch_size: int = 4
+    max_val_samples: int | None = None
+    checkpoint_every_steps: int = 0
+    keep_checkpoints: int = 3
+    seed: int = 0
+    mixed_precision: str = "float32"
+    strategy: str = "auto"
+    resume: bool = False
+    batchnorm_momentum: float | None = None
+
+    def __post_init__(self):
+        if self.batchnorm_momentum is not None and not 0 <= self.batchnorm_momentum < 1:
+            raise ValueError(
+                f"batchnorm_momentum must be None or in [0, 1). Received: batchnorm_momentum={self.batchnorm_momentum!r}")
+        positive = ("epochs", "batch_size", "eval_batch_size", "plateau_patience", "keep_checkpoints")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1. Received: {name}={value!r}")
+        for name in ("steps_per_epoch", "max_val_samples"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"{name} must be None or an int >= 1. Received: {name}={value!r}")
+        if not self.learning_rate > 0 or not 0 < self.min_learning_rate <= self.learning_rate:
+            raise ValueError(
+                "learning rates must satisfy 0 < min_learning_rate <= learning_rate. Received: "
+                f"learning_rate={self.learning_rate!r}, min_learning_rate={self.min_learning_rate!r}")
+        if not 0 < self.plateau_factor < 1:
+            raise ValueError(f"plateau_factor must be in (0, 1). Received: plateau_factor={self.plateau_factor!r}")
+        if self.loss not in ("silog", "l1"):
+            raise ValueError(f"Unknown loss {self.loss!r}. Valid losses: silog, l1.")
+        if self.mixed_precision not in MIXED_PRECISION:
+            raise ValueError(
+                f"Unknown mixed_precision {self.mixed_precision!r}. Valid values: {', '.join(MIXED_PRECISION)}.")
+        if self.strategy not in STRATEGIES:
+            raise ValueError(f"Unknown strategy {self.strategy!r}. Valid strategies: {', '.join(STRATEGIES)}.")
+        if self.checkpoint_every_steps < 0:
+            raise ValueError(f"checkpoint_every_steps must be >= 0. Received: {self.checkpoint_every_steps!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def from_dict(cls, values: dict[str, Any]):
+    """Builds one of the config dataclasses from a dict, naming unknown fields."""
+    known = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ValueError(f"Unknown {cls.__name__} field(s) {unknown}. Valid fields: {sorted(known)}.")
+    values = dict(values)
+    for key in ("input_size", "crop_size"):
+        if values.get(key) is not None and key in known:
+            values[key] = parse_input_size(values[key])
+    return cls(**values)

@@ -237,7 +237,7 @@ def check_sizes(index: DatasetIndex, config: DataConfig) -> None:
 
 
 def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", batch_size: int = 1,
-                  repeat: int | None = 1, drop_remainder: bool | None = None) -> tf.data.Dataset:
+                  repeat: int | None = 1, drop_remainder: bool | None = None, epoch: int = 0) -> tf.data.Dataset:
     """Builds the batched pipeline of one split.
 
     Args:
@@ -250,6 +250,9 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
         repeat: Epochs to yield (None: forever). Each epoch is reshuffled,
             deterministically from `config.seed`.
         drop_remainder: Default True in training, False otherwise.
+        epoch: The first epoch's number. Order and augmentation depend only
+            on `(config.seed, epoch)`, so a resumed run rebuilds the same
+            stream from its epoch.
 
     Returns:
         A `tf.data.Dataset` of dicts (see the module docstring).
@@ -275,7 +278,8 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
     else:
         ds = records
     if training:
-        ds = ds.shuffle(config.shuffle_buffer or len(index), seed=config.seed, reshuffle_each_iteration=True)
+        ds = ds.shuffle(config.shuffle_buffer or len(index), seed=config.seed * 1_000_003 + epoch,
+                        reshuffle_each_iteration=True)
     ds = ds.repeat(repeat) if repeat != 1 else ds
     if not config.cache:
         ds = ds.map(decode_record, num_parallel_calls=tf.data.AUTOTUNE)
@@ -288,7 +292,7 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
     elif training:
         # Each element gets its own augmentation seed from a running counter,
         # so a run is reproducible whatever the parallelism.
-        seeds = tf.data.Dataset.counter().map(lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
+        seeds = tf.data.Dataset.counter(start=epoch << 32).map(lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
         ds = tf.data.Dataset.zip(ds, seeds).map(
             lambda s, seed: parse(s, config, training=True, seed=seed), num_parallel_calls=tf.data.AUTOTUNE)
     else:

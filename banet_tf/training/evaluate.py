@@ -1,0 +1,97 @@
+"""`training/evaluate.py`: the paper's table row for a trained model.
+
+    python training/evaluate.py --run runs/sample_kitti
+    python training/evaluate.py --model best.keras --dataset kitti --data-root /data/kitti --split val_selection
+
+Writes `evaluation.json` and `evaluation.md`: parameters in millions, ms per
+image (Keras, this machine), and the nine KITTI-devkit metrics, beside the
+paper's BANet-Full row on KITTI val for reference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from banet_tf import fileio
+from banet_tf.metrics import METRIC_NAMES
+
+# Table IV of the paper: BANet-Full on KITTI val.
+PAPER_KITTI_FULL = {"silog": 10.64, "sqrel": 1.81, "absrel": 8.25, "mae": 1.60, "rmse": 3.30, "irmse": 8.47,
+                    "d25": 93.75, "d56": 98.81, "d95": 99.68, "params_m": 35.28}
+
+
+def table_markdown(rows: dict[str, dict]) -> str:
+    names = ["params_m", "ms_per_image", *METRIC_NAMES]
+    header = "| model | " + " | ".join(names) + " |"
+    lines = [header, "|" + "---|" * (len(names) + 1)]
+    for label, row in rows.items():
+        cells = [("-" if row.get(n) is None else f"{row[n]:.2f}") for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python training/evaluate.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", help="a run folder of training/fit.py: its best.keras on its validation split")
+    parser.add_argument("--model", help="a .keras model (with --dataset and --data-root)")
+    parser.add_argument("--dataset", choices=("kitti", "diode", "csv"), help="dataset layout (with --model)")
+    parser.add_argument("--data-root", help="dataset folder (with --model)")
+    parser.add_argument("--split", help="split to evaluate (default: the run's validation split, else val_selection/val)")
+    parser.add_argument("--scene-type", default="all", help="DIODE scene type (with --model)")
+    parser.add_argument("--batch-size", type=int, default=4, help="evaluation batch size (default 4)")
+    parser.add_argument("--out", help="folder for evaluation.json/.md (default: the run folder or the model's)")
+    args = parser.parse_args(argv)
+    if bool(args.run) == bool(args.model):
+        parser.error("give either --run DIR or --model FILE.keras")
+
+    from banet_tf.config import DataConfig, from_dict
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.models.estimator import load_model
+    from banet_tf.summary import summarize
+    from banet_tf.training.evaluation import evaluate
+
+    if args.run:
+        config_path = os.path.join(args.run, "config.json")
+        if not os.path.isfile(config_path):
+            parser.error(f"{args.run} is not a run folder: no config.json")
+        with open(config_path) as f:
+            saved = json.load(f)
+        data = from_dict(DataConfig, saved["data"])
+        split = args.split or saved["train"]["val_split"]
+        model_path = os.path.join(args.run, "best.keras")
+        out = args.out or args.run
+    else:
+        if not (args.dataset and args.data_root):
+            parser.error("--model needs --dataset and --data-root")
+        model = load_model(args.model)
+        size = tuple(model.input.shape[1:3])
+        crop = (352, 1216) if args.dataset == "kitti" else None
+        data = DataConfig(dataset=args.dataset, data_root=args.data_root, scene_type=args.scene_type,
+                          input_size=size, crop_size=crop)
+        split = args.split or ("val_selection" if args.dataset == "kitti" else "val")
+        model_path = args.model
+        out = args.out or os.path.dirname(os.path.abspath(args.model))
+    if not os.path.isfile(model_path):
+        parser.error(f"model file not found: {model_path}")
+    model = load_model(model_path)
+    index = index_dataset(data, split)
+    result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
+    row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
+           **result["metrics"]}
+    report = {"model": os.path.abspath(model_path), "dataset": data.dataset, "split": index.split,
+              "images": result["images"], "row": row, "paper_banet_full_kitti_val": PAPER_KITTI_FULL}
+    fileio.write_json(os.path.join(out, "evaluation.json"), report)
+    markdown = table_markdown({os.path.basename(os.path.dirname(os.path.abspath(model_path))) or "model": row,
+                               "paper, BANet-Full, KITTI val": PAPER_KITTI_FULL})
+    fileio.write_text(os.path.join(out, "evaluation.md"), markdown)
+    print(markdown, end="")
+    print(f"wrote {os.path.join(out, 'evaluation.json')} and evaluation.md ({result['images']} images of {index.split})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""Evaluation at ground-truth resolution, as the KITTI devkit does it.
+
+The prediction is cropped of its padding (to the batch's `"valid_size"`),
+bilinearly upsampled to the ground truth's size (`"full_size"`) and compared
+with the full-resolution ground truth, per image; the metrics are then
+averaged over images (`banet_tf.metrics`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import tensorflow as tf
+
+from banet_tf.data.index import DatasetIndex, read_depth, read_mask
+from banet_tf.metrics import MetricAccumulator, depth_metrics_tf
+
+
+def upsample_to_ground_truth(pred, valid_size, full_size, full_shape):
+    """Crops each prediction to its valid size and resizes it bilinearly to its ground truth.
+
+    Args:
+        pred: (B, H, W, 1) predictions at network resolution.
+        valid_size, full_size: (B, 2) int32 from the eval batch.
+        full_shape: Static `(H_full, W_full)` of the padded ground truth.
+
+    Returns:
+        (B, H_full, W_full, 1), zero outside each image's `full_size`.
+    """
+
+    def one(args):
+        p, v, f = args
+        crop = p[: v[0], : v[1]]
+        resized = tf.image.resize(crop[None], f, method="bilinear")[0]
+        return tf.image.pad_to_bounding_box(resized, 0, 0, full_shape[0], full_shape[1])
+
+    return tf.map_fn(one, (pred, valid_size, full_size), fn_output_signature=tf.TensorSpec(
+        [full_shape[0], full_shape[1], 1], tf.float32))
+
+
+def make_eval_step(model):
+    """A compiled step: predictions at ground-truth resolution and their per-image metrics."""
+
+    @tf.function(reduce_retracing=True)
+    def step(batch, baseline_m):
+        pred = tf.cast(model(batch["image"], training=False), tf.float32)
+        full_shape = batch["depth_full"].shape[1:3]
+        full = upsample_to_ground_truth(pred, batch["valid_size"], batch["full_size"], full_shape)
+        metrics, has_pixels = depth_metrics_tf(full, batch["depth_full"], batch["mask_full"])
+        constant = tf.fill(tf.shape(batch["depth_full"]), tf.cast(baseline_m, tf.float32))
+        baseline, _ = depth_metrics_tf(constant, batch["depth_full"], batch["mask_full"])
+        return metrics, baseline, has_pixels
+
+    return step
+
+
+def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> dict:
+    """The nine metrics of `model` (and of a constant prediction) on an eval dataset.
+
+    Args:
+        model: A depth model, images in [0, 255] to metres.
+        dataset: `build_dataset(..., mode="eval")`.
+        baseline_m: Depth of the constant baseline (the training median);
+            None to skip it.
+        progress: Optional `keras.utils.Progbar`-like object with `update(n)`.
+
+    Returns:
+        `{"metrics", "baseline" (or None), "images", "ms_per_image"}`.
+    """
+    step = make_eval_step(model)
+    ours, constant = MetricAccumulator(), MetricAccumulator()
+    seconds, timed_images = 0.0, 0
+    for i, batch in enumerate(dataset):
+        start = time.perf_counter()
+        metrics, baseline, has_pixels = step(batch, tf.constant(baseline_m or 1.0, tf.float32))
+        metrics = {k: v.numpy() for k, v in metrics.items()}
+        if i:  # the first call traces
+            seconds += time.perf_counter() - start
+            timed_images += int(has_pixels.shape[0])
+        ours.update(metrics, has_pixels.numpy())
+        constant.update({k: v.numpy() for k, v in baseline.items()}, has_pixels.numpy())
+        if progress is not None:
+            progress.update(i + 1)
+    return {
+        "metrics": ours.result(),
+        "baseline": constant.result() if baseline_m is not None else None,
+        "images": ours.images,
+        "ms_per_image": 1000.0 * seconds / timed_images if timed_images else None,
+    }
+
+
+def median_depth(index: DatasetIndex, max_samples: int = 500, seed: int = 0) -> float:
+    """Median of the valid ground truth over (a fixed random subset of) a training split."""
+    rng = np.random.default_rng(seed)
+    samples = index.samples
+    if len(samples) > max_samples:
+        samples = [samples[i] for i in sorted(rng.choice(len(samples), max_samples, replace=False))]
+    values = []
+    for sample in samples:
+        depth = read_depth(sample)
+        valid = np.isfinite(depth) & (depth > 0) & (depth <= sample.max_depth_m)
+        mask = read_mask(sample)
+        if mask is not None:
+            valid &= mask
+        values.append(depth[valid])
+    values = np.concatenate(values)
+    if not values.size:
+        raise ValueError(f"{index.dataset} {index.split} has no valid ground truth to take a median of")
+    return float(np.median(values))

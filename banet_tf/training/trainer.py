@@ -1,0 +1,416 @@
+"""The training loop: one custom step under `tf.distribute`, for one CPU, many GPUs or many hosts.
+
+Keras 3's `fit` fails under `MultiWorkerMirroredStrategy` (keras-team/keras#20585),
+so training runs its own step under `strategy.run` on every strategy; the Keras
+optimizer all-reduces the gradients across replicas itself.
+
+A run folder `<out_dir>/<name>/` holds:
+
+- `config.json`: the fully resolved data, model and train configuration;
+- `checkpoints/`: `tf.train` checkpoints of the model, the optimizer, the
+  epoch and step, and the learning-rate schedule's state (written by TF
+  through a temporary file and a rename, so a killed run never leaves a torn
+  checkpoint);
+- `best.keras`: the model with the best validation score so far;
+- `tensorboard/`: losses, learning rate and validation metrics;
+- `metrics.json`: the validation table of the best model, the constant-median
+  baseline on the same split, and training throughput and peak memory;
+- `bad_samples_<split>.jsonl`: samples skipped with `skip_bad`.
+
+Data order depends only on `(seed, epoch)`, and a resumed run skips the
+batches its epoch had already consumed, so `resume` continues the same stream.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import resource
+import shutil
+import signal
+import sys
+import time
+
+import keras
+import tensorflow as tf
+
+from banet_tf import fileio
+from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+from banet_tf.data.pipeline import build_dataset
+from banet_tf.data.registry import index_dataset
+from banet_tf.losses import get_loss
+from banet_tf.metrics import METRIC_NAMES
+from banet_tf.training.evaluation import evaluate, median_depth
+
+# Exit codes of `training/fit.py`.
+EXIT_INTERRUPTED = 130
+EXIT_DIVERGED = 3
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss became NaN or inf; the last good checkpoint is kept."""
+
+
+class TrainingInterrupted(RuntimeError):
+    """SIGINT: a checkpoint was saved and the run can be resumed."""
+
+
+def make_strategy(name: str = "auto") -> tf.distribute.Strategy:
+    """The distribution strategy for `name` (see `TrainConfig.strategy`). Create it before any other TF op."""
+    cluster = json.loads(os.environ.get("TF_CONFIG", "{}")).get("cluster", {})
+    workers = len(cluster.get("worker", [])) + len(cluster.get("chief", []))
+    if name == "auto":
+        gpus = tf.config.list_physical_devices("GPU")
+        name = "multi_worker" if workers > 1 else ("mirrored" if len(gpus) > 1 else "default")
+    if name == "multi_worker":
+        return tf.distribute.MultiWorkerMirroredStrategy()
+    if name == "mirrored":
+        return tf.distribute.MirroredStrategy()
+    return tf.distribute.get_strategy()
+
+
+def _task() -> tuple[str, int]:
+    task = json.loads(os.environ.get("TF_CONFIG", "{}")).get("task", {})
+    return task.get("type", "worker"), int(task.get("index", 0))
+
+
+def is_chief(strategy: tf.distribute.Strategy) -> bool:
+    if not isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
+        return True
+    task_type, task_index = _task()
+    return task_type == "chief" or (task_type == "worker" and task_index == 0)
+
+
+def run_name(data: DataConfig, model: ModelConfig, train: TrainConfig) -> str:
+    return train.name or f"{data.dataset}_{model.variant}_{model.backbone}"
+
+
+def _all_layers(model):
+    for layer in model.layers:
+        yield layer
+        if isinstance(layer, keras.Model):
+            yield from _all_layers(layer)
+
+
+def _config_dict(data, model, train):
+    return {"data": data.to_dict(), "model": model.to_dict(), "train": train.to_dict()}
+
+
+def _check_resume_config(path: str, current: dict) -> None:
+    with open(path) as f:
+        saved = json.load(f)
+    differences = []
+    for section in ("data", "model", "train"):
+        for key, value in current[section].items():
+            if key == "resume":
+                continue
+            if saved.get(section, {}).get(key) != value:
+                differences.append(f"{section}.{key}: {saved.get(section, {}).get(key)!r} -> {value!r}")
+    if differences:
+        raise ValueError(
+            f"--resume with a configuration that differs from {path}: {'; '.join(differences)}. "
+            "Resume with the same settings, or start a new run with another --name.")
+
+
+def _save_keras(model: keras.Model, path: str) -> None:
+    with fileio.atomic_path(path) as tmp:
+        model.save(tmp)
+
+
+def _peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def format_table(rows: dict[str, dict[str, float]]) -> str:
+    """The paper's Table IV columns for each row: SILog, SqRel, AbsRel, MAE, RMSE, iRMSE, deltas."""
+    header = f"{'':<10}" + "".join(f"{name:>9}" for name in METRIC_NAMES)
+    lines = [header]
+    for label, metrics in rows.items():
+        lines.append(f"{label:<10}" + "".join(f"{metrics[name]:>9.3f}" for name in METRIC_NAMES))
+    return "\n".join(lines)
+
+
+class Trainer:
+    """Trains one BANet model as the three configs say; `run()` returns the metrics.json content."""
+
+    def __init__(self, data: DataConfig, model: ModelConfig, train: TrainConfig, log=print):
+        self.data, self.model_config, self.train_config = data, model, train
+        self.log = log
+        self.strategy = make_strategy(train.strategy)
+        self.chief = is_chief(self.strategy)
+        self.run_dir = os.path.join(train.out_dir, run_name(data, model, train))
+        self.monitor = "silog" if train.loss == "silog" else "mae"
+        self._interrupted = False
+        self.losses: list[float] = []  # this process's training losses, step by step
+        if data.deterministic:
+            tf.config.experimental.enable_op_determinism()
+
+    # --- set-up -----------------------------------------------------------------------------------
+
+    def _prepare_run_dir(self) -> None:
+        config_path = os.path.join(self.run_dir, "config.json")
+        current = _config_dict(self.data, self.model_config, self.train_config)
+        has_checkpoint = tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints")) is not None
+        if self.train_config.resume:
+            if not has_checkpoint:
+                raise FileNotFoundError(f"--resume: no checkpoint in {os.path.join(self.run_dir, 'checkpoints')}")
+            _check_resume_config(config_path, current)
+        elif has_checkpoint:
+            raise FileExistsError(
+                f"{self.run_dir} already holds a run; pass --resume to continue it or --name for a new one")
+        if self.chief:
+            os.makedirs(self.run_dir, exist_ok=True)
+            fileio.write_json(config_path, current)
+
+    def _indexes(self):
+        train_index = index_dataset(self.data, self.data.split)
+        val_index = index_dataset(self.data, self.train_config.val_split)
+        for index in (train_index, val_index):
+            self.log(index.describe())
+            if index.bad and self.chief:
+                path = os.path.join(self.run_dir, f"bad_samples_{index.split.replace('/', '_')}.jsonl")
+                index.write_bad_list(path)
+                self.log(f"  listed the {len(index.bad)} skipped sample(s) in {path}")
+        if self.train_config.max_val_samples and len(val_index) > self.train_config.max_val_samples:
+            val_index = dataclasses.replace(val_index, samples=val_index.samples[: self.train_config.max_val_samples],
+                                            stats=val_index.stats[: self.train_config.max_val_samples])
+        return train_index, val_index
+
+    def _build(self):
+        from banet_tf.models.estimator import build_banet_from_config
+
+        keras.mixed_precision.set_global_policy(self.train_config.mixed_precision)
+        keras.utils.set_random_seed(self.train_config.seed)
+        with self.strategy.scope():
+            model = build_banet_from_config(self.model_config)
+            if self.train_config.batchnorm_momentum is not None:
+                for layer in _all_layers(model):
+                    if isinstance(layer, keras.layers.BatchNormalization):
+                        layer.momentum = self.train_config.batchnorm_momentum
+            optimizer = keras.optimizers.Adam(
+                learning_rate=self.train_config.learning_rate,
+                weight_decay=self.train_config.weight_decay or None,
+            )
+            if self.train_config.mixed_precision == "mixed_float16":
+                optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
+            optimizer.build(model.trainable_variables)
+            state = {
+                "step": tf.Variable(0, dtype=tf.int64, trainable=False),
+                "epoch": tf.Variable(0, dtype=tf.int64, trainable=False),
+                "step_in_epoch": tf.Variable(0, dtype=tf.int64, trainable=False),
+                "learning_rate": tf.Variable(self.train_config.learning_rate, dtype=tf.float64, trainable=False),
+                "best_monitor": tf.Variable(math.inf, dtype=tf.float64, trainable=False),
+                "plateau_best": tf.Variable(math.inf, dtype=tf.float64, trainable=False),
+                "plateau_wait": tf.Variable(0, dtype=tf.int64, trainable=False),
+            }
+        return model, optimizer, state
+
+    def _checkpoint_dir(self) -> str:
+        if self.chief:
+            return os.path.join(self.run_dir, "checkpoints")
+        _, index = _task()
+        # Other workers must write too (collectives), but to a private folder.
+        return os.path.join(self.run_dir, "checkpoints", f".worker_{index}")
+
+    def _train_step(self, model, optimizer, loss_fn):
+        strategy = self.strategy
+        replicas = strategy.num_replicas_in_sync
+
+        def step_fn(batch):
+            with tf.GradientTape() as tape:
+                pred = tf.cast(model(batch["image"], training=True), tf.float32)
+                loss = loss_fn(pred, batch["depth"], batch["mask"])
+                scaled = loss / replicas
+                if isinstance(optimizer, keras.optimizers.LossScaleOptimizer):
+                    scaled = optimizer.scale_loss(scaled)
+            grads = tape.gradient(scaled, model.trainable_variables)
+            optimizer.apply(grads, model.trainable_variables)
+            return loss
+
+        @tf.function
+        def train_step(batch):
+            per_replica = strategy.run(step_fn, args=(batch,))
+            return strategy.reduce(tf.distribute.ReduceOp.MEAN, per_replica, axis=None)
+
+        return train_step
+
+    def _epoch_dataset(self, train_index, epoch, steps, skip):
+        ds = build_dataset(train_index, self.data, "train", self.train_config.batch_size, repeat=None, epoch=epoch)
+        ds = ds.take(steps).skip(skip)
+        options = tf.data.Options()
+        options.experimental_distribute.auto_shard_policy = tf.data.experimental.AutoShardPolicy.DATA
+        return self.strategy.experimental_distribute_dataset(ds.with_options(options))
+
+    def _on_sigint(self, signum, frame):
+        if self._interrupted:
+            raise KeyboardInterrupt
+        self._interrupted = True
+        self.log("\ninterrupt: saving a checkpoint after this step (interrupt again to abort at once)")
+
+    # --- the loop ---------------------------------------------------------------------------------
+
+    def run(self) -> dict:
+        self._prepare_run_dir()
+        train_index, val_index = self._indexes()
+        baseline_m = median_depth(train_index, seed=self.train_config.seed)
+        self.log(f"constant baseline: the training median, {baseline_m:.2f} m")
+        model, optimizer, state = self._build()
+        self.model = model
+        checkpoint = tf.train.Checkpoint(model=model, optimizer=optimizer, **state)
+        manager = tf.train.CheckpointManager(checkpoint, self._checkpoint_dir(), self.train_config.keep_checkpoints)
+        if self.train_config.resume:
+            checkpoint.restore(os.path.join(self.run_dir, "checkpoints", os.path.basename(
+                tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))))).assert_existing_objects_matched()
+            self.log(f"resumed from step {int(state['step'].numpy())} (epoch {int(state['epoch'].numpy()) + 1}, "
+                     f"{int(state['step_in_epoch'].numpy())} step(s) into it)")
+        optimizer.learning_rate = float(state["learning_rate"].numpy())
+
+        steps = self.train_config.steps_per_epoch or len(train_index) // self.train_config.batch_size
+        if steps < 1:
+            raise ValueError(
+                f"{train_index.describe()}: fewer samples than batch_size={self.train_config.batch_size}")
+        val_ds = build_dataset(val_index, self.data, "eval", self.train_config.eval_batch_size)
+        train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss, self.train_config.variance_focus))
+        writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
+        previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
+        images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
+        try:
+            while int(state["epoch"].numpy()) < self.train_config.epochs:
+                epoch = int(state["epoch"].numpy())
+                skip = int(state["step_in_epoch"].numpy())
+                progbar = keras.utils.Progbar(steps, stateful_metrics=["lr"], verbose=1 if self.chief else 0)
+                self.log(f"epoch {epoch + 1}/{self.train_config.epochs}")
+                if skip:
+                    progbar.update(skip)
+                epoch_start = time.perf_counter()
+                for batch in self._epoch_dataset(train_index, epoch, steps, skip):
+                    loss = float(train_step(batch).numpy())
+                    if not math.isfinite(loss):
+                        raise TrainingDiverged(
+                            f"loss became {loss} at step {int(state['step'].numpy()) + 1} (epoch {epoch + 1}); "
+                            f"stopped without saving: the last good checkpoint in {manager.directory} is kept")
+                    self.losses.append(loss)
+                    state["step"].assign_add(1)
+                    state["step_in_epoch"].assign_add(1)
+                    images += self.train_config.batch_size
+                    step = int(state["step"].numpy())
+                    progbar.update(int(state["step_in_epoch"].numpy()),
+                                   [("loss", loss), ("lr", float(state["learning_rate"].numpy()))])
+                    if writer:
+                        with writer.as_default(step=step):
+                            tf.summary.scalar("train/loss", loss)
+                    if self.train_config.checkpoint_every_steps and step % self.train_config.checkpoint_every_steps == 0:
+                        manager.save(checkpoint_number=step)
+                    if self._interrupted:
+                        manager.save(checkpoint_number=step)
+                        raise TrainingInterrupted(
+                            f"interrupted at step {step}; checkpoint saved in {manager.directory}. "
+                            "Continue with the same command and --resume.")
+                train_seconds += time.perf_counter() - epoch_start
+                result = evaluate(model, val_ds, baseline_m)
+                self._end_epoch(epoch, result, state, optimizer, model, writer)
+                state["epoch"].assign_add(1)
+                state["step_in_epoch"].assign(0)
+                manager.save(checkpoint_number=int(state["step"].numpy()))
+        finally:
+            signal.signal(signal.SIGINT, previous_handler)
+            if not self.chief:
+                shutil.rmtree(self._checkpoint_dir(), ignore_errors=True)
+
+        return self._finish(val_ds, baseline_m, images, train_seconds, time.perf_counter() - start_wall,
+                            state)
+
+    def _end_epoch(self, epoch, result, state, optimizer, model, writer) -> None:
+        metrics = result["metrics"]
+        value = metrics[self.monitor]
+        self.log(f"val ({result['images']} images): " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
+        if writer:
+            with writer.as_default(step=int(state["step"].numpy())):
+                for name, v in metrics.items():
+                    tf.summary.scalar(f"val/{name}", v)
+                tf.summary.scalar("train/learning_rate", float(state["learning_rate"].numpy()))
+        # Plateau: x factor after `patience` epochs without a better validation score, down to the minimum.
+        if value < float(state["plateau_best"].numpy()):
+            state["plateau_best"].assign(value)
+            state["plateau_wait"].assign(0)
+        else:
+            state["plateau_wait"].assign_add(1)
+            if int(state["plateau_wait"].numpy()) >= self.train_config.plateau_patience:
+                lr = max(float(state["learning_rate"].numpy()) * self.train_config.plateau_factor,
+                         self.train_config.min_learning_rate)
+                state["learning_rate"].assign(lr)
+                optimizer.learning_rate = lr
+                state["plateau_wait"].assign(0)
+                self.log(f"validation {self.monitor} has not improved for {self.train_config.plateau_patience} "
+                         f"epoch(s): learning rate {lr:g}")
+        if value < float(state["best_monitor"].numpy()):
+            state["best_monitor"].assign(value)
+            if self.chief:
+                _save_keras(model, os.path.join(self.run_dir, "best.keras"))
+                fileio.write_json(os.path.join(self.run_dir, "best_epoch.json"),
+                                  {"epoch": epoch + 1, "step": int(state["step"].numpy()), "val": metrics})
+
+    def _finish(self, val_ds, baseline_m, images, train_seconds, wall_seconds, state) -> dict:
+        from banet_tf.models.estimator import load_model
+
+        throughput = {
+            "images_per_s": images / train_seconds if train_seconds else None,
+            "peak_memory_mb": _peak_memory_mb(),
+            "images": images,
+            "steps": int(state["step"].numpy()),
+            "epochs": int(state["epoch"].numpy()),
+            "train_seconds": train_seconds,
+            "wall_seconds": wall_seconds,
+            "replicas": self.strategy.num_replicas_in_sync,
+            "strategy": type(self.strategy).__name__,
+        }
+        if not self.chief:
+            return {"train": throughput}
+        best_path = os.path.join(self.run_dir, "best.keras")
+        with open(os.path.join(self.run_dir, "best_epoch.json")) as f:
+            best = json.load(f)
+        # The table is the best model's, evaluated again from the saved file.
+        result = evaluate(load_model(best_path), val_ds, baseline_m)
+        summary = {
+            "val": result["metrics"],
+            "baseline": result["baseline"],
+            "relative_absrel_improvement": 1.0 - result["metrics"]["absrel"] / result["baseline"]["absrel"],
+            "val_images": result["images"],
+            "val_split": self.train_config.val_split,
+            "best_epoch": best["epoch"],
+            "baseline_depth_m": baseline_m,
+            "train": throughput,
+            "model": best_path,
+        }
+        fileio.write_json(os.path.join(self.run_dir, "metrics.json"), summary)
+        self.log(format_table({"BANet": summary["val"], "baseline": summary["baseline"]}))
+        self.log(f"AbsRel {100 * summary['relative_absrel_improvement']:.1f} % below the constant baseline; "
+                 f"{throughput['images_per_s']:.1f} images/s, peak memory "
+                 f"{throughput['peak_memory_mb']:.0f} MB; run folder {self.run_dir}")
+        return summary
+
+
+def train(data: DataConfig, model: ModelConfig, train_config: TrainConfig, log=print) -> dict:
+    """Trains and evaluates; returns what `metrics.json` holds."""
+    return Trainer(data, model, train_config, log=log).run()
+
+
+def exit_code(error: BaseException) -> int:
+    if isinstance(error, TrainingInterrupted):
+        return EXIT_INTERRUPTED
+    if isinstance(error, TrainingDiverged):
+        return EXIT_DIVERGED
+    return 1
+
+
+def main_guard(function, *args, **kwargs) -> int:
+    """Runs `function`, turning the run's expected failures into a message and an exit code."""
+    try:
+        function(*args, **kwargs)
+        return 0
+    except (TrainingInterrupted, TrainingDiverged) as error:
+        print(f"\n{error}", file=sys.stderr)
+        return exit_code(error)
+

@@ -1,0 +1,11 @@
+"""Evaluate a trained BANet: `python training/evaluate.py --help`."""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from banet_tf.training.evaluate import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main())
