@@ -27,6 +27,8 @@ FLAGS = (
      "split evaluated after each epoch (default: KITTI val_selection, the sample's val, DIODE val)"),
     ("--scene-type", "data", "scene_type", str, "DIODE scene type: indoors, outdoor or all (default all)"),
     ("--skip-bad", "data", "skip_bad", "flag", "skip bad samples (listed in the run folder) instead of failing"),
+    ("--deterministic", "data", "deterministic", "flag",
+     "reproducible runs: fixed element order and deterministic ops (slower; on for the sample)"),
     ("--validation", "data", "validation", str, "dataset validation: full (decode every file) or headers"),
     ("--raw-root", "data", "raw_root", str, "KITTI raw drives, if not under --data-root"),
     ("--annotated-root", "data", "annotated_root", str, "KITTI data_depth_annotated, if not under --data-root"),

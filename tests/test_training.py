@@ -1,0 +1,245 @@
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+from banet_tf.training import options
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+FIT = os.path.join(ROOT, "training", "fit.py")
+
+
+def _fit_args(data_root, out, name, epochs=2, steps=3):
+    return ["--data-root", str(data_root), "--backbone", "mobilenet_v2", "--input-size", "96x320",
+            "--downsample", "4", "--batch-size", "2", "--steps-per-epoch", str(steps), "--epochs", str(epochs),
+            "--val-split", "val", "--max-val-samples", "2", "--learning-rate", "1e-3", "--batchnorm-momentum", "0.9",
+            "--deterministic", "--checkpoint-every-steps", "1", "--out", str(out), "--name", name]
+
+
+def _run(args, **kwargs):
+    return subprocess.run([sys.executable, FIT, *args], capture_output=True, text=True, timeout=600, cwd=ROOT, **kwargs)
+
+
+# --- configuration ---------------------------------------------------------------------------------
+
+
+def test_no_arguments_is_the_embedded_sample_recipe():
+    data, model, train, sample = options.resolve([])
+    assert sample and data.dataset == "kitti" and data.data_root == options.SAMPLE_ROOT
+    assert (model.variant, model.backbone, model.backbone_weights) == ("full", "mobilenet_v2", None)
+    assert data.input_size == model.input_size and train.loss == "silog"
+
+
+def test_real_kitti_defaults_are_the_paper_recipe():
+    data, model, train, sample = options.resolve(["--data-root", "/data/kitti"])
+    assert not sample
+    assert (model.backbone, model.input_size, model.max_depth_m) == ("densenet161", (192, 608), 80.0)
+    assert (data.crop_size, data.downsample, data.max_depth_m) == ((352, 1216), 2, 80.0)
+    assert (train.epochs, train.batch_size, train.learning_rate, train.weight_decay) == (50, 32, 1e-4, 0.0)
+    assert (train.plateau_patience, train.plateau_factor, train.min_learning_rate) == (10, 0.1, 1e-5)
+    assert train.loss == "silog" and train.val_split == "val_selection"
+
+
+def test_diode_defaults_and_config_file_precedence(tmp_path):
+    data, model, train, _ = options.resolve(["--dataset", "diode", "--data-root", "/d", "--scene-type", "indoors"])
+    assert train.loss == "l1" and model.input_size == (384, 512) and model.max_depth_m == 50.0 and data.crop_size is None
+    config = tmp_path / "run.yaml"
+    config.write_text("data: {dataset: diode, data_root: /d}\nmodel: {variant: markov}\ntrain: {epochs: 7, batch_size: 4}\n")
+    data, model, train, _ = options.resolve(["--config", str(config), "--epochs", "9"])
+    assert (data.dataset, model.variant, train.epochs, train.batch_size) == ("diode", "markov", 9, 4)
+
+
+def test_bad_options_fail_with_the_value(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        options.resolve(["--data-root", "/d", "--variant", "bi"])
+    assert "Unknown variant 'bi'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        options.resolve(["--data-root", "/d", "--learning-rate", "0"])
+    assert "learning rates must satisfy" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        options.resolve(["--dataset", "csv"])
+    assert "--data-root is required for --dataset csv" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"train": {"epoch": 3}}))
+    with pytest.raises(SystemExit):
+        options.resolve(["--config", str(bad)])
+    assert "Unknown TrainConfig field(s) ['epoch']" in capsys.readouterr().err
+
+
+# --- runs ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def reference_run(kitti_root, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs")
+    result = _run(_fit_args(kitti_root[0], out, "reference"))
+    assert result.returncode == 0, result.stderr[-3000:]
+    return out / "reference", result
+
+
+def _checkpoint_steps(run_dir):
+    folder = run_dir / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(f.split("-")[1].split(".")[0]) for f in os.listdir(folder) if f.endswith(".index"))
+
+
+@pytest.mark.slow
+def test_run_folder_contents(reference_run):
+    run_dir, result = reference_run
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert set(metrics["val"]) == set(metrics["baseline"]) == {
+        "silog", "sqrel", "absrel", "mae", "rmse", "irmse", "d25", "d56", "d95"}
+    assert metrics["train"]["steps"] == 6 and metrics["train"]["epochs"] == 2
+    assert metrics["train"]["images_per_s"] > 0 and metrics["train"]["peak_memory_mb"] > 100
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["model"]["backbone"] == "mobilenet_v2" and config["train"]["steps_per_epoch"] == 3
+    assert (run_dir / "best.keras").is_file() and os.listdir(run_dir / "tensorboard")
+    assert "absrel" in result.stdout and "baseline" in result.stdout
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, tmp_path):
+    args = _fit_args(kitti_root[0], tmp_path, "killed")
+    process = subprocess.Popen([sys.executable, FIT, *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and not any(s >= 2 for s in _checkpoint_steps(tmp_path / "killed")):
+        if process.poll() is not None:
+            pytest.fail("the run ended before it could be killed")
+        time.sleep(0.2)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    killed_at = max(_checkpoint_steps(tmp_path / "killed"))
+    assert killed_at < 6
+    assert not (tmp_path / "killed" / "metrics.json").exists()
+    # Without --resume the folder is not overwritten.
+    refused = _run(args)
+    assert refused.returncode != 0 and "already holds a run; pass --resume" in refused.stderr
+    resumed = _run([*args, "--resume"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert f"resumed from step {killed_at}" in resumed.stdout
+    metrics = json.loads((tmp_path / "killed" / "metrics.json").read_text())
+    reference = json.loads((reference_run[0] / "metrics.json").read_text())
+    assert metrics["train"]["steps"] == 6
+    # Same optimizer state, schedule and data order: the same model as the uninterrupted run.
+    for name, value in reference["val"].items():
+        assert metrics["val"][name] == pytest.approx(value, rel=1e-4, abs=1e-4), name
+
+
+@pytest.mark.slow
+def test_sigint_saves_a_checkpoint_and_exits_cleanly(kitti_root, tmp_path):
+    args = _fit_args(kitti_root[0], tmp_path, "interrupted", epochs=3, steps=3)
+    process = subprocess.Popen([sys.executable, FIT, *args], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not _checkpoint_steps(tmp_path / "interrupted"):
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr[-3000:]
+    assert "Continue with the same command and --resume" in stderr and "Traceback" not in stderr
+    assert _checkpoint_steps(tmp_path / "interrupted")
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(kitti_root, tmp_path, monkeypatch):
+    import tensorflow as tf
+
+    from banet_tf.training import trainer as trainer_module
+
+    calls = tf.Variable(0, dtype=tf.int64)
+    real = trainer_module.get_loss("silog")
+
+    def poisoned(name, variance_focus=0.85):
+        def loss(pred, gt, mask):
+            calls.assign_add(1)
+            return tf.where(calls >= 3, tf.constant(np.nan, tf.float32), real(pred, gt, mask))
+        return loss
+
+    monkeypatch.setattr(trainer_module, "get_loss", poisoned)
+    data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(96, 320), downsample=4)
+    model = ModelConfig(backbone="mobilenet_v2", input_size=(96, 320))
+    train = TrainConfig(out_dir=str(tmp_path), name="nan", epochs=1, steps_per_epoch=4, batch_size=2,
+                        checkpoint_every_steps=1, val_split="val", max_val_samples=2)
+    with pytest.raises(trainer_module.TrainingDiverged, match=r"loss became nan at step 3 .*last good checkpoint"):
+        trainer_module.Trainer(data, model, train, log=lambda *a: None).run()
+    assert _checkpoint_steps(tmp_path / "nan") == [1, 2]
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
+    ports = [_free_port(), _free_port()]
+    cluster = {"worker": [f"127.0.0.1:{p}" for p in ports]}
+    workers = []
+    for index in range(2):
+        env = {**os.environ, "TF_CONFIG": json.dumps({"cluster": cluster, "task": {"type": "worker", "index": index}})}
+        workers.append(subprocess.Popen(
+            [sys.executable, os.path.join(ROOT, "tests", "distributed_worker.py"), str(tmp_path / "run"),
+             str(kitti_root[0]), str(tmp_path / f"worker_{index}.json")],
+            env=env, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    for worker in workers:
+        output, _ = worker.communicate(timeout=600)
+        assert worker.returncode == 0, output[-3000:]
+    results = [json.loads((tmp_path / f"worker_{i}.json").read_text()) for i in range(2)]
+    assert results[0]["replicas"] == results[1]["replicas"] == 2
+    assert results[0]["weights_checksum"] == results[1]["weights_checksum"]
+    assert results[0]["losses"] == pytest.approx(results[1]["losses"])
+    losses = results[0]["losses"]
+    assert len(losses) == 6 and np.mean(losses[-2:]) < np.mean(losses[:2])
+    assert (tmp_path / "run" / "metrics.json").is_file()
+    assert not (tmp_path / "run" / "checkpoints" / ".worker_1").exists()
+
+
+@pytest.mark.slow
+def test_evaluate_writes_the_table_row(reference_run):
+    run_dir, _ = reference_run
+    result = subprocess.run([sys.executable, os.path.join(ROOT, "training", "evaluate.py"), "--run", str(run_dir)],
+                            capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads((run_dir / "evaluation.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert report["split"] == "val" and report["images"] == 2
+    assert report["row"]["params_m"] == pytest.approx(6.86, abs=0.1)
+    for name, value in metrics["val"].items():
+        assert report["row"][name] == pytest.approx(value, rel=1e-4)
+    markdown = (run_dir / "evaluation.md").read_text()
+    assert "| paper, BANet-Full, KITTI val | 35.28 |" in markdown and "absrel" in markdown.splitlines()[0]
+
+
+def test_plateau_schedule(tmp_path):
+    import keras
+    import tensorflow as tf
+
+    from banet_tf.training.trainer import Trainer
+
+    data = DataConfig(dataset="kitti", data_root=str(tmp_path))
+    train = TrainConfig(out_dir=str(tmp_path), learning_rate=1e-3, min_learning_rate=2e-5, plateau_patience=2,
+                        plateau_factor=0.1)
+    trainer = Trainer(data, ModelConfig(backbone="mobilenet_v2", input_size=(64, 64)), train, log=lambda *a: None)
+    trainer.run_dir = str(tmp_path)
+    state = {"step": tf.Variable(0, dtype=tf.int64), "learning_rate": tf.Variable(1e-3, dtype=tf.float64),
+             "best_monitor": tf.Variable(np.inf, dtype=tf.float64), "plateau_best": tf.Variable(np.inf, dtype=tf.float64),
+             "plateau_wait": tf.Variable(0, dtype=tf.int64)}
+    optimizer = keras.optimizers.Adam(1e-3)
+    model = keras.Sequential([keras.Input((2,)), keras.layers.Dense(1)])
+    rates = []
+    for epoch, silog in enumerate([5.0, 6.0, 6.0, 4.0, 7.0, 7.0, 7.0, 7.0, 7.0, 7.0]):
+        trainer._end_epoch(epoch, {"metrics": {"silog": silog}, "images": 1}, state, optimizer, model, None)
+        rates.append(float(state["learning_rate"].numpy()))
+    # Two epochs without improvement: x0.1 (1e-4); after 4.0, two more: 1e-5 is below the floor, so 2e-5.
+    assert rates == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 2e-5, 2e-5, 2e-5, 2e-5, 2e-5])
+    assert float(optimizer.learning_rate.numpy()) == pytest.approx(2e-5)
+    assert json.loads((tmp_path / "best_epoch.json").read_text())["epoch"] == 4
