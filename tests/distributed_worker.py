@@ -24,7 +24,9 @@ def main():
                         strategy="multi_worker", batchnorm_momentum=0.9)
     trainer = Trainer(data, model, train, log=lambda *a: None)
     trainer.run()
-    weights = [np.asarray(v.numpy()) for v in trainer.model.weights]
+    # Trainable weights are all-reduced every step; BN moving statistics stay per replica, as in
+    # every MirroredStrategy, and only the chief's are saved.
+    weights = [np.asarray(v.numpy()) for v in trainer.model.trainable_weights]
     digest = float(sum(np.sum(w.astype(np.float64) * (i + 1)) for i, w in enumerate(weights)))
     with open(out_json, "w") as f:
         json.dump({"losses": trainer.losses, "weights_checksum": digest,

@@ -126,6 +126,14 @@ class DatasetIndex:
             text += f", {len(self.bad)} bad sample(s) skipped"
         return text
 
+    def head(self, n: int | None) -> "DatasetIndex":
+        """The first `n` samples (all of them when `n` is None or covers the split)."""
+        if n is None or n >= len(self.samples):
+            return self
+        if n < 1:
+            raise ValueError(f"cannot keep {n} samples of {self.dataset} {self.split}: give a positive count")
+        return dataclasses.replace(self, samples=self.samples[:n], stats=self.stats[:n])
+
     def write_bad_list(self, path: str) -> None:
         """Writes the skipped samples as JSON lines of `{"file", "reason"}`, atomically."""
         import json

@@ -69,8 +69,9 @@ def build_banet_from_config(config: ModelConfig) -> keras.Model:
     x = ImagePreprocessing(BACKBONE_SPECS[config.backbone].preprocessing, name="preprocessing")(images)
     stages = build_backbone(config.backbone, config.input_size, config.backbone_weights)(x)
     head = banet_head(stages, config.variant)
-    depth = keras.layers.Activation("sigmoid", name="depth_normalized")(head["depth_logits"])
-    depth = keras.layers.Rescaling(config.max_depth_m, name=OUTPUT_NAME)(depth)
+    # The output stays float32 under a mixed-precision policy: float16 steps are 3 cm at 60 m.
+    depth = keras.layers.Activation("sigmoid", name="depth_normalized", dtype="float32")(head["depth_logits"])
+    depth = keras.layers.Rescaling(config.max_depth_m, name=OUTPUT_NAME, dtype="float32")(depth)
     return keras.Model(images, depth, name=f"banet_{config.variant}_{config.backbone}")
 
 

@@ -41,6 +41,8 @@ def main(argv=None) -> int:
     parser.add_argument("--data-root", help="dataset folder (with --model)")
     parser.add_argument("--split", help="split to evaluate (default: the run's validation split, else val_selection/val)")
     parser.add_argument("--scene-type", default="all", help="DIODE scene type (with --model)")
+    parser.add_argument("--max-samples", type=int,
+                        help="evaluate the first N samples of the split only (default: the whole split)")
     parser.add_argument("--batch-size", type=int, default=4, help="evaluation batch size (default 4)")
     parser.add_argument("--out", help="folder for evaluation.json/.md (default: the run folder or the model's)")
     args = parser.parse_args(argv)
@@ -78,7 +80,9 @@ def main(argv=None) -> int:
     if not os.path.isfile(model_path):
         parser.error(f"model file not found: {model_path}")
     model = load_model(model_path)
-    index = index_dataset(data, split)
+    if args.max_samples is not None and args.max_samples < 1:
+        parser.error(f"--max-samples must be a positive count, got {args.max_samples}")
+    index = index_dataset(data, split).head(args.max_samples)
     result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
     row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
            **result["metrics"]}

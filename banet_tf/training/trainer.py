@@ -15,6 +15,7 @@ A run folder `<out_dir>/<name>/` holds:
 - `tensorboard/`: losses, learning rate and validation metrics;
 - `metrics.json`: the validation table of the best model, the constant-median
   baseline on the same split, and training throughput and peak memory;
+- `train_log.jsonl`: one line per step (step, epoch, loss, learning rate);
 - `bad_samples_<split>.jsonl`: samples skipped with `skip_bad`.
 
 Data order depends only on `(seed, epoch)`, and a resumed run skips the
@@ -23,7 +24,6 @@ batches its epoch had already consumed, so `resume` continues the same stream.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -94,6 +94,22 @@ def _all_layers(model):
             yield from _all_layers(layer)
 
 
+def _variables_by_name(variables) -> dict:
+    """Variables keyed by their unique path.
+
+    A checkpoint of `model=model` would miss what Keras 3 tracks only inside a
+    nested model (the backbone's BN statistics); naming every variable keeps
+    the checkpoint complete and lets `assert_consumed` prove the restore.
+    """
+    named = {}
+    for variable in variables:
+        key = variable.path.replace("/", ".")
+        if key in named:
+            raise ValueError(f"two variables share the path {variable.path!r}; cannot checkpoint them apart")
+        named[key] = variable
+    return named
+
+
 def _config_dict(data, model, train):
     return {"data": data.to_dict(), "model": model.to_dict(), "train": train.to_dict()}
 
@@ -144,6 +160,7 @@ class Trainer:
         self.monitor = "silog" if train.loss == "silog" else "mae"
         self._interrupted = False
         self.losses: list[float] = []  # this process's training losses, step by step
+        self.batch_names: list[list[str]] = []  # the samples of each of those steps
         if data.deterministic:
             tf.config.experimental.enable_op_determinism()
 
@@ -173,23 +190,28 @@ class Trainer:
                 path = os.path.join(self.run_dir, f"bad_samples_{index.split.replace('/', '_')}.jsonl")
                 index.write_bad_list(path)
                 self.log(f"  listed the {len(index.bad)} skipped sample(s) in {path}")
-        if self.train_config.max_val_samples and len(val_index) > self.train_config.max_val_samples:
-            val_index = dataclasses.replace(val_index, samples=val_index.samples[: self.train_config.max_val_samples],
-                                            stats=val_index.stats[: self.train_config.max_val_samples])
-        return train_index, val_index
+        return train_index, val_index.head(self.train_config.max_val_samples)
 
     def _build(self):
         from banet_tf.models.estimator import build_banet_from_config
 
-        keras.mixed_precision.set_global_policy(self.train_config.mixed_precision)
         keras.utils.set_random_seed(self.train_config.seed)
+        previous_policy = keras.mixed_precision.global_policy()
+        keras.mixed_precision.set_global_policy(self.train_config.mixed_precision)
+        try:
+            with self.strategy.scope():
+                model = build_banet_from_config(self.model_config)
+        finally:
+            # Layers keep the policy they were built with; later models of this process are not affected.
+            keras.mixed_precision.set_global_policy(previous_policy)
         with self.strategy.scope():
-            model = build_banet_from_config(self.model_config)
             if self.train_config.batchnorm_momentum is not None:
                 for layer in _all_layers(model):
                     if isinstance(layer, keras.layers.BatchNormalization):
                         layer.momentum = self.train_config.batchnorm_momentum
+            # An explicit name keeps the optimizer's variable paths, and so its checkpoint keys, stable.
             optimizer = keras.optimizers.Adam(
+                name="adam",
                 learning_rate=self.train_config.learning_rate,
                 weight_decay=self.train_config.weight_decay or None,
             )
@@ -257,12 +279,12 @@ class Trainer:
         baseline_m = median_depth(train_index, seed=self.train_config.seed)
         self.log(f"constant baseline: the training median, {baseline_m:.2f} m")
         model, optimizer, state = self._build()
-        self.model = model
-        checkpoint = tf.train.Checkpoint(model=model, optimizer=optimizer, **state)
+        self.model, self.optimizer = model, optimizer
+        checkpoint = tf.train.Checkpoint(
+            model=_variables_by_name(model.weights), optimizer=_variables_by_name(optimizer.variables), **state)
         manager = tf.train.CheckpointManager(checkpoint, self._checkpoint_dir(), self.train_config.keep_checkpoints)
         if self.train_config.resume:
-            checkpoint.restore(os.path.join(self.run_dir, "checkpoints", os.path.basename(
-                tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))))).assert_existing_objects_matched()
+            checkpoint.restore(tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))).assert_consumed()
             self.log(f"resumed from step {int(state['step'].numpy())} (epoch {int(state['epoch'].numpy()) + 1}, "
                      f"{int(state['step_in_epoch'].numpy())} step(s) into it)")
         optimizer.learning_rate = float(state["learning_rate"].numpy())
@@ -274,6 +296,8 @@ class Trainer:
         val_ds = build_dataset(val_index, self.data, "eval", self.train_config.eval_batch_size)
         train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss, self.train_config.variance_focus))
         writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
+        # One JSON line per step, appended and flushed: what a killed run had done stays on disk.
+        log_file = open(os.path.join(self.run_dir, "train_log.jsonl"), "a") if self.chief else None
         previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
         images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
         try:
@@ -292,10 +316,16 @@ class Trainer:
                             f"loss became {loss} at step {int(state['step'].numpy()) + 1} (epoch {epoch + 1}); "
                             f"stopped without saving: the last good checkpoint in {manager.directory} is kept")
                     self.losses.append(loss)
+                    self.batch_names.append([n.decode() for part in self.strategy.experimental_local_results(
+                        batch["name"]) for n in part.numpy()])
                     state["step"].assign_add(1)
                     state["step_in_epoch"].assign_add(1)
                     images += self.train_config.batch_size
                     step = int(state["step"].numpy())
+                    if log_file:
+                        log_file.write(json.dumps({"step": step, "epoch": epoch + 1, "loss": loss,
+                                                   "learning_rate": float(state["learning_rate"].numpy())}) + "\n")
+                        log_file.flush()
                     progbar.update(int(state["step_in_epoch"].numpy()),
                                    [("loss", loss), ("lr", float(state["learning_rate"].numpy()))])
                     if writer:
@@ -316,6 +346,8 @@ class Trainer:
                 manager.save(checkpoint_number=int(state["step"].numpy()))
         finally:
             signal.signal(signal.SIGINT, previous_handler)
+            if log_file:
+                log_file.close()
             if not self.chief:
                 shutil.rmtree(self._checkpoint_dir(), ignore_errors=True)
 
