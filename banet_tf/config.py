@@ -247,6 +247,10 @@ class TrainConfig:
             layer's moving statistics during training. keras.applications'
             MobileNetV2 uses 0.999, too slow for a short run from random
             init: its inference-mode statistics would still be the initial ones.
+        sync_batchnorm: With several replicas, BatchNormalization normalises
+            with the statistics of the global batch (all-reduced), so every
+            replica keeps the same moving statistics and a per-replica batch
+            of a few images still sees the paper's batch-32 statistics.
     """
 
     out_dir: str = "runs"
@@ -271,6 +275,7 @@ class TrainConfig:
     strategy: str = "auto"
     resume: bool = False
     batchnorm_momentum: float | None = None
+    sync_batchnorm: bool = True
 
     def __post_init__(self):
         if self.batchnorm_momentum is not None and not 0 <= self.batchnorm_momentum < 1:

@@ -15,6 +15,13 @@ from banet_tf.config import DataConfig, ModelConfig, TrainConfig  # noqa: E402
 from banet_tf.training.trainer import Trainer  # noqa: E402
 
 
+def _layers(model):
+    for layer in model.layers:
+        yield layer
+        if hasattr(layer, "layers"):
+            yield from _layers(layer)
+
+
 def main():
     run_dir, data_root, out_json = sys.argv[1:4]
     data = DataConfig(dataset="kitti", data_root=data_root, input_size=(96, 320), downsample=4, deterministic=True)
@@ -24,13 +31,15 @@ def main():
                         strategy="multi_worker", batchnorm_momentum=0.9)
     trainer = Trainer(data, model, train, log=lambda *a: None)
     trainer.run()
-    # Trainable weights are all-reduced every step; BN moving statistics stay per replica, as in
-    # every MirroredStrategy, and only the chief's are saved.
-    weights = [np.asarray(v.numpy()) for v in trainer.model.trainable_weights]
+    # Gradients and (synchronized BN) batch statistics are all-reduced every step: every weight,
+    # moving statistics included, must be the same on both workers.
+    weights = [np.asarray(v.numpy()) for v in trainer.model.weights]
     digest = float(sum(np.sum(w.astype(np.float64) * (i + 1)) for i, w in enumerate(weights)))
     with open(out_json, "w") as f:
         json.dump({"losses": trainer.losses, "weights_checksum": digest,
-                   "replicas": trainer.strategy.num_replicas_in_sync}, f)
+                   "replicas": trainer.strategy.num_replicas_in_sync,
+                   "synchronized_bn": sum(bool(getattr(layer, "synchronized", False)) for layer in _layers(trainer.model))},
+                  f)
 
 
 if __name__ == "__main__":

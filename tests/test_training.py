@@ -5,6 +5,7 @@ import socket
 import subprocess
 import sys
 import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -45,6 +46,9 @@ def test_real_kitti_defaults_are_the_paper_recipe():
     assert (train.epochs, train.batch_size, train.learning_rate, train.weight_decay) == (50, 32, 1e-4, 0.0)
     assert (train.plateau_patience, train.plateau_factor, train.min_learning_rate) == (10, 0.1, 1e-5)
     assert train.loss == "silog" and train.val_split == "val_selection"
+    assert train.sync_batchnorm and not train.resume
+    _, _, train, _ = options.resolve(["--data-root", "/data/kitti", "--no-sync-batchnorm", "--resume"])
+    assert not train.sync_batchnorm and train.resume
 
 
 def test_diode_defaults_and_config_file_precedence(tmp_path):
@@ -240,6 +244,10 @@ def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
     assert len(losses) == 6 and np.mean(losses[-2:]) < np.mean(losses[:2])
     assert (tmp_path / "run" / "metrics.json").is_file()
     assert not (tmp_path / "run" / "checkpoints" / ".worker_1").exists()
+    assert results[0]["synchronized_bn"] > 50  # every BN layer of the model normalised with the global batch
+    with zipfile.ZipFile(tmp_path / "run" / "best.keras") as archive:
+        saved = archive.read("config.json").decode()
+    assert '"synchronized": false' in saved and '"synchronized": true' not in saved  # saved for one device
 
 
 @pytest.mark.slow

@@ -55,6 +55,8 @@ FLAGS = (
     ("--mixed-precision", "train", "mixed_precision", str, f"{', '.join(MIXED_PRECISION)} (default float32)"),
     ("--batchnorm-momentum", "train", "batchnorm_momentum", float,
      "momentum of every BN layer's moving statistics (default: the backbone's; 0.9 for the sample)"),
+    ("--no-sync-batchnorm", "train", "sync_batchnorm", "off",
+     "with several replicas, normalise each replica's batch alone (default: global-batch BN statistics)"),
     ("--strategy", "train", "strategy", str,
      f"{', '.join(STRATEGIES)}: auto = multi_worker under a TF_CONFIG cluster, mirrored with several GPUs, else default"),
 )
@@ -107,6 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, _, _, kind, text in FLAGS:
         if kind == "flag":
             parser.add_argument(flag, action="store_true", default=None, help=text)
+        elif kind == "off":
+            parser.add_argument(flag, action="store_false", default=None, help=text)
         else:
             parser.add_argument(flag, type=str if kind == "size" else kind, default=None, help=text)
     return parser

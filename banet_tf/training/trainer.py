@@ -130,9 +130,21 @@ def _check_resume_config(path: str, current: dict) -> None:
             "Resume with the same settings, or start a new run with another --name.")
 
 
+def _batchnorm_layers(model):
+    return [layer for layer in _all_layers(model) if isinstance(layer, keras.layers.BatchNormalization)]
+
+
 def _save_keras(model: keras.Model, path: str) -> None:
-    with fileio.atomic_path(path) as tmp:
-        model.save(tmp)
+    # The saved model is for one device: no cross-replica BN in its config.
+    layers = [layer for layer in _batchnorm_layers(model) if layer.synchronized]
+    for layer in layers:
+        layer.synchronized = False
+    try:
+        with fileio.atomic_path(path) as tmp:
+            model.save(tmp)
+    finally:
+        for layer in layers:
+            layer.synchronized = True
 
 
 def _peak_memory_mb() -> float:
@@ -204,11 +216,13 @@ class Trainer:
         finally:
             # Layers keep the policy they were built with; later models of this process are not affected.
             keras.mixed_precision.set_global_policy(previous_policy)
+        sync = self.train_config.sync_batchnorm and self.strategy.num_replicas_in_sync > 1
         with self.strategy.scope():
-            if self.train_config.batchnorm_momentum is not None:
-                for layer in _all_layers(model):
-                    if isinstance(layer, keras.layers.BatchNormalization):
-                        layer.momentum = self.train_config.batchnorm_momentum
+            for layer in _batchnorm_layers(model):
+                if self.train_config.batchnorm_momentum is not None:
+                    layer.momentum = self.train_config.batchnorm_momentum
+                # Read at call time: training all-reduces the batch statistics, inference is unchanged.
+                layer.synchronized = sync
             # An explicit name keeps the optimizer's variable paths, and so its checkpoint keys, stable.
             optimizer = keras.optimizers.Adam(
                 name="adam",
