@@ -118,3 +118,89 @@ class AttentionFusion(keras.layers.Layer):
                 f"Received: {attention_shape} and {features_shape}"
             )
         return (*attention_shape[:-1], 1)
+
+
+ATTENTION_DIRECTIONS = ("forward", "backward")
+
+
+def attention_inputs(n: int, i: int, direction: str, markov: bool = False) -> tuple[int, int]:
+    """The maps `[lo, hi)` of `s_1..s_n` that attention `a_i` (0-based `i`) sees (Eq. 1).
+
+    Forward: `a_i` sees `s_1..s_i`; backward: `s_i..s_n`. BANet-Markov keeps
+    only the neighbour: `s_{i-1}, s_i` forward and `s_i, s_{i+1}` backward.
+    """
+    if direction == "forward":
+        return (max(0, i - 1) if markov else 0), i + 1
+    if direction == "backward":
+        return i, (min(n, i + 2) if markov else n)
+    raise ValueError(f"Unknown direction {direction!r}. Valid directions: {', '.join(ATTENTION_DIRECTIONS)}.")
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class DirectionalAttention(keras.layers.Layer):
+    """The forward or backward attention maps `a_1..a_n` of Eq. 1, as one convolution.
+
+    Each `a_i` is a `k x k` convolution (k = 9) over its own subset of the
+    maps `s_1..s_n` (`attention_inputs`), with its own kernel and bias: the
+    paper's parameters exactly. The n small convolutions are run as one
+    `n -> n` convolution whose kernel is assembled from theirs, with zeros
+    where `a_i` may not look. That is the same function (the zeros are
+    exact), at a fraction of the cost: five one-channel-output 9x9
+    convolutions are dominated by per-op overhead and memory traffic on a
+    CPU, and after export the assembled kernel is one constant.
+
+    Called on the maps stacked as (B, H, W, n); returns `a_1..a_n` stacked
+    as (B, H, W, n), `G^f` (or `G^b`) of the paper.
+
+    Args:
+        direction: `"forward"` or `"backward"`.
+        markov: BANet-Markov's neighbour-only attention.
+        kernel_size: The side of each kernel (9 in the paper).
+    """
+
+    def __init__(self, direction, markov=False, kernel_size=9, **kwargs):
+        super().__init__(**kwargs)
+        attention_inputs(1, 0, direction)  # validates the direction
+        if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be a positive odd int. Received: kernel_size={kernel_size!r}")
+        self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
+
+    def build(self, input_shape):
+        n = input_shape[-1]
+        if n is None:
+            raise ValueError(f"DirectionalAttention needs a known number of maps. Received: input_shape={input_shape}")
+        self.ranges = [attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
+        k = self.kernel_size
+        self.kernels = [
+            self.add_weight(name=f"kernel_{i + 1}", shape=(k, k, hi - lo, 1), initializer="glorot_uniform")
+            for i, (lo, hi) in enumerate(self.ranges)
+        ]
+        self.biases = [self.add_weight(name=f"bias_{i + 1}", shape=(1,), initializer="zeros") for i in range(n)]
+
+    def assembled_kernel(self):
+        """The (k, k, n, n) kernel of the single convolution: column i is `a_i`'s kernel, zero-padded."""
+        n, k = len(self.ranges), self.kernel_size
+        columns = []
+        for kernel, (lo, hi) in zip(self.kernels, self.ranges):
+            kernel = keras.ops.cast(kernel, self.compute_dtype)
+            parts = [keras.ops.zeros((k, k, lo, 1), self.compute_dtype)] if lo else []
+            parts.append(kernel)
+            if hi < n:
+                parts.append(keras.ops.zeros((k, k, n - hi, 1), self.compute_dtype))
+            columns.append(keras.ops.concatenate(parts, axis=2) if len(parts) > 1 else kernel)
+        return keras.ops.concatenate(columns, axis=3)
+
+    def call(self, inputs):
+        bias = keras.ops.cast(keras.ops.concatenate(self.biases, axis=0), self.compute_dtype)
+        return keras.ops.conv(inputs, self.assembled_kernel(), strides=1, padding="same") + bias
+
+    def macs_per_pixel(self) -> int:
+        """Multiply-accumulates per output pixel of the n convolutions of the paper (zeros not counted)."""
+        return sum(self.kernel_size**2 * (hi - lo) for lo, hi in self.ranges)
+
+    def compute_output_shape(self, input_shape):
+        return input_shape
+
+    def get_config(self):
+        return {**super().get_config(), "direction": self.direction, "markov": self.markov,
+                "kernel_size": self.kernel_size}

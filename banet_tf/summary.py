@@ -18,6 +18,7 @@ import sys
 import keras
 
 from banet_tf.config import BACKBONES, VARIANTS, ModelConfig, parse_input_size
+from banet_tf.layers import DirectionalAttention
 from banet_tf.models.backbones import BACKBONE_NAME
 
 PARTS = ("backbone", "d2s_modules", "attention", "fusion")
@@ -32,10 +33,8 @@ def part_of(layer_name: str) -> str:
     """
     if layer_name in (BACKBONE_NAME, "images", "preprocessing"):
         return "backbone"
-    if layer_name.startswith(("d2s_", "vanilla_")) or layer_name == "features":
+    if layer_name.startswith(("d2s_", "vanilla_")) or layer_name == "features":  # d2s_*_maps: a concatenation
         return "d2s_modules"
-    if layer_name.startswith("attention_forward_") or layer_name.startswith("attention_backward_"):
-        return "attention"
     if layer_name in ("forward_attention", "backward_attention"):
         return "attention"
     return "fusion"
@@ -45,6 +44,9 @@ def layer_macs(layer: keras.layers.Layer) -> int:
     """Multiply-accumulates of one call of `layer` on one image."""
     if isinstance(layer, keras.Model):
         return sum(layer_macs(inner) for inner in layer.layers)
+    if isinstance(layer, DirectionalAttention):
+        _, h, w, _ = layer.output.shape
+        return h * w * layer.macs_per_pixel()
     if isinstance(layer, keras.layers.DepthwiseConv2D):
         _, h, w, c = layer.output.shape
         kh, kw = layer.kernel_size

@@ -137,8 +137,8 @@ def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, t
     # uninterrupted run's (CPU float reductions are not bit-reproducible, so up to rounding drift).
     log = [json.loads(line) for line in (tmp_path / "killed" / "train_log.jsonl").read_text().splitlines()]
     reference_log = [json.loads(line) for line in (reference_run[0] / "train_log.jsonl").read_text().splitlines()]
+    assert [entry["step"] for entry in log] == list(range(1, 7))  # steps redone after the kill logged once
     resumed_steps = {entry["step"]: entry["loss"] for entry in log if entry["step"] > killed_at}
-    assert sorted(resumed_steps) == list(range(killed_at + 1, 7))
     for entry in reference_log:
         if entry["step"] in resumed_steps:
             assert resumed_steps[entry["step"]] == pytest.approx(entry["loss"], rel=0.02)

@@ -110,3 +110,26 @@ def test_expose_intermediates_shares_weights_with_the_model(rng):
 def test_head_rejects_stages_at_wrong_strides():
     with pytest.raises(ValueError, match=r"five stages at strides \(2, 4, 8, 16, 32\).*\(8, 8, 6\)"):
         build_banet_head("full", ((32, 32, 3), (16, 16, 4), (8, 8, 5), (8, 8, 6), (2, 2, 7)))
+
+
+@pytest.mark.parametrize("direction,markov", [("forward", False), ("backward", False), ("forward", True),
+                                              ("backward", True)])
+def test_directional_attention_is_the_papers_separate_convolutions(direction, markov, rng):
+    """One assembled n -> n convolution equals the n separate 9x9 convolutions of Eq. 1."""
+    import tensorflow as tf
+
+    from banet_tf.layers import DirectionalAttention, attention_inputs
+
+    layer = DirectionalAttention(direction, markov=markov)
+    maps = rng.normal(size=(2, 24, 40, N)).astype("float32")
+    layer.build(maps.shape)
+    for bias in layer.biases:  # non-zero biases, so a mix-up shows
+        bias.assign(rng.normal(size=(1,)).astype("float32"))
+    out = np.asarray(layer(maps))
+    for i in range(N):
+        lo, hi = attention_inputs(N, i, direction, markov)
+        expected = tf.nn.conv2d(maps[..., lo:hi], layer.kernels[i], 1, "SAME") + layer.biases[i]
+        np.testing.assert_allclose(out[..., i], np.asarray(expected)[..., 0], rtol=1e-5, atol=1e-5)
+    # The paper's parameters, no more: 81 weights per visible map and one bias per a_i.
+    visible = sum(hi - lo for lo, hi in (attention_inputs(N, i, direction, markov) for i in range(N)))
+    assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == 81 * visible + N

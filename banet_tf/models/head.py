@@ -10,10 +10,12 @@ layer name             paper symbol                                  shape
 `d2s_feature_{i}`      f_i = D^F_i(s_i)                              H x W x 1
 `d2s_forward_{i}`      s^f_i = D^f_i(s_i)                            H x W x 1
 `d2s_backward_{i}`     s^b_i = D^b_i(s_i)                            H x W x 1
-`attention_forward_{i}`   a^f_i, 9x9 conv over s^f_1..s^f_i             H x W x 1
-`attention_backward_{i}`  a^b_i, 9x9 conv over s^b_i..s^b_N             H x W x 1
-`forward_attention`    G^f = a^f_1 (+) ... (+) a^f_N                  H x W x N
-`backward_attention`   G^b = a^b_1 (+) ... (+) a^b_N                  H x W x N
+`d2s_forward_maps`     s^f_1 (+) ... (+) s^f_N                        H x W x N
+`forward_attention`    G^f = a^f_1 (+) ... (+) a^f_N, each a^f_i a     H x W x N
+                       9x9 conv over s^f_1..s^f_i (one layer,
+                       `DirectionalAttention`)
+`backward_attention`   G^b = a^b_1 (+) ... (+) a^b_N, a^b_i over       H x W x N
+                       s^b_i..s^b_N
 `attention_logits`     G(G^f (+) G^b), 3x3 conv                       H x W x N
 `attention`            A = softmax over the N channels                H x W x N
 `features`             F = f_1 (+) ... (+) f_N                        H x W x N
@@ -31,7 +33,7 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import AttentionFusion, DepthToSpace
+from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -132,15 +134,8 @@ def _concat(tensors, name):
     return keras.layers.Concatenate(axis=-1, name=name)(tensors)
 
 
-def _attention_inputs(maps, i, direction, markov):
-    """Which of the maps `s^f_j` (or `s^b_j`) attention `a_i` may see (Eq. 1)."""
-    if direction == "forward":
-        return maps[max(0, i - 1) if markov else 0 : i + 1]
-    return maps[i : (i + 2 if markov else len(maps))]
-
-
 def attention_maps(maps, direction, markov=False):
-    """The forward or backward attention maps a_1..a_N of Eq. 1.
+    """The forward or backward attention maps a_1..a_N of Eq. 1, stacked.
 
     Args:
         maps: `[s_1, ..., s_N]`, the D2S outputs of one direction.
@@ -149,18 +144,12 @@ def attention_maps(maps, direction, markov=False):
             s_i, s_{i+1} (backward).
 
     Returns:
-        `[a_1, ..., a_N]`, each (B, H, W, 1).
+        (B, H, W, N): a_1..a_N, the paper's G^f (or G^b), from one
+        `DirectionalAttention` layer named `{direction}_attention`.
     """
-    out = []
-    for i in range(len(maps)):
-        inputs = _attention_inputs(maps, i, direction, markov)
-        x = _concat(inputs, name=f"attention_{direction}_{i + 1}_inputs")
-        out.append(
-            keras.layers.Conv2D(
-                1, ATTENTION_KERNEL, padding="same", name=f"attention_{direction}_{i + 1}"
-            )(x)
-        )
-    return out
+    stacked = _concat(maps, name=f"d2s_{direction}_maps")
+    return DirectionalAttention(direction, markov=markov, kernel_size=ATTENTION_KERNEL,
+                                name=f"{direction}_attention")(stacked)
 
 
 def banet_head(stages, variant="full"):
@@ -205,8 +194,7 @@ def banet_head(stages, variant="full"):
             d2s_module(s, stride, name=f"d2s_{direction}_{i}", context=context)
             for i, (s, stride) in enumerate(zip(stages, strides), start=1)
         ]
-        a = attention_maps(maps, direction, markov=markov)
-        outputs[f"{direction}_attention"] = _concat(a, name=f"{direction}_attention")
+        outputs[f"{direction}_attention"] = attention_maps(maps, direction, markov=markov)
         attention_parts.append(outputs[f"{direction}_attention"])
 
     features = [

@@ -130,6 +130,23 @@ def _check_resume_config(path: str, current: dict) -> None:
             "Resume with the same settings, or start a new run with another --name.")
 
 
+def _truncate_log(path: str, last_step: int) -> None:
+    """Drops the log lines of steps after the checkpoint a run resumes from: they are redone."""
+    if not os.path.isfile(path):
+        return
+    with open(path) as f:
+        lines = f.read().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # the torn last line of a killed run
+        if entry["step"] <= last_step:
+            kept.append(line)
+    fileio.write_text(path, "".join(line + "\n" for line in kept))
+
+
 def _batchnorm_layers(model):
     return [layer for layer in _all_layers(model) if isinstance(layer, keras.layers.BatchNormalization)]
 
@@ -311,7 +328,10 @@ class Trainer:
         train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss, self.train_config.variance_focus))
         writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
         # One JSON line per step, appended and flushed: what a killed run had done stays on disk.
-        log_file = open(os.path.join(self.run_dir, "train_log.jsonl"), "a") if self.chief else None
+        log_path = os.path.join(self.run_dir, "train_log.jsonl")
+        if self.chief and self.train_config.resume:
+            _truncate_log(log_path, int(state["step"].numpy()))
+        log_file = open(log_path, "a") if self.chief else None
         previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
         images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
         try:
