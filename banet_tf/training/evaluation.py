@@ -39,8 +39,12 @@ def upsample_to_ground_truth(pred, valid_size, full_size, full_shape):
         [full_shape[0], full_shape[1], 1], tf.float32))
 
 
-def make_eval_step(model):
-    """A compiled step: predictions at ground-truth resolution and their per-image metrics."""
+def make_eval_step(model, with_baseline: bool = True):
+    """A compiled step: predictions at ground-truth resolution and their per-image metrics.
+
+    With `with_baseline`, also the metrics of a constant prediction (the step's
+    `baseline_m`); without, the step returns None in their place.
+    """
 
     @tf.function(reduce_retracing=True)
     def step(batch, baseline_m):
@@ -48,6 +52,8 @@ def make_eval_step(model):
         full_shape = batch["depth_full"].shape[1:3]
         full = upsample_to_ground_truth(pred, batch["valid_size"], batch["full_size"], full_shape)
         metrics, has_pixels = depth_metrics_tf(full, batch["depth_full"], batch["mask_full"])
+        if not with_baseline:
+            return metrics, None, has_pixels
         constant = tf.fill(tf.shape(batch["depth_full"]), tf.cast(baseline_m, tf.float32))
         baseline, _ = depth_metrics_tf(constant, batch["depth_full"], batch["mask_full"])
         return metrics, baseline, has_pixels
@@ -68,7 +74,7 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> 
     Returns:
         `{"metrics", "baseline" (or None), "images", "ms_per_image"}`.
     """
-    step = make_eval_step(model)
+    step = make_eval_step(model, with_baseline=baseline_m is not None)
     ours, constant = MetricAccumulator(), MetricAccumulator()
     seconds, timed_images = 0.0, 0
     for i, batch in enumerate(dataset):
@@ -79,7 +85,8 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> 
             seconds += time.perf_counter() - start
             timed_images += int(has_pixels.shape[0])
         ours.update(metrics, has_pixels.numpy())
-        constant.update({k: v.numpy() for k, v in baseline.items()}, has_pixels.numpy())
+        if baseline is not None:
+            constant.update({k: v.numpy() for k, v in baseline.items()}, has_pixels.numpy())
         if progress is not None:
             progress.update(i + 1)
     return {

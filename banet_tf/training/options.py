@@ -70,7 +70,7 @@ def defaults(dataset: str, sample: bool, scene_type: str = "all") -> dict[str, d
             "data": {"dataset": "kitti", "data_root": SAMPLE_ROOT, "crop_size": (352, 1216), "downsample": 4,
                      "max_depth_m": 80.0, "deterministic": True},
             "model": {"variant": "full", "backbone": "mobilenet_v2", "input_size": (96, 320), "max_depth_m": 80.0},
-            "train": {"epochs": 8, "batch_size": 8, "learning_rate": 1e-3, "min_learning_rate": 1e-5,
+            "train": {"epochs": 6, "batch_size": 8, "learning_rate": 1e-3, "min_learning_rate": 1e-5,
                       "plateau_patience": 5, "loss": "silog", "val_split": "val", "name": "sample_kitti",
                       "batchnorm_momentum": 0.9},
         }

@@ -373,7 +373,7 @@ class Trainer:
                             f"interrupted at step {step}; checkpoint saved in {manager.directory}. "
                             "Continue with the same command and --resume.")
                 train_seconds += time.perf_counter() - epoch_start
-                result = evaluate(model, val_ds, baseline_m)
+                result = evaluate(model, val_ds)  # the baseline is the same every epoch: scored once, at the end
                 self._end_epoch(epoch, result, state, optimizer, model, writer)
                 state["epoch"].assign_add(1)
                 state["step_in_epoch"].assign(0)
