@@ -318,3 +318,38 @@ def test_mixed_float16_trains_with_loss_scaling_and_a_float32_output(kitti_root,
     assert len(trainer.losses) == 4 and all(np.isfinite(trainer.losses))
     metrics = json.loads((tmp_path / "fp16" / "metrics.json").read_text())
     assert all(np.isfinite(v) for v in metrics["val"].values())
+
+
+def test_default_run_names_are_numbered_and_resume_takes_the_newest(tmp_path):
+    import dataclasses
+
+    import tensorflow as tf
+
+    from banet_tf.training.trainer import Trainer, resolve_run_dir
+
+    data = DataConfig(dataset="kitti", data_root="/d")
+    model = ModelConfig(backbone="mobilenet_v2")
+    train = TrainConfig(out_dir=str(tmp_path))
+    base = str(tmp_path / "kitti_full_mobilenet_v2")
+
+    def hold_run(folder):
+        tf.train.Checkpoint(v=tf.Variable(1)).save(os.path.join(folder, "checkpoints", "ckpt"))
+
+    assert resolve_run_dir(data, model, train, numbered=True) == base
+    hold_run(base)
+    assert resolve_run_dir(data, model, train, numbered=True) == base + "_2"
+    os.makedirs(base + "_2/tensorboard")  # a run that died before its first checkpoint: its folder is reused
+    with open(base + "_2/train_log.jsonl", "w") as f:
+        f.write('{"step": 1, "epoch": 1, "loss": 9.0, "learning_rate": 0.001}\n')
+    trainer = Trainer(data, model, train, log=lambda *a: None)
+    assert trainer.run_dir == base + "_2"
+    trainer._prepare_run_dir()  # and cleaned of what that run had written
+    assert sorted(os.listdir(base + "_2")) == ["config.json"]
+    hold_run(base + "_2")
+    assert resolve_run_dir(data, model, train, numbered=True) == base + "_3"
+    resume = dataclasses.replace(train, resume=True)
+    assert resolve_run_dir(data, model, resume, numbered=True) == base + "_2"
+    # A name the user chose, or a multi-host run: never renumbered.
+    named = dataclasses.replace(train, name="kitti_full_mobilenet_v2")
+    assert resolve_run_dir(data, model, named, numbered=True) == base
+    assert resolve_run_dir(data, model, train, numbered=False) == base

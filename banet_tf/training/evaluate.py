@@ -1,6 +1,6 @@
 """`training/evaluate.py`: the paper's table row for a trained model.
 
-    python training/evaluate.py --run runs/sample_kitti
+    python training/evaluate.py --run runs/kitti_full_mobilenet_v2
     python training/evaluate.py --model best.keras --dataset kitti --data-root /data/kitti --split val_selection
 
 Writes `evaluation.json` and `evaluation.md`: parameters in millions, ms per

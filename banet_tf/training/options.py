@@ -47,8 +47,9 @@ FLAGS = (
     ("--learning-rate", "train", "learning_rate", float, "Adam's initial learning rate (paper: 1e-4)"),
     ("--loss", "train", "loss", str, "silog or l1 (default: silog on KITTI and csv, l1 on DIODE)"),
     ("--out", "train", "out_dir", str, "folder of run folders (default runs)"),
-    ("--name", "train", "name", str, "run name, the run folder's name (default <dataset>_<variant>_<backbone>)"),
-    ("--resume", "train", "resume", "flag", "continue the run folder's last checkpoint (same settings)"),
+    ("--name", "train", "name", str, "run name, the run folder's name (default <dataset>_<variant>_<backbone>; "
+     "a default name taken by an earlier run gets _2, _3, ...)"),
+    ("--resume", "train", "resume", "flag", "continue the run folder's last checkpoint (same settings; with the default name, the newest run of it)"),
     ("--checkpoint-every-steps", "train", "checkpoint_every_steps", int, "also checkpoint every N steps (default: per epoch)"),
     ("--max-val-samples", "train", "max_val_samples", int, "evaluate on the first N validation samples only"),
     ("--seed", "train", "seed", int, "seed of weights, data order and augmentation (default 0)"),
@@ -71,7 +72,7 @@ def defaults(dataset: str, sample: bool, scene_type: str = "all") -> dict[str, d
                      "max_depth_m": 80.0, "deterministic": True},
             "model": {"variant": "full", "backbone": "mobilenet_v2", "input_size": (96, 320), "max_depth_m": 80.0},
             "train": {"epochs": 6, "batch_size": 8, "learning_rate": 1e-3, "min_learning_rate": 1e-5,
-                      "plateau_patience": 5, "loss": "silog", "val_split": "val", "name": "sample_kitti",
+                      "plateau_patience": 5, "loss": "silog", "val_split": "val",
                       "batchnorm_momentum": 0.9},
         }
     paper_train = {"epochs": 50, "batch_size": 32, "learning_rate": 1e-4, "min_learning_rate": 1e-5,

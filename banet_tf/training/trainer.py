@@ -87,6 +87,32 @@ def run_name(data: DataConfig, model: ModelConfig, train: TrainConfig) -> str:
     return train.name or f"{data.dataset}_{model.variant}_{model.backbone}"
 
 
+def _holds_run(folder: str) -> bool:
+    return tf.train.latest_checkpoint(os.path.join(folder, "checkpoints")) is not None
+
+
+def resolve_run_dir(data: DataConfig, model: ModelConfig, train: TrainConfig, numbered: bool) -> str:
+    """The run folder: `<out_dir>/<name>`.
+
+    A name given by the user is used as it is (a folder that holds a run is
+    then refused unless resuming). With the default name and `numbered`, a
+    new run takes the first free folder of `<name>`, `<name>_2`, `<name>_3`,
+    ... so that running the same command twice never collides, and `resume`
+    takes the newest of them that holds a run.
+    """
+    base = os.path.join(train.out_dir, run_name(data, model, train))
+    if train.name or not numbered:
+        return base
+    folders = [base]
+    while os.path.isdir(f"{base}_{len(folders) + 1}"):
+        folders.append(f"{base}_{len(folders) + 1}")
+    if train.resume:
+        holding = [folder for folder in folders if _holds_run(folder)]
+        return holding[-1] if holding else base
+    free = [folder for folder in folders if not _holds_run(folder)]
+    return free[0] if free else f"{base}_{len(folders) + 1}"
+
+
 def _all_layers(model):
     for layer in model.layers:
         yield layer
@@ -185,7 +211,9 @@ class Trainer:
         self.log = log
         self.strategy = make_strategy(train.strategy)
         self.chief = is_chief(self.strategy)
-        self.run_dir = os.path.join(train.out_dir, run_name(data, model, train))
+        # Several workers must agree on the folder without talking: no numbering under a cluster.
+        self.run_dir = resolve_run_dir(data, model, train,
+                                       numbered=not isinstance(self.strategy, tf.distribute.MultiWorkerMirroredStrategy))
         self.monitor = "silog" if train.loss == "silog" else "mae"
         self._interrupted = False
         self.losses: list[float] = []  # this process's training losses, step by step
@@ -198,7 +226,7 @@ class Trainer:
     def _prepare_run_dir(self) -> None:
         config_path = os.path.join(self.run_dir, "config.json")
         current = _config_dict(self.data, self.model_config, self.train_config)
-        has_checkpoint = tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints")) is not None
+        has_checkpoint = _holds_run(self.run_dir)
         if self.train_config.resume:
             if not has_checkpoint:
                 raise FileNotFoundError(f"--resume: no checkpoint in {os.path.join(self.run_dir, 'checkpoints')}")
@@ -208,6 +236,12 @@ class Trainer:
                 f"{self.run_dir} already holds a run; pass --resume to continue it or --name for a new one")
         if self.chief:
             os.makedirs(self.run_dir, exist_ok=True)
+            if not self.train_config.resume:
+                # A run that died before its first checkpoint leaves nothing to continue: start clean.
+                for stale in ("train_log.jsonl", "best.keras", "best_epoch.json", "metrics.json"):
+                    if os.path.exists(os.path.join(self.run_dir, stale)):
+                        os.remove(os.path.join(self.run_dir, stale))
+                shutil.rmtree(os.path.join(self.run_dir, "tensorboard"), ignore_errors=True)
             fileio.write_json(config_path, current)
 
     def _indexes(self):
