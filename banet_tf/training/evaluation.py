@@ -39,6 +39,38 @@ def upsample_to_ground_truth(pred, valid_size, full_size, full_shape):
         [full_shape[0], full_shape[1], 1], tf.float32))
 
 
+def score_predictions(pred, batch):
+    """Per-image metrics of (B, H, W, 1) network-resolution predictions against an eval batch's ground truth."""
+    full_shape = batch["depth_full"].shape[1:3]
+    full = upsample_to_ground_truth(pred, batch["valid_size"], batch["full_size"], full_shape)
+    return depth_metrics_tf(full, batch["depth_full"], batch["mask_full"])
+
+
+def evaluate_predictions(predict, dataset, progress=None) -> dict:
+    """The nine metrics of any predictor, scored exactly as `evaluate` scores a Keras model.
+
+    Args:
+        predict: Maps one (H, W, 3) float32 network input to (H, W) metres
+            (for example `banet_tf.runtime.litert.DepthModel.predict`).
+        dataset: `build_dataset(..., mode="eval")`.
+
+    Returns:
+        `{"metrics", "images", "ms_per_image"}` (the time of `predict` alone).
+    """
+    score = tf.function(score_predictions, reduce_retracing=True)
+    ours, seconds = MetricAccumulator(), 0.0
+    for i, batch in enumerate(dataset):
+        start = time.perf_counter()
+        pred = np.stack([predict(image) for image in batch["image"].numpy()])[..., None]
+        seconds += time.perf_counter() - start
+        metrics, has_pixels = score(tf.constant(pred, tf.float32), batch)
+        ours.update({k: v.numpy() for k, v in metrics.items()}, has_pixels.numpy())
+        if progress is not None:
+            progress.update(i + 1)
+    return {"metrics": ours.result(), "images": ours.images,
+            "ms_per_image": 1000.0 * seconds / ours.images if ours.images else None}
+
+
 def make_eval_step(model, with_baseline: bool = True):
     """A compiled step: predictions at ground-truth resolution and their per-image metrics.
 
@@ -49,9 +81,7 @@ def make_eval_step(model, with_baseline: bool = True):
     @tf.function(reduce_retracing=True)
     def step(batch, baseline_m):
         pred = tf.cast(model(batch["image"], training=False), tf.float32)
-        full_shape = batch["depth_full"].shape[1:3]
-        full = upsample_to_ground_truth(pred, batch["valid_size"], batch["full_size"], full_shape)
-        metrics, has_pixels = depth_metrics_tf(full, batch["depth_full"], batch["mask_full"])
+        metrics, has_pixels = score_predictions(pred, batch)
         if not with_baseline:
             return metrics, None, has_pixels
         constant = tf.fill(tf.shape(batch["depth_full"]), tf.cast(baseline_m, tf.float32))

@@ -1,0 +1,193 @@
+"""SavedModel and TFLite export of a trained BANet model.
+
+Every `.tflite` is converted with TFLite's builtin ops only (no Flex/select-TF
+ops, which a device runtime does not have) at a static batch of 1 and the
+model's fixed input size. A model that would need either fails here, loudly,
+rather than on the device.
+
+Formats:
+
+- `float32`: the reference conversion.
+- `float16`: float16 weights, float32 compute (half the size; GPU delegates
+  run it natively).
+- `dynamic`: int8 weights, activations quantized on the fly.
+- `int8`: full-integer, calibrated on images of the run's own data pipeline.
+  The input is uint8 RGB (the model takes [0, 255], so a camera frame goes in
+  as it is, scale 1, zero point 0). The final sigmoid and the scaling to
+  metres stay in float32, so the depth is not limited to the 256 levels of an
+  int8 tensor (0.31 m steps over 80 m).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import tempfile
+
+import numpy as np
+import tensorflow as tf
+
+FORMATS = ("float32", "float16", "dynamic", "int8")
+# Layers whose ops stay float in the int8 model: Eq. 3's sum_i A_i * f_i (from the int8
+# attention and features), the sigmoid and the scaling to metres. A few full-resolution
+# single-channel ops; in int8 they would cut the depth to 256 levels.
+INT8_FLOAT_LAYERS = ("depth_logits", "depth_normalized")
+
+
+class ExportError(RuntimeError):
+    """A model that cannot be exported for a device as asked (Flex ops, dynamic shapes, ...)."""
+
+
+def latest_run(runs_dir: str) -> str:
+    """The run folder under `runs_dir` whose `best.keras` is newest."""
+    if not os.path.isdir(runs_dir):
+        raise FileNotFoundError(f"no runs folder {runs_dir}: train first (python training/fit.py) or pass --model")
+    candidates = [os.path.join(runs_dir, name) for name in os.listdir(runs_dir)
+                  if os.path.isfile(os.path.join(runs_dir, name, "best.keras"))]
+    if not candidates:
+        raise FileNotFoundError(f"no run under {runs_dir} has a best.keras: train first (python training/fit.py)")
+    return max(candidates, key=lambda run: os.path.getmtime(os.path.join(run, "best.keras")))
+
+
+def input_size_of(model) -> tuple[int, int]:
+    shape = tuple(model.input.shape)
+    if len(shape) != 4 or shape[1] is None or shape[2] is None or shape[3] != 3:
+        raise ExportError(f"{model.name}: expected an (N, H, W, 3) image input of fixed size; got {shape}")
+    return int(shape[1]), int(shape[2])
+
+
+def export_saved_model(model, path: str) -> str:
+    """Writes a SavedModel with one `serving_default` signature of static shape (1, H, W, 3) float32.
+
+    Written to a temporary folder and renamed into place, so `path` is either
+    the complete export or absent.
+    """
+    import keras
+
+    h, w = input_size_of(model)
+    archive = keras.export.ExportArchive()
+    archive.track(model)
+    archive.add_endpoint(
+        name="serving_default",
+        fn=lambda images: {"depth": model(images, training=False)},
+        input_signature=[tf.TensorSpec((1, h, w, 3), tf.float32, name="images")],
+    )
+    parent = os.path.dirname(os.path.abspath(path))
+    os.makedirs(parent, exist_ok=True)
+    tmp = tempfile.mkdtemp(prefix=".saved_model.", dir=parent)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            archive.write_out(tmp)
+        if os.path.exists(path):
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            shutil.rmtree(tmp)
+    return path
+
+
+def _converter(saved_model_dir: str):
+    converter = tf.lite.TFLiteConverter.from_saved_model(saved_model_dir, signature_keys=["serving_default"])
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    return converter
+
+
+def _float_tail(float_content: bytes) -> list[str]:
+    """Output tensor names, in the float32 model, of the ops kept float in int8 (and the model's output)."""
+    from ai_edge_litert.interpreter import Interpreter
+
+    interpreter = Interpreter(model_content=float_content)
+    names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
+    tail = [names[i] for op in interpreter._get_ops_details() for i in op["outputs"]
+            if any(f"/{layer}" in names[i] for layer in INT8_FLOAT_LAYERS)]
+    tail += [names[o["index"]] for o in interpreter.get_output_details()]
+    return tail
+
+
+def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None) -> bytes:
+    """One `.tflite` of the SavedModel, builtin ops only.
+
+    Args:
+        saved_model_dir: From `export_saved_model`.
+        fmt: One of `FORMATS`.
+        representative_images: For `int8`: a callable returning an iterable
+            of (1, H, W, 3) float32 images in [0, 255].
+        float_content: For `int8`: the float32 `.tflite`, which names the
+            tensors that stay float.
+    """
+    if fmt not in FORMATS:
+        raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")
+    converter = _converter(saved_model_dir)
+    if fmt == "float16":
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+        converter.target_spec.supported_types = [tf.float16]
+    elif fmt == "dynamic":
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    elif fmt == "int8":
+        if representative_images is None or float_content is None:
+            raise ValueError("int8 needs representative_images for calibration and the float32 model")
+        from tensorflow.lite.python.util import modify_model_io_type
+
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+        converter.representative_dataset = lambda: ([image] for image in representative_images())
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
+        # Selective quantization: everything int8 but the float tail.
+        debugger = tf.lite.experimental.QuantizationDebugger(
+            converter=converter,
+            debug_dataset=lambda: ([image] for image in representative_images()),
+            debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
+        )
+        with contextlib.redirect_stdout(io.StringIO()):
+            content = debugger.get_nondebug_quantized_model()
+        # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
+        return _checked(bytes(modify_model_io_type(content, tf.uint8, tf.float32)), fmt)
+    try:
+        return _checked(converter.convert(), fmt)
+    except ExportError:
+        raise
+    except Exception as error:  # the converter raises ConverterError and plain exceptions alike
+        raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
+
+
+def _checked(content: bytes, fmt: str) -> bytes:
+    report = inspect_tflite(content)
+    if report["flex_ops"]:
+        raise ExportError(f"the {fmt} model needs Flex (select TF) ops {report['flex_ops']}: not deployable")
+    if report["dynamic_tensors"]:
+        raise ExportError(f"the {fmt} model has dynamic dimensions in {report['dynamic_tensors'][:5]}")
+    return content
+
+
+def inspect_tflite(content: bytes) -> dict:
+    """Ops by count, Flex ops, tensors with a dynamic dimension, and the input/output types."""
+    from ai_edge_litert.interpreter import Interpreter
+
+    interpreter = Interpreter(model_content=content)
+    ops: dict[str, int] = {}
+    for op in interpreter._get_ops_details():
+        ops[op["op_name"]] = ops.get(op["op_name"], 0) + 1
+    dynamic = [t["name"] for t in interpreter.get_tensor_details()
+               if -1 in tuple(t.get("shape_signature", t["shape"]))]
+    inputs, outputs = interpreter.get_input_details(), interpreter.get_output_details()
+    return {
+        "ops": dict(sorted(ops.items())),
+        "flex_ops": sorted(name for name in ops if name.startswith("Flex")),
+        "dynamic_tensors": dynamic,
+        "input": {"shape": [int(d) for d in inputs[0]["shape"]], "dtype": np.dtype(inputs[0]["dtype"]).name},
+        "output": {"shape": [int(d) for d in outputs[0]["shape"]], "dtype": np.dtype(outputs[0]["dtype"]).name},
+    }
+
+
+def gpu_compatibility(content: bytes) -> dict:
+    """What `tf.lite.experimental.Analyzer` says of the model under the GPU delegate."""
+    buffer = io.StringIO()
+    with contextlib.redirect_stdout(buffer):
+        tf.lite.experimental.Analyzer.analyze(model_content=content, gpu_compatibility=True)
+    text = buffer.getvalue()
+    warnings = [line.strip() for line in text.splitlines() if "GPU COMPATIBILITY WARNING" in line
+                or "Not supported op" in line]
+    compatible = "Your model looks compatible with GPU delegate" in text
+    return {"compatible": compatible, "warnings": warnings}

@@ -1,0 +1,250 @@
+"""`deploy/export_tflite.py`: SavedModel and TFLite export of a trained run, with a parity report.
+
+    python deploy/export_tflite.py                      # the newest run under runs/
+    python deploy/export_tflite.py --run runs/kitti_full_mobilenet_v2 --formats float32 int8
+
+Writes `<run>/export/`: `saved_model/` (signature `serving_default`, static
+(1, H, W, 3) float32 RGB in [0, 255] to (1, H, W, 1) metres),
+`banet_<format>.tflite` for each format, `export.json` (ops, input/output
+types, GPU-delegate compatibility of each file), and the parity report
+`parity.json` / `parity.md`: the Keras model, the float32 `.tflite` and each
+quantized one scored with the same metric code on the run's validation split
+and on the real Middlebury scene, with size, LiteRT latency and each metric's
+delta against the Keras model. Exits 1 when a quantized model breaches a
+threshold, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from banet_tf import fileio
+from banet_tf.metrics import METRIC_NAMES
+
+QUANTIZED = ("float16", "dynamic", "int8")
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(prog="python deploy/export_tflite.py", description=__doc__.split("\n\n")[0])
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--run", help="a run folder of training/fit.py (default: the newest under --runs)")
+    source.add_argument("--model", help="a .keras model; its data comes from --dataset/--data-root")
+    parser.add_argument("--runs", default="runs", help="where to look for the newest run (default runs)")
+    parser.add_argument("--dataset", choices=("kitti", "diode", "csv"), help="dataset layout (with --model)")
+    parser.add_argument("--data-root", help="dataset folder (with --model)")
+    parser.add_argument("--split", help="split for the parity report (default: the run's validation split)")
+    parser.add_argument("--out", help="export folder (default: <run>/export, or <model folder>/export)")
+    parser.add_argument("--formats", nargs="+", default=["float32", *QUANTIZED],
+                        choices=["float32", *QUANTIZED], help="what to write (default: all four)")
+    parser.add_argument("--calibration-samples", type=int, default=64,
+                        help="int8 calibration images from the run's training split (default 64)")
+    parser.add_argument("--parity-samples", type=int, default=None,
+                        help="score the first N samples of the split only (default: all)")
+    parser.add_argument("--max-absrel-delta", type=float, default=1.0,
+                        help="largest |AbsRel delta| of a quantized model, in points (default 1.0)")
+    parser.add_argument("--max-d25-delta", type=float, default=1.0,
+                        help="largest |d25 delta| of a quantized model, in points (default 1.0)")
+    parser.add_argument("--max-silog-delta", type=float, default=1.0,
+                        help="largest SILog increase of a quantized model (default 1.0)")
+    parser.add_argument("--threads", type=int, default=2, help="LiteRT threads for latency (default 2)")
+    parser.add_argument("--latency-runs", type=int, default=20, help="timed invocations per model (default 20)")
+    parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
+    args = parser.parse_args(argv)
+    if "float32" not in args.formats:
+        args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
+    for name in ("calibration_samples", "threads", "latency_runs"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.latency_runs < 20:
+        parser.error("--latency-runs must be at least 20 for a stable median")
+    if args.parity_samples is not None and args.parity_samples < 1:
+        parser.error(f"--parity-samples must be >= 1, got {args.parity_samples}")
+    return parser, args
+
+
+def _sources(parser, args):
+    """`(model_path, data_config, train_split, val_split, out_dir)`."""
+    from banet_tf.config import DataConfig, from_dict
+    from banet_tf.deploy.export import latest_run
+
+    if args.model:
+        if not (args.dataset and args.data_root):
+            parser.error("--model needs --dataset and --data-root (calibration and parity read that data)")
+        if not os.path.isfile(args.model):
+            parser.error(f"model file not found: {args.model}")
+        from banet_tf.models.estimator import load_model
+
+        size = tuple(load_model(args.model).input.shape[1:3])
+        data = DataConfig(dataset=args.dataset, data_root=args.data_root, input_size=size,
+                          crop_size=(352, 1216) if args.dataset == "kitti" else None)
+        val = args.split or ("val_selection" if args.dataset == "kitti" else "val")
+        return args.model, data, "train", val, args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)),
+                                                                         "export")
+    try:
+        run = args.run or latest_run(args.runs)
+    except FileNotFoundError as error:
+        parser.error(str(error))
+    config_path, model_path = os.path.join(run, "config.json"), os.path.join(run, "best.keras")
+    for path in (config_path, model_path):
+        if not os.path.isfile(path):
+            parser.error(f"{run} is not a finished run: no {os.path.basename(path)}")
+    with open(config_path) as f:
+        saved = json.load(f)
+    data = from_dict(DataConfig, saved["data"])
+    return model_path, data, data.split, args.split or saved["train"]["val_split"], args.out or os.path.join(run,
+                                                                                                              "export")
+
+
+def calibration_images(index, data, count: int):
+    """A callable giving `count` (1, H, W, 3) float32 images of the split's eval path, in a fixed order."""
+    import numpy as np
+
+    from banet_tf.data.pipeline import build_dataset
+
+    index = index.head(count)
+
+    def images():
+        for batch in build_dataset(index, data, "calibration", 1):
+            yield np.asarray(batch["image"], np.float32)
+
+    return images
+
+
+def middlebury_metrics(predict, input_size) -> dict:
+    """The nine metrics of a predictor on the real Middlebury scene, at its own resolution."""
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.metrics import compute_depth_metrics
+    from banet_tf.runtime.imaging import fit_to_input, restore_to_image
+
+    rgb, depth = load_motorcycle()
+    network_input, placement = fit_to_input(rgb, input_size)
+    return compute_depth_metrics(restore_to_image(predict(network_input), placement), depth)
+
+
+def parity_rows(rows: dict, reference: str = "keras") -> dict:
+    """Adds `delta` (metric - reference's) to each row's metrics, per evaluation set."""
+    for label, row in rows.items():
+        row["delta"] = {}
+        for data_name, metrics in row["metrics"].items():
+            base = rows[reference]["metrics"][data_name]
+            row["delta"][data_name] = {k: metrics[k] - base[k] for k in METRIC_NAMES}
+    return rows
+
+
+def breaches(rows: dict, limits: dict) -> list[str]:
+    """Each threshold a quantized model breaks, as a sentence."""
+    found = []
+    for label, row in rows.items():
+        if label not in QUANTIZED:
+            continue
+        for data_name, delta in row["delta"].items():
+            if abs(delta["absrel"]) > limits["absrel"]:
+                found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}")
+            if abs(delta["d25"]) > limits["d25"]:
+                found.append(f"{label} on {data_name}: |delta d25| {abs(delta['d25']):.2f} > {limits['d25']}")
+            if delta["silog"] > limits["silog"]:
+                found.append(f"{label} on {data_name}: delta SILog {delta['silog']:+.2f} > +{limits['silog']}")
+    return found
+
+
+def parity_markdown(rows: dict) -> str:
+    lines = []
+    for data_name in next(iter(rows.values()))["metrics"]:
+        lines.append(f"### {data_name}\n")
+        lines.append("| model | size (MB) | latency (ms) | " + " | ".join(METRIC_NAMES) + " |")
+        lines.append("|" + "---|" * (len(METRIC_NAMES) + 3))
+        for label, row in rows.items():
+            size = "-" if row["size_mb"] is None else f"{row['size_mb']:.2f}"
+            latency = "-" if row["latency_ms"] is None else f"{row['latency_ms']:.1f}"
+            cells = []
+            for name in METRIC_NAMES:
+                value, delta = row["metrics"][data_name][name], row["delta"][data_name][name]
+                cells.append(f"{value:.2f}" if label == "keras" else f"{value:.2f} ({delta:+.2f})")
+            lines.append(f"| {label} | {size} | {latency} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser, args = parse_args(argv)
+    model_path, data, train_split, val_split, out = _sources(parser, args)
+
+    import keras
+
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.export import ExportError, convert, export_saved_model, gpu_compatibility, inspect_tflite
+    from banet_tf.models.estimator import load_model
+    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.training.evaluation import evaluate, evaluate_predictions
+
+    model = load_model(model_path)
+    input_size = tuple(model.input.shape[1:3])
+    print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
+    saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
+    print(f"  saved_model/ written")
+    calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
+        if "int8" in args.formats else None
+    files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size), "files": {}}
+    try:
+        float_content = None
+        for fmt in args.formats:
+            content = convert(saved_model, fmt, calibration, float_content=float_content)
+            if fmt == "float32":
+                float_content = content
+            path = os.path.join(out, f"banet_{fmt}.tflite")
+            fileio.write_bytes(path, content)
+            files[fmt] = path
+            info = {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content),
+                    "size_bytes": len(content)}
+            report["files"][fmt] = info
+            gpu = "GPU-delegate compatible" if info["gpu_delegate"]["compatible"] else \
+                f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
+            print(f"  {os.path.basename(path)}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
+                  f"{sum(info['ops'].values())} builtin ops, {gpu}")
+    except ExportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    fileio.write_json(os.path.join(out, "export.json"), report)
+    if args.no_parity:
+        return 0
+
+    index = index_dataset(data, val_split).head(args.parity_samples)
+    dataset = build_dataset(index, data, "eval", 1)
+    data_name = f"{data.dataset} {index.split} ({len(index)} images)"
+    print(f"parity on {data_name} and the Middlebury scene")
+
+    def keras_predict(image):
+        return keras.ops.convert_to_numpy(model(image[None], training=False))[0, ..., 0]
+
+    rows = {"keras": {"file": os.path.abspath(model_path), "size_mb": os.path.getsize(model_path) / 1e6,
+                      "latency_ms": None,
+                      "metrics": {data_name: evaluate(model, dataset)["metrics"],
+                                  "middlebury": middlebury_metrics(keras_predict, input_size)}}}
+    for fmt, path in files.items():
+        runtime = DepthModel(path, threads=args.threads)
+        rows[fmt] = {"file": os.path.abspath(path), "size_mb": os.path.getsize(path) / 1e6,
+                     "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
+                     "metrics": {data_name: evaluate_predictions(runtime.predict, dataset)["metrics"],
+                                 "middlebury": middlebury_metrics(runtime.predict, input_size)}}
+        print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
+              f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
+    rows = parity_rows(rows)
+    limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
+    failed = breaches(rows, limits)
+    fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "breaches": failed,
+                                                          "threads": args.threads, "latency_runs": args.latency_runs})
+    markdown = parity_markdown(rows)
+    fileio.write_text(os.path.join(out, "parity.md"), markdown)
+    print(markdown)
+    print(f"wrote {os.path.join(out, 'parity.json')} and parity.md")
+    for line in failed:
+        print(f"parity breach: {line}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""`deploy/infer_tflite.py`: depth from images, folders or videos with a `.tflite` model, on the device.
+
+    python deploy/infer_tflite.py MODEL.tflite INPUT... --out DIR [--threads N] [--benchmark N]
+
+Runs under `ai_edge_litert` with numpy and OpenCV alone; TensorFlow is never
+imported. Each image is fitted to the model's input (aspect kept, zero
+padding), and the prediction is mapped back to the image's own size. For an
+image `<stem>` it writes `<stem>_depth.png` (uint16, metres x 256: KITTI's
+convention), `<stem>_depth.npy` (float32 metres) and `<stem>_depth_color.png`
+(colour map with a legend in metres). A video `<stem>.mp4` gives
+`<stem>_depth.mp4`, the colour-mapped depth frame by frame.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
+
+
+class InputError(ValueError):
+    """An input path that is missing, of an unknown kind, or a folder without images."""
+
+
+def collect_inputs(paths: list[str]) -> list[tuple[str, str]]:
+    """`[(kind, path)]` with kind `"image"` or `"video"`; a folder gives its images, sorted."""
+    found = []
+    for path in paths:
+        if os.path.isdir(path):
+            images = sorted(os.path.join(path, name) for name in os.listdir(path)
+                            if name.lower().endswith(IMAGE_EXTENSIONS) and not name.startswith("."))
+            if not images:
+                raise InputError(f"{path}: the folder holds no images ({', '.join(IMAGE_EXTENSIONS)})")
+            found.extend(("image", image) for image in images)
+        elif not os.path.exists(path):
+            raise InputError(f"input not found: {path}")
+        elif path.lower().endswith(IMAGE_EXTENSIONS):
+            found.append(("image", path))
+        elif path.lower().endswith(VIDEO_EXTENSIONS):
+            found.append(("video", path))
+        else:
+            raise InputError(f"{path}: not an image ({', '.join(IMAGE_EXTENSIONS)}) "
+                             f"or a video ({', '.join(VIDEO_EXTENSIONS)})")
+    return found
+
+
+def _unique_stems(inputs: list[tuple[str, str]]) -> list[str]:
+    stems, seen = [], {}
+    for _, path in inputs:
+        stem = os.path.splitext(os.path.basename(path))[0]
+        seen[stem] = seen.get(stem, 0) + 1
+        stems.append(stem if seen[stem] == 1 else f"{stem}_{seen[stem]}")
+    return stems
+
+
+def predict_image(model, image):
+    """Depth in metres at the image's own size."""
+    from banet_tf.runtime.imaging import fit_to_input, restore_to_image
+
+    network_input, placement = fit_to_input(image, model.input_size)
+    return restore_to_image(model.predict(network_input), placement)
+
+
+def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=print) -> int:
+    """Writes the colour-mapped depth of every frame of `path` to `out_path`; returns the frame count."""
+    import cv2
+
+    from banet_tf import fileio
+    from banet_tf.runtime.imaging import colorize_depth
+
+    capture = cv2.VideoCapture(path)
+    if not capture.isOpened():
+        raise InputError(f"{path}: could not open the video (unreadable or an unsupported codec)")
+    fps = capture.get(cv2.CAP_PROP_FPS) or 10.0
+    total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    frames, writer = 0, None
+    try:
+        with fileio.atomic_path(out_path) as tmp:
+            while True:
+                ok, frame = capture.read()
+                if not ok:
+                    break
+                depth = predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+                if max_depth_m is None:
+                    max_depth_m = first_frame_scale(depth)  # fixed for the whole video: no flicker
+                colored = colorize_depth(depth, max_depth_m)
+                if writer is None:
+                    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                                             (colored.shape[1], colored.shape[0]))
+                    if not writer.isOpened():
+                        raise OSError(f"could not open a video writer for {out_path}")
+                writer.write(colored)
+                frames += 1
+                if frames % 25 == 0:
+                    log(f"  {path}: frame {frames}" + (f"/{total}" if total else ""))
+            if writer is not None:
+                writer.release()
+                writer = None
+            if frames == 0:
+                raise InputError(f"{path}: the video has no readable frame")
+    finally:
+        if writer is not None:
+            writer.release()
+        capture.release()
+    return frames
+
+
+def first_frame_scale(depth):
+    """A colour scale for a video that stays fixed: the first frame's 99th percentile, rounded up."""
+    import numpy as np
+
+    valid = depth[np.isfinite(depth) & (depth > 0)]
+    return float(np.ceil(np.percentile(valid, 99))) if valid.size else 1.0
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(
+        prog="python deploy/infer_tflite.py",
+        description="Predict depth with a BANet .tflite model under LiteRT (no TensorFlow needed): images, "
+        "folders of images, and videos.")
+    parser.add_argument("model", help="the .tflite model (float32, float16, dynamic-range or int8)")
+    parser.add_argument("inputs", nargs="*", help="image files, folders of images, or video files")
+    parser.add_argument("--out", default=os.path.join("runs", "infer"), help="output folder (default runs/infer)")
+    parser.add_argument("--threads", type=int, default=2, help="interpreter CPU threads (default 2)")
+    parser.add_argument("--benchmark", type=int, default=0, metavar="N",
+                        help="also time N invocations and print the median and p90 latency")
+    parser.add_argument("--max-depth", type=float, default=None,
+                        help="top of the colour scale in metres (default: each image's 99th percentile)")
+    args = parser.parse_args(argv)
+    if not args.inputs and not args.benchmark:
+        parser.error("give at least one input (or --benchmark N to time the model alone)")
+    if args.threads < 1:
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.benchmark < 0:
+        parser.error(f"--benchmark must be >= 0, got {args.benchmark}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
+    from banet_tf.runtime.litert import DepthModel, ModelFileError
+
+    try:
+        inputs = collect_inputs(args.inputs)
+        model = DepthModel(args.model, threads=args.threads)
+    except (InputError, ModelFileError, ValueError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    h, w = model.input_size
+    print(f"{args.model}: {h}x{w} {model.input_dtype.name} input, {args.threads} thread(s), "
+          f"{len(inputs)} input(s)")
+    try:
+        for (kind, path), stem in zip(inputs, _unique_stems(inputs)):
+            start = time.perf_counter()
+            if kind == "image":
+                depth = predict_image(model, read_rgb(path))
+                paths = write_depth_outputs(args.out, stem, depth, args.max_depth)
+                print(f"{path}: {1000 * (time.perf_counter() - start):.0f} ms, depth {depth.min():.2f}-"
+                      f"{depth.max():.2f} m -> {paths['color']}")
+            else:
+                out_path = os.path.join(args.out, f"{stem}_depth.mp4")
+                frames = run_video(model, path, out_path, args.max_depth)
+                seconds = time.perf_counter() - start
+                print(f"{path}: {frames} frames, {frames / seconds:.1f} frames/s -> {out_path}")
+    except (InputError, ValueError, FileNotFoundError, OSError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if args.benchmark:
+        result = model.benchmark(args.benchmark)
+        print(f"latency over {result['runs']} runs, {result['threads']} thread(s): median "
+              f"{result['median_ms']:.1f} ms, p90 {result['p90_ms']:.1f} ms")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,11 @@
+"""Depth with a .tflite model under LiteRT, without TensorFlow: `python deploy/infer_tflite.py --help`."""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from banet_tf.runtime.infer import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main())
