@@ -49,6 +49,10 @@ def parse_args(argv=None):
                         help="largest |d25 delta| of a quantized model, in points (default 1.0)")
     parser.add_argument("--max-silog-delta", type=float, default=1.0,
                         help="largest SILog increase of a quantized model (default 1.0)")
+    parser.add_argument("--gate-on", choices=("split", "all"), default="split",
+                        help="which scores the thresholds gate: the dataset split (default), or also the "
+                             "Middlebury scene, which is always reported (a model trained on streets is off-domain "
+                             "indoors, where its AbsRel is in the hundreds and point thresholds say little)")
     parser.add_argument("--threads", type=int, default=2, help="LiteRT threads for latency (default 2)")
     parser.add_argument("--latency-runs", type=int, default=20, help="timed invocations per model (default 20)")
     parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
@@ -134,13 +138,15 @@ def parity_rows(rows: dict, reference: str = "keras") -> dict:
     return rows
 
 
-def breaches(rows: dict, limits: dict) -> list[str]:
-    """Each threshold a quantized model breaks, as a sentence."""
+def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
+    """Each threshold a quantized model breaks, as a sentence (on the evaluation sets in `gated`, default all)."""
     found = []
     for label, row in rows.items():
         if label not in QUANTIZED:
             continue
         for data_name, delta in row["delta"].items():
+            if gated is not None and data_name not in gated:
+                continue
             if abs(delta["absrel"]) > limits["absrel"]:
                 found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}")
             if abs(delta["d25"]) > limits["d25"]:
@@ -234,8 +240,10 @@ def main(argv=None) -> int:
               f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
     rows = parity_rows(rows)
     limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
-    failed = breaches(rows, limits)
-    fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "breaches": failed,
+    gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
+    failed = breaches(rows, limits, gated)
+    fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
+                                                          "breaches": failed,
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
     markdown = parity_markdown(rows)
     fileio.write_text(os.path.join(out, "parity.md"), markdown)

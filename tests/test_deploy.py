@@ -1,0 +1,197 @@
+"""Export, parity and on-device inference: a briefly trained model through SavedModel, TFLite and LiteRT."""
+
+import json
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EXPORT = os.path.join(ROOT, "deploy", "export_tflite.py")
+INFER = os.path.join(ROOT, "deploy", "infer_tflite.py")
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    """A BANet-Full (mobilenet_v2, 96x320) trained briefly on a KITTI-layout sample."""
+    from banet_tf.data.sample import write_kitti_sample
+    from banet_tf.training.trainer import Trainer
+
+    root = tmp_path_factory.mktemp("deploy_kitti")
+    write_kitti_sample(str(root), count=24, seed=5)
+    out = tmp_path_factory.mktemp("deploy_runs")
+    data = DataConfig(dataset="kitti", data_root=str(root), input_size=(96, 320), downsample=4, deterministic=True)
+    model = ModelConfig(backbone="mobilenet_v2", input_size=(96, 320))
+    train = TrainConfig(out_dir=str(out), name="run", epochs=4, steps_per_epoch=4, batch_size=4,
+                        learning_rate=1e-3, val_split="val", batchnorm_momentum=0.9, plateau_patience=5)
+    Trainer(data, model, train, log=lambda *a: None).run()
+    return out / "run"
+
+
+@pytest.fixture(scope="module")
+def exported(trained_run):
+    result = subprocess.run(
+        [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8",
+         "--calibration-samples", "8"], capture_output=True, text=True, timeout=900, cwd=ROOT)
+    return trained_run / "export", result
+
+
+@pytest.mark.slow
+def test_export_writes_builtin_static_models_and_a_parity_report(exported):
+    folder, result = exported
+    assert result.returncode in (0, 1), result.stderr[-3000:]
+    report = json.loads((folder / "export.json").read_text())
+    for fmt in ("float32", "int8"):
+        info = report["files"][fmt]
+        assert not info["flex_ops"] and not info["dynamic_tensors"]
+        assert info["input"]["shape"] == [1, 96, 320, 3] and info["output"]["dtype"] == "float32"
+    assert report["files"]["int8"]["input"]["dtype"] == "uint8"
+    assert report["files"]["int8"]["ops"].get("LOGISTIC") == 1  # the float tail: not a 256-level output
+    assert (folder / "saved_model" / "saved_model.pb").is_file()
+    parity = json.loads((folder / "parity.json").read_text())
+    assert set(parity["rows"]) == {"keras", "float32", "int8"}
+    assert parity["rows"]["int8"]["latency_ms"] > 0 and "| int8 |" in (folder / "parity.md").read_text()
+    # The exit status is the threshold check.
+    assert (result.returncode == 1) == bool(parity["breaches"])
+
+
+@pytest.mark.slow
+def test_int8_and_float32_parity_within_thresholds(exported):
+    folder, _ = exported
+    parity = json.loads((folder / "parity.json").read_text())
+    rows = parity["rows"]
+    for data_name, delta in rows["int8"]["delta"].items():
+        assert abs(delta["absrel"]) <= 1.0, (data_name, delta)
+        assert abs(delta["d25"]) <= 1.0, (data_name, delta)
+        assert delta["silog"] <= 1.0, (data_name, delta)
+    assert any("middlebury" in name for name in rows["int8"]["metrics"])
+    for data_name, delta in rows["float32"]["delta"].items():
+        assert max(abs(v) for v in delta.values()) < 0.01, (data_name, delta)
+    assert (folder / "banet_int8.tflite").stat().st_size <= 0.30 * (folder / "banet_float32.tflite").stat().st_size
+
+
+@pytest.mark.slow
+def test_float32_tflite_matches_keras(exported, trained_run):
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.models.estimator import load_model
+    from banet_tf.runtime.imaging import fit_to_input
+    from banet_tf.runtime.litert import DepthModel
+
+    folder, _ = exported
+    network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
+    expected = np.asarray(load_model(str(trained_run / "best.keras"))(network_input[None]))[0, ..., 0]
+    got = DepthModel(str(folder / "banet_float32.tflite")).predict(network_input)
+    np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
+
+
+_NO_TF_DRIVER = """
+import runpy, sys
+sys.argv = ["infer_tflite.py", *sys.argv[1:]]
+try:
+    runpy.run_path({infer!r}, run_name="__main__")
+    code = 0
+except SystemExit as exit:
+    code = exit.code
+print("EXIT", code)
+print("TENSORFLOW_IMPORTED", any(m == "tensorflow" or m.startswith("tensorflow.") for m in sys.modules))
+"""
+
+
+def _infer(*args):
+    driver = _NO_TF_DRIVER.format(infer=INFER)
+    result = subprocess.run([sys.executable, "-c", driver, *map(str, args)], capture_output=True, text=True,
+                            timeout=300, cwd=ROOT)
+    lines = dict(line.split(" ", 1) for line in result.stdout.splitlines() if line.startswith(("EXIT", "TENSOR")))
+    return result, int(lines.get("EXIT", "-1")), lines.get("TENSORFLOW_IMPORTED")
+
+
+@pytest.mark.slow
+def test_infer_on_the_real_photo_without_tensorflow(exported, tmp_path):
+    from banet_tf.data.middlebury import load_motorcycle
+
+    folder, _ = exported
+    rgb = load_motorcycle()[0]
+    photo = tmp_path / "motorcycle.png"
+    cv2.imwrite(str(photo), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    result, code, tf_imported = _infer(folder / "banet_int8.tflite", photo, "--out", tmp_path / "out",
+                                       "--benchmark", "3")
+    assert code == 0, result.stdout + result.stderr
+    assert tf_imported == "False"
+    assert "median" in result.stdout and "p90" in result.stdout
+    png = cv2.imread(str(tmp_path / "out" / "motorcycle_depth.png"), cv2.IMREAD_UNCHANGED)
+    depth = np.load(tmp_path / "out" / "motorcycle_depth.npy")
+    assert png.dtype == np.uint16 and png.shape == depth.shape == rgb.shape[:2]
+    np.testing.assert_allclose(png / 256.0, depth, atol=1 / 256.0)
+    color = cv2.imread(str(tmp_path / "out" / "motorcycle_depth_color.png"))
+    assert color.shape[0] == rgb.shape[0] and color.shape[1] > rgb.shape[1]  # the legend on the right
+
+
+@pytest.mark.slow
+def test_infer_folders_and_videos(exported, tmp_path):
+    folder, _ = exported
+    frames = [np.full((60, 200, 3), 40 * i, np.uint8) for i in range(1, 4)]
+    images = tmp_path / "images"
+    images.mkdir()
+    for i, frame in enumerate(frames):
+        cv2.imwrite(str(images / f"f{i}.png"), frame)
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 5, (200, 60))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    result, code, _ = _infer(folder / "banet_float32.tflite", images, video, "--out", tmp_path / "out")
+    assert code == 0, result.stdout + result.stderr
+    assert sorted(p for p in os.listdir(tmp_path / "out") if p.endswith("_depth.png")) == [
+        "f0_depth.png", "f1_depth.png", "f2_depth.png"]
+    capture = cv2.VideoCapture(str(tmp_path / "out" / "clip_depth.mp4"))
+    count = 0
+    while capture.read()[0]:
+        count += 1
+    assert count == 3
+
+
+@pytest.mark.slow
+def test_infer_bad_inputs_fail_naming_the_file(exported, tmp_path):
+    folder, _ = exported
+    model = folder / "banet_float32.tflite"
+    corrupt = tmp_path / "corrupt.tflite"
+    corrupt.write_bytes(b"not a flatbuffer" * 10)
+    garbage = tmp_path / "broken.png"
+    garbage.write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 20)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.zeros((20, 30, 3), np.uint8))
+    cases = [
+        ((tmp_path / "missing.tflite", good), "missing.tflite"),
+        ((corrupt, good), "corrupt.tflite"),
+        ((model, garbage), "broken.png"),
+        ((model, empty), "holds no images"),
+        ((model, tmp_path / "nope.jpg"), "nope.jpg"),
+    ]
+    for args, message in cases:
+        result, code, _ = _infer(*args, "--out", tmp_path / "out")
+        assert code == 2, (args, result.stdout, result.stderr)
+        assert message in result.stderr, (args, result.stderr)
+    assert not (tmp_path / "out" / "broken_depth.png").exists()
+
+
+@pytest.mark.slow
+def test_a_model_whose_input_is_not_an_image_is_refused(tmp_path):
+    import keras
+    import tensorflow as tf
+
+    from banet_tf.runtime.litert import DepthModel, ModelFileError
+
+    inputs = keras.Input((10,), batch_size=1)
+    model = keras.Model(inputs, keras.layers.Dense(2)(inputs))
+    content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
+    path = tmp_path / "vector.tflite"
+    path.write_bytes(content)
+    with pytest.raises(ModelFileError, match=r"vector\.tflite: the input is not one RGB image tensor"):
+        DepthModel(str(path))
