@@ -91,9 +91,9 @@ def test_float32_tflite_matches_keras(exported, trained_run):
 
 _NO_TF_DRIVER = """
 import runpy, sys
-sys.argv = ["infer_tflite.py", *sys.argv[1:]]
+sys.argv = [{script!r}, *sys.argv[1:]]
 try:
-    runpy.run_path({infer!r}, run_name="__main__")
+    runpy.run_path({script!r}, run_name="__main__")
     code = 0
 except SystemExit as exit:
     code = exit.code
@@ -102,8 +102,9 @@ print("TENSORFLOW_IMPORTED", any(m == "tensorflow" or m.startswith("tensorflow."
 """
 
 
-def _infer(*args):
-    driver = _NO_TF_DRIVER.format(infer=INFER)
+def _infer(*args, script=INFER):
+    """Runs a device-side script in a fresh interpreter: its exit code, and whether TensorFlow got imported."""
+    driver = _NO_TF_DRIVER.format(script=script)
     result = subprocess.run([sys.executable, "-c", driver, *map(str, args)], capture_output=True, text=True,
                             timeout=300, cwd=ROOT)
     lines = dict(line.split(" ", 1) for line in result.stdout.splitlines() if line.startswith(("EXIT", "TENSOR")))
@@ -195,3 +196,29 @@ def test_a_model_whose_input_is_not_an_image_is_refused(tmp_path):
     path.write_bytes(content)
     with pytest.raises(ModelFileError, match=r"vector\.tflite: the input is not one RGB image tensor"):
         DepthModel(str(path))
+
+
+@pytest.mark.slow
+def test_kitti_submission_zip_without_tensorflow(exported, trained_run, tmp_path):
+    folder, _ = exported
+    data_root = json.loads((trained_run / "config.json").read_text())["data"]["data_root"]
+    images_dir = os.path.join(data_root, "depth_selection", "test_depth_prediction_anonymous", "image")
+    names = sorted(os.listdir(images_dir))
+    out = tmp_path / "submission.zip"
+    result, code, tf_imported = _infer(folder / "banet_int8.tflite", "--data-root", data_root, "--out", out,
+                                       script=os.path.join(ROOT, "deploy", "kitti_submission.py"))
+    assert code == 0, result.stdout + result.stderr
+    assert tf_imported == "False"
+    import zipfile
+
+    with zipfile.ZipFile(out) as archive:
+        assert sorted(archive.namelist()) == names  # flat, the benchmark's names
+        for name in names:
+            png = cv2.imdecode(np.frombuffer(archive.read(name), np.uint8), cv2.IMREAD_UNCHANGED)
+            image = cv2.imread(os.path.join(images_dir, name))
+            assert png.dtype == np.uint16 and png.shape == image.shape[:2] and png.max() > 0
+    # A data root without the test set: a clear error, and no zip left behind.
+    result, code, _ = _infer(folder / "banet_int8.tflite", "--data-root", tmp_path, "--out", tmp_path / "none.zip",
+                             script=os.path.join(ROOT, "deploy", "kitti_submission.py"))
+    assert code == 2 and "test_depth_prediction_anonymous" in result.stderr
+    assert not (tmp_path / "none.zip").exists()

@@ -1,0 +1,11 @@
+"""The KITTI depth-prediction test set as an upload-ready zip: `python deploy/kitti_submission.py --help`."""
+
+import os
+import sys
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from banet_tf.runtime.kitti_submission import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main())
