@@ -145,6 +145,19 @@ def _color_jitter(image, config: DataConfig, seed):
     return tf.clip_by_value(x, 0.0, 1.0) * 255.0
 
 
+def _block_mean(x, factor):
+    """The mean of each factor x factor block of an (h, w, c) tensor whose sides are multiples of factor.
+
+    Area resizing by an integer factor is exactly the block mean (as
+    `tf.nn.avg_pool2d(x, factor, factor, "VALID")`, to float rounding), and
+    several times faster on a CPU for 1-3 channels.
+    """
+    shape = tf.shape(x)
+    size = [x.shape[0] // factor if x.shape[0] is not None else shape[0] // factor,
+            x.shape[1] // factor if x.shape[1] is not None else shape[1] // factor]
+    return tf.image.resize(x, size, method="area")
+
+
 def _downsample(image, depth, valid, factor):
     """Area-averages the image and valid-averages the depth over factor x factor blocks."""
     if factor == 1:
@@ -152,12 +165,12 @@ def _downsample(image, depth, valid, factor):
     static = image.shape[:2]
     divisible = None not in static and static[0] % factor == 0 and static[1] % factor == 0
     if divisible:
-        pool = lambda x: tf.nn.avg_pool2d(x[None], factor, factor, "VALID")[0]  # noqa: E731
+        pool = lambda x: _block_mean(x, factor)  # noqa: E731
     else:
         size = tf.shape(image)[:2]
         padded = (size + factor - 1) // factor * factor
         pad = lambda x: tf.image.pad_to_bounding_box(x, 0, 0, padded[0], padded[1])  # noqa: E731
-        pool = lambda x: tf.nn.avg_pool2d(pad(x)[None], factor, factor, "VALID")[0]  # noqa: E731
+        pool = lambda x: _block_mean(pad(x), factor)  # noqa: E731
     weight = tf.cast(valid, tf.float32)
     count = pool(weight)
     small_valid = count > 0
