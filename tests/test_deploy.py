@@ -51,7 +51,13 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert not info["flex_ops"] and not info["dynamic_tensors"]
         assert info["input"]["shape"] == [1, 96, 320, 3] and info["output"]["dtype"] == "float32"
     assert report["files"]["int8"]["input"]["dtype"] == "uint8"
-    assert report["files"]["int8"]["ops"].get("LOGISTIC") == 1  # the float tail: not a 256-level output
+    # The float tail: the int8 model's depth is not cut to the 256 levels of an int8 tensor.
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.runtime.imaging import fit_to_input
+    from banet_tf.runtime.litert import DepthModel
+
+    network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
+    assert len(np.unique(DepthModel(str(folder / "banet_int8.tflite")).predict(network_input))) > 256
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
     assert set(parity["rows"]) == {"keras", "float32", "int8"}

@@ -120,36 +120,40 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")
-    converter = _converter(saved_model_dir)
+    if fmt == "int8" and (representative_images is None or float_content is None):
+        raise ValueError("int8 needs representative_images for calibration and the float32 model")
+    try:
+        content = _convert(_converter(saved_model_dir), fmt, representative_images, float_content)
+    except Exception as error:  # the converter raises ConverterError and plain exceptions alike
+        raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
+    return _checked(content, fmt)
+
+
+def _convert(converter, fmt, representative_images, float_content) -> bytes:
     if fmt == "float16":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
         converter.target_spec.supported_types = [tf.float16]
     elif fmt == "dynamic":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    elif fmt == "int8":
-        if representative_images is None or float_content is None:
-            raise ValueError("int8 needs representative_images for calibration and the float32 model")
-        from tensorflow.lite.python.util import modify_model_io_type
+    if fmt != "int8":
+        return converter.convert()
+    from tensorflow.lite.python.util import modify_model_io_type
 
-        converter.optimizations = [tf.lite.Optimize.DEFAULT]
-        converter.representative_dataset = lambda: ([image] for image in representative_images())
-        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
-        # Selective quantization: everything int8 but the float tail.
-        debugger = tf.lite.experimental.QuantizationDebugger(
-            converter=converter,
-            debug_dataset=lambda: ([image] for image in representative_images()),
-            debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
-        )
-        with contextlib.redirect_stdout(io.StringIO()):
-            content = debugger.get_nondebug_quantized_model()
-        # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
-        return _checked(bytes(modify_model_io_type(content, tf.uint8, tf.float32)), fmt)
-    try:
-        return _checked(converter.convert(), fmt)
-    except ExportError:
-        raise
-    except Exception as error:  # the converter raises ConverterError and plain exceptions alike
-        raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
+    def calibration():
+        return ([image] for image in representative_images())
+
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.representative_dataset = calibration
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
+    # Selective quantization: everything int8 but the float tail.
+    debugger = tf.lite.experimental.QuantizationDebugger(
+        converter=converter, debug_dataset=calibration,
+        debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
+    )
+    with contextlib.redirect_stdout(io.StringIO()):
+        content = debugger.get_nondebug_quantized_model()
+    # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
+    return bytes(modify_model_io_type(content, tf.uint8, tf.float32))
 
 
 def _checked(content: bytes, fmt: str) -> bytes:

@@ -70,9 +70,9 @@ def parse_args(argv=None):
 
 
 def _sources(parser, args):
-    """`(model_path, data_config, train_split, val_split, out_dir)`."""
+    """`(model_path, model or None, data_config, train_split, val_split, out_dir)`."""
     from banet_tf.config import DataConfig, from_dict
-    from banet_tf.deploy.export import latest_run
+    from banet_tf.deploy.export import input_size_of, latest_run
 
     if args.model:
         if not (args.dataset and args.data_root):
@@ -81,12 +81,13 @@ def _sources(parser, args):
             parser.error(f"model file not found: {args.model}")
         from banet_tf.models.estimator import load_model
 
-        size = tuple(load_model(args.model).input.shape[1:3])
+        model = load_model(args.model)
+        size = input_size_of(model)
         data = DataConfig(dataset=args.dataset, data_root=args.data_root, input_size=size,
                           crop_size=(352, 1216) if args.dataset == "kitti" else None)
         val = args.split or ("val_selection" if args.dataset == "kitti" else "val")
-        return args.model, data, "train", val, args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)),
-                                                                         "export")
+        out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "export")
+        return args.model, model, data, "train", val, out
     try:
         run = args.run or latest_run(args.runs)
     except FileNotFoundError as error:
@@ -98,8 +99,8 @@ def _sources(parser, args):
     with open(config_path) as f:
         saved = json.load(f)
     data = from_dict(DataConfig, saved["data"])
-    return model_path, data, data.split, args.split or saved["train"]["val_split"], args.out or os.path.join(run,
-                                                                                                              "export")
+    val = args.split or saved["train"]["val_split"]
+    return model_path, None, data, data.split, val, args.out or os.path.join(run, "export")
 
 
 def calibration_images(index, data, count: int):
@@ -176,22 +177,23 @@ def parity_markdown(rows: dict) -> str:
 
 def main(argv=None) -> int:
     parser, args = parse_args(argv)
-    model_path, data, train_split, val_split, out = _sources(parser, args)
+    model_path, model, data, train_split, val_split, out = _sources(parser, args)
 
     import keras
 
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import ExportError, convert, export_saved_model, gpu_compatibility, inspect_tflite
+    from banet_tf.deploy.export import (ExportError, convert, export_saved_model, gpu_compatibility, input_size_of,
+                                       inspect_tflite)
     from banet_tf.models.estimator import load_model
     from banet_tf.runtime.litert import DepthModel
     from banet_tf.training.evaluation import evaluate, evaluate_predictions
 
-    model = load_model(model_path)
-    input_size = tuple(model.input.shape[1:3])
+    model = model or load_model(model_path)
+    input_size = input_size_of(model)
     print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
-    print(f"  saved_model/ written")
+    print("  saved_model/ written")
     calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
         if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size), "files": {}}

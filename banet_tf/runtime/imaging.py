@@ -74,6 +74,13 @@ def depth_to_png16(depth_m: np.ndarray) -> np.ndarray:
     return np.round(np.clip(depth_m, 0.0, None) * DEPTH_PNG_SCALE).astype(np.uint16)
 
 
+def colour_scale(depth_m: np.ndarray) -> float:
+    """The default top of the colour scale: the 99th percentile of the valid depth (1 m if none)."""
+    depth_m = np.asarray(depth_m, np.float32)
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    return float(np.percentile(depth_m[valid], 99)) if valid.any() else 1.0
+
+
 def colorize_depth(depth_m: np.ndarray, max_depth_m: float | None = None) -> np.ndarray:
     """A colour-mapped depth image with a legend bar in metres on its right.
 
@@ -90,7 +97,7 @@ def colorize_depth(depth_m: np.ndarray, max_depth_m: float | None = None) -> np.
     depth_m = np.asarray(depth_m, np.float32)
     valid = np.isfinite(depth_m) & (depth_m > 0)
     if max_depth_m is None:
-        max_depth_m = float(np.percentile(depth_m[valid], 99)) if valid.any() else 1.0
+        max_depth_m = colour_scale(depth_m)
     max_depth_m = max(float(max_depth_m), 1e-3)
     normalized = np.clip(np.where(valid, depth_m, 0) / max_depth_m, 0, 1)
     colored = cv2.applyColorMap(np.uint8(255 - normalized * 255), cv2.COLORMAP_MAGMA)

@@ -70,7 +70,7 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
     import cv2
 
     from banet_tf import fileio
-    from banet_tf.runtime.imaging import colorize_depth
+    from banet_tf.runtime.imaging import colorize_depth, colour_scale
 
     capture = cv2.VideoCapture(path)
     if not capture.isOpened():
@@ -86,7 +86,7 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
                     break
                 depth = predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
                 if max_depth_m is None:
-                    max_depth_m = first_frame_scale(depth)  # fixed for the whole video: no flicker
+                    max_depth_m = colour_scale(depth)  # the first frame's, fixed for the video: no flicker
                 colored = colorize_depth(depth, max_depth_m)
                 if writer is None:
                     writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), fps,
@@ -107,14 +107,6 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
             writer.release()
         capture.release()
     return frames
-
-
-def first_frame_scale(depth):
-    """A colour scale for a video that stays fixed: the first frame's 99th percentile, rounded up."""
-    import numpy as np
-
-    valid = depth[np.isfinite(depth) & (depth > 0)]
-    return float(np.ceil(np.percentile(valid, 99))) if valid.size else 1.0
 
 
 def parse_args(argv=None):
