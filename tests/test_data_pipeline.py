@@ -51,6 +51,40 @@ def test_half_sampling_never_averages_invalid_zeros(tmp_path):
     assert not mask[:16, 0].any() and mask[16:, 0].all() and not mask[:, 48:].any()
 
 
+def test_half_sampling_matches_a_numpy_reference_on_an_odd_sized_sample(tmp_path):
+    rng = np.random.default_rng(3)
+    h, w = 37, 51  # odd: the last block row and column hold fewer real pixels
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 90.0, (h, w)).astype(np.float32)
+    depth[rng.uniform(size=(h, w)) < 0.6] = 0.0
+    bad = rng.uniform(size=(h, w))
+    depth[bad < 0.05] = np.nan
+    depth[(bad >= 0.05) & (bad < 0.1)] = np.inf
+    depth[(bad >= 0.1) & (bad < 0.15)] = -3.0
+    cv2.imwrite(str(tmp_path / "a.png"), image[..., ::-1])
+    np.save(tmp_path / "a.npy", depth)
+    (tmp_path / "train.csv").write_text("a.png,a.npy\n")
+    config = DataConfig(dataset="csv", data_root=str(tmp_path), split="train", input_size=(32, 32),
+                        crop_size=None, max_depth_m=80.0, validation="headers", deterministic=True)
+    batch = _batches(build_dataset(index_dataset(config, progress=False), config, "eval"))[0]
+
+    valid = np.isfinite(depth) & (depth > 0) & (depth <= 80.0)
+    clean = np.where(valid, depth, 0.0)
+    ref_image = np.zeros((19, 26, 3))
+    ref_depth = np.zeros((19, 26))
+    for i in range(19):
+        for j in range(26):
+            block = (slice(2 * i, 2 * i + 2), slice(2 * j, 2 * j + 2))
+            ref_image[i, j] = image[block].reshape(-1, 3).mean(0)
+            if valid[block].any():
+                ref_depth[i, j] = clean[block][valid[block]].mean()
+    np.testing.assert_allclose(batch["image"][0, :19, :26], ref_image, atol=1e-3)
+    np.testing.assert_allclose(batch["depth"][0, :19, :26, 0], ref_depth, rtol=1e-5)
+    assert np.array_equal(batch["mask"][0, :19, :26, 0] > 0, ref_depth > 0)
+    assert np.array_equal(batch["mask_full"][0, :h, :w, 0] > 0, valid)
+    np.testing.assert_array_equal(batch["depth_full"][0, :h, :w, 0], clean)
+
+
 def _asymmetric_sample(folder):
     """The left half is bright with ground truth, the right half dark without."""
     image = np.zeros((64, 128, 3), np.uint8)

@@ -103,7 +103,7 @@ def decode(record):
     depth.set_shape([None, None, 1])
 
     def no_mask():
-        return tf.ones_like(depth, tf.bool)
+        return tf.fill(tf.shape(depth), True)
 
     def png_mask():
         # uint16 keeps a 16-bit mask's small values nonzero; 8-bit PNGs are scaled up.
@@ -115,10 +115,11 @@ def decode(record):
     mask = tf.switch_case(tf.cast(record["mask_kind"] + 1, tf.int32),
                           [no_mask, png_mask, npy_mask(tf.float32), npy_mask(tf.float64), npy_mask(tf.uint8)])
     mask.set_shape([None, None, 1])
-    finite = tf.math.is_finite(depth)
-    depth = tf.where(finite, depth, 0.0)
-    out["depth"] = depth
-    out["valid"] = mask & finite & (depth > 0) & (depth <= record["max_depth_m"])
+    # NaN fails both comparisons, and the bound is finite, so +-inf fails one: no separate finiteness test.
+    max_depth = tf.minimum(record["max_depth_m"], np.finfo(np.float32).max)
+    valid = mask & (depth > 0) & (depth <= max_depth)
+    out["depth"] = tf.where(valid, depth, 0.0)
+    out["valid"] = valid
     return out
 
 
@@ -131,9 +132,14 @@ def _crop_offsets(size, crop, seed, training):
 
 
 def _color_jitter(image, config: DataConfig, seed):
-    """Brightness, contrast, saturation and hue, each by a random factor, on [0, 1] RGB."""
+    """Brightness, contrast, saturation and hue, each by a random factor, on [0, 255] RGB.
+
+    All four are scale-equivariant (hue and saturation come from ratios of
+    the channels), so they run on [0, 255] directly and only the result is
+    clipped.
+    """
     seeds = tf.random.experimental.stateless_split(seed, 4)
-    x = image / 255.0
+    x = image
     if config.brightness:
         x = x * tf.random.stateless_uniform([], seeds[0], 1 - config.brightness, 1 + config.brightness)
     if config.contrast:
@@ -142,15 +148,15 @@ def _color_jitter(image, config: DataConfig, seed):
         x = tf.image.stateless_random_saturation(x, 1 - config.saturation, 1 + config.saturation, seeds[2])
     if config.hue:
         x = tf.image.stateless_random_hue(x, config.hue, seeds[3])
-    return tf.clip_by_value(x, 0.0, 1.0) * 255.0
+    return tf.clip_by_value(x, 0.0, 255.0)
 
 
 def _block_mean(x, factor):
-    """The mean of each factor x factor block of an (h, w, c) tensor whose sides are multiples of factor.
+    """The float32 mean of each factor x factor block of an (h, w, c) tensor whose sides are multiples of factor.
 
     Area resizing by an integer factor is exactly the block mean (as
-    `tf.nn.avg_pool2d(x, factor, factor, "VALID")`, to float rounding), and
-    several times faster on a CPU for 1-3 channels.
+    `tf.nn.avg_pool2d(x, factor, factor, "VALID")`, to float rounding), takes
+    uint8 input directly, and is several times faster than pooling on a CPU.
     """
     shape = tf.shape(x)
     size = [x.shape[0] // factor if x.shape[0] is not None else shape[0] // factor,
@@ -158,27 +164,45 @@ def _block_mean(x, factor):
     return tf.image.resize(x, size, method="area")
 
 
+def _block_sum(x, factor):
+    """The sum of each factor x factor block of an (h, w, 1) float tensor whose sides are multiples of factor.
+
+    Row pairs then column pairs added as slices of reshaped views: for one
+    channel about twice as fast as area resizing on a CPU.
+    """
+    h, w = tf.shape(x)[0] // factor, tf.shape(x)[1] // factor
+    rows = tf.reshape(x, tf.stack([h, factor, w * factor]))
+    rows = tf.add_n([rows[:, i] for i in range(factor)])
+    cols = tf.reshape(rows, tf.stack([h, w, factor]))
+    out = tf.add_n([cols[:, :, i] for i in range(factor)])[..., None]
+    static = [None if d is None else d // factor for d in x.shape[:2]]
+    return tf.ensure_shape(out, [*static, 1])
+
+
 def _downsample(image, depth, valid, factor):
-    """Area-averages the image and valid-averages the depth over factor x factor blocks."""
+    """Area-averages the image (uint8 or float) and valid-averages the depth over factor x factor blocks.
+
+    Returns the float32 image, the depth and the validity at the low resolution.
+    """
     if factor == 1:
-        return image, depth, valid
+        return tf.cast(image, tf.float32), depth, valid
     static = image.shape[:2]
     divisible = None not in static and static[0] % factor == 0 and static[1] % factor == 0
     if divisible:
-        pool = lambda x: _block_mean(x, factor)  # noqa: E731
+        pad = lambda x: x  # noqa: E731
     else:
         size = tf.shape(image)[:2]
         padded = (size + factor - 1) // factor * factor
         pad = lambda x: tf.image.pad_to_bounding_box(x, 0, 0, padded[0], padded[1])  # noqa: E731
-        pool = lambda x: _block_mean(pad(x), factor)  # noqa: E731
     weight = tf.cast(valid, tf.float32)
-    count = pool(weight)
+    count = _block_sum(pad(weight), factor)
     small_valid = count > 0
-    small_depth = tf.where(small_valid, pool(depth * weight) / tf.maximum(count, 1e-12), 0.0)
-    small_image = pool(image)
+    total = _block_sum(pad(depth * weight), factor)
+    small_depth = tf.where(small_valid, total / tf.maximum(count, 1.0), 0.0)
+    small_image = _block_mean(pad(image), factor)
     if not divisible:
         # Border blocks of an odd-sized image hold fewer real pixels: divide by their real share.
-        small_image = small_image / tf.maximum(pool(tf.ones_like(weight)), 1e-12)
+        small_image = small_image / tf.maximum(_block_mean(pad(tf.ones_like(weight)), factor), 1e-12)
     return small_image, small_depth, small_valid
 
 
@@ -194,7 +218,6 @@ def parse(sample, config: DataConfig, training: bool, seed=None):
             return tf.ensure_shape(x, [*config.crop_size, x.shape[-1]])
 
         image, depth, valid = box(image), box(depth), box(valid)
-    image = tf.cast(image, tf.float32)
     full_depth, full_valid = depth, valid
     image, depth, valid = _downsample(image, depth, valid, config.downsample)
     if training:
