@@ -20,6 +20,18 @@ _IMAGENET_STD_RGB = (0.229, 0.224, 0.225)
 _CAFFE_MEAN_BGR = (103.939, 116.779, 123.68)
 
 
+def preprocess_images(images, mode: str, dtype="float32"):
+    """RGB in [0, 255] to the backbone's input range (see `ImagePreprocessing`)."""
+    images = tf.cast(images, dtype)
+    if mode == "torch":
+        mean = tf.constant([m * 255.0 for m in _IMAGENET_MEAN_RGB], dtype)
+        std = tf.constant([s * 255.0 for s in _IMAGENET_STD_RGB], dtype)
+        return (images - mean) / std
+    if mode == "caffe":
+        return images[..., ::-1] - tf.constant(_CAFFE_MEAN_BGR, dtype)
+    return images / 127.5 - 1.0
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class ImagePreprocessing(keras.layers.Layer):
     """Maps RGB in [0, 255] to what the backbone was trained on.
@@ -42,14 +54,7 @@ class ImagePreprocessing(keras.layers.Layer):
         self.mode = mode
 
     def call(self, images):
-        images = tf.cast(images, self.compute_dtype)
-        if self.mode == "torch":
-            mean = tf.constant([m * 255.0 for m in _IMAGENET_MEAN_RGB], self.compute_dtype)
-            std = tf.constant([s * 255.0 for s in _IMAGENET_STD_RGB], self.compute_dtype)
-            return (images - mean) / std
-        if self.mode == "caffe":
-            return images[..., ::-1] - tf.constant(_CAFFE_MEAN_BGR, self.compute_dtype)
-        return images / 127.5 - 1.0
+        return preprocess_images(images, self.mode, self.compute_dtype)
 
     def compute_output_shape(self, input_shape):
         return input_shape
@@ -98,6 +103,11 @@ class DepthToSpace(keras.layers.Layer):
         return {**super().get_config(), "block_size": self.block_size}
 
 
+def fuse_attention(attention, features):
+    """Eq. 3 before the sigmoid: `sum_i A_i * f_i` over the last axis, kept as a channel."""
+    return tf.reduce_sum(attention * features, axis=-1, keepdims=True)
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class AttentionFusion(keras.layers.Layer):
     """The paper's Eq. 3 before the sigmoid: `D_u = sum_i A_i * f_i` per pixel.
@@ -107,8 +117,7 @@ class AttentionFusion(keras.layers.Layer):
     """
 
     def call(self, inputs):
-        attention, features = inputs
-        return tf.reduce_sum(attention * features, axis=-1, keepdims=True)
+        return fuse_attention(*inputs)
 
     def compute_output_shape(self, input_shape):
         attention_shape, features_shape = input_shape
@@ -134,6 +143,26 @@ def attention_inputs(n: int, i: int, direction: str, markov: bool = False) -> tu
     if direction == "backward":
         return i, (min(n, i + 2) if markov else n)
     raise ValueError(f"Unknown direction {direction!r}. Valid directions: {', '.join(ATTENTION_DIRECTIONS)}.")
+
+
+def assemble_attention_kernel(kernels, ranges, dtype="float32"):
+    """One (k, k, n, n) kernel from the n kernels of `a_i`, each (k, k, hi - lo, 1) over maps `[lo, hi)`.
+
+    Column i holds `a_i`'s kernel at input channels `[lo, hi)` and exact zeros
+    elsewhere, so one convolution computes all n maps.
+    """
+    n, k = len(ranges), int(kernels[0].shape[0])
+    columns = []
+    for kernel, (lo, hi) in zip(kernels, ranges):
+        kernel = tf.cast(kernel, dtype)
+        columns.append(tf.pad(kernel, [[0, 0], [0, 0], [lo, n - hi], [0, 0]]) if (lo, hi) != (0, n) else kernel)
+    return tf.concat(columns, axis=3)
+
+
+def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
+    """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n), as one `same`-padded convolution."""
+    bias = tf.cast(tf.concat(biases, axis=0), dtype)
+    return tf.nn.conv2d(maps, assemble_attention_kernel(kernels, ranges, dtype), 1, "SAME") + bias
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)
@@ -179,20 +208,10 @@ class DirectionalAttention(keras.layers.Layer):
 
     def assembled_kernel(self):
         """The (k, k, n, n) kernel of the single convolution: column i is `a_i`'s kernel, zero-padded."""
-        n, k = len(self.ranges), self.kernel_size
-        columns = []
-        for kernel, (lo, hi) in zip(self.kernels, self.ranges):
-            kernel = keras.ops.cast(kernel, self.compute_dtype)
-            parts = [keras.ops.zeros((k, k, lo, 1), self.compute_dtype)] if lo else []
-            parts.append(kernel)
-            if hi < n:
-                parts.append(keras.ops.zeros((k, k, n - hi, 1), self.compute_dtype))
-            columns.append(keras.ops.concatenate(parts, axis=2) if len(parts) > 1 else kernel)
-        return keras.ops.concatenate(columns, axis=3)
+        return assemble_attention_kernel(self.kernels, self.ranges, self.compute_dtype)
 
     def call(self, inputs):
-        bias = keras.ops.cast(keras.ops.concatenate(self.biases, axis=0), self.compute_dtype)
-        return keras.ops.conv(inputs, self.assembled_kernel(), strides=1, padding="same") + bias
+        return directional_attention(inputs, self.kernels, self.biases, self.ranges, self.compute_dtype)
 
     def macs_per_pixel(self) -> int:
         """Multiply-accumulates per output pixel of the n convolutions of the paper (zeros not counted)."""

@@ -5,7 +5,9 @@
 
 Writes `<run>/export/`: `saved_model/` (signature `serving_default`, static
 (1, H, W, 3) float32 RGB in [0, 255] to (1, H, W, 1) metres),
-`banet_<format>.tflite` for each format, `export.json` (ops, input/output
+`banet_<format>.tflite` for each format (with `--qat` also
+`banet_qat_int8.tflite`, fine-tuned with fake quantization in its own process,
+and `qat.json`), `export.json` (ops, input/output
 types, GPU-delegate compatibility of each file), and the parity report
 `parity.json` / `parity.md`: the Keras model, the float32 `.tflite` and each
 quantized one scored with the same metric code on the run's validation split
@@ -24,7 +26,8 @@ import sys
 from banet_tf import fileio
 from banet_tf.metrics import METRIC_NAMES
 
-QUANTIZED = ("float16", "dynamic", "int8")
+QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
+FORMATS = ("float32", "float16", "dynamic", "int8")
 
 
 def parse_args(argv=None):
@@ -37,10 +40,15 @@ def parse_args(argv=None):
     parser.add_argument("--data-root", help="dataset folder (with --model)")
     parser.add_argument("--split", help="split for the parity report (default: the run's validation split)")
     parser.add_argument("--out", help="export folder (default: <run>/export, or <model folder>/export)")
-    parser.add_argument("--formats", nargs="+", default=["float32", *QUANTIZED],
-                        choices=["float32", *QUANTIZED], help="what to write (default: all four)")
+    parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=FORMATS,
+                        help="post-training formats to write (default: all four)")
     parser.add_argument("--calibration-samples", type=int, default=64,
                         help="int8 calibration images from the run's training split (default 64)")
+    parser.add_argument("--qat", action="store_true",
+                        help="also quantization-aware fine-tuning (tfmot, in its own process) and its int8 export")
+    parser.add_argument("--qat-steps", type=int, default=100, help="QAT fine-tuning steps K (default 100)")
+    parser.add_argument("--qat-batch-size", type=int, default=4, help="QAT batch size (default 4)")
+    parser.add_argument("--qat-learning-rate", type=float, default=1e-5, help="QAT Adam learning rate (default 1e-5)")
     parser.add_argument("--parity-samples", type=int, default=None,
                         help="score the first N samples of the split only (default: all)")
     parser.add_argument("--max-absrel-delta", type=float, default=1.0,
@@ -59,9 +67,11 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if "float32" not in args.formats:
         args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
-    for name in ("calibration_samples", "threads", "latency_runs"):
+    for name in ("calibration_samples", "threads", "latency_runs", "qat_steps", "qat_batch_size"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.qat_learning_rate > 0:
+        parser.error(f"--qat-learning-rate must be > 0, got {args.qat_learning_rate}")
     if args.latency_runs < 20:
         parser.error("--latency-runs must be at least 20 for a stable median")
     if args.parity_samples is not None and args.parity_samples < 1:
@@ -70,7 +80,10 @@ def parse_args(argv=None):
 
 
 def _sources(parser, args):
-    """`(model_path, model or None, data_config, train_split, val_split, out_dir)`."""
+    """`(model_path, model or None, data_config, train_split, val_split, out_dir, loss)`.
+
+    `loss` is `{"loss": name, "variance_focus": lambda}`, the run's training loss (for QAT).
+    """
     from banet_tf.config import DataConfig, from_dict
     from banet_tf.deploy.export import input_size_of, latest_run
 
@@ -87,7 +100,8 @@ def _sources(parser, args):
                           crop_size=(352, 1216) if args.dataset == "kitti" else None)
         val = args.split or ("val_selection" if args.dataset == "kitti" else "val")
         out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "export")
-        return args.model, model, data, "train", val, out
+        loss = {"loss": "silog" if args.dataset == "kitti" else "l1", "variance_focus": 0.85}
+        return args.model, model, data, "train", val, out, loss
     try:
         run = args.run or latest_run(args.runs)
     except FileNotFoundError as error:
@@ -100,7 +114,25 @@ def _sources(parser, args):
         saved = json.load(f)
     data = from_dict(DataConfig, saved["data"])
     val = args.split or saved["train"]["val_split"]
-    return model_path, None, data, data.split, val, args.out or os.path.join(run, "export")
+    loss = {"loss": saved["train"]["loss"], "variance_focus": saved["train"]["variance_focus"]}
+    return model_path, None, data, data.split, val, args.out or os.path.join(run, "export"), loss
+
+
+def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path: str, report_path: str) -> int:
+    """Runs `banet_tf.deploy.qat` in its own process (tfmot turns tf.keras into tf_keras process-wide)."""
+    import dataclasses
+    import subprocess
+
+    command = [sys.executable, "-m", "banet_tf.deploy.qat", "--model", model_path,
+               "--data", json.dumps(dataclasses.asdict(data)), "--split", train_split, "--out", out_path,
+               "--report", report_path, "--loss", loss["loss"], "--variance-focus", str(loss["variance_focus"]),
+               "--steps", str(args.qat_steps), "--batch-size", str(args.qat_batch_size),
+               "--learning-rate", str(args.qat_learning_rate),
+               "--calibration-samples", str(min(args.calibration_samples, 16))]
+    print(f"  QAT: {args.qat_steps} steps of fake-quantized fine-tuning in its own process", flush=True)
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
+    return subprocess.call(command, env=env)
 
 
 def calibration_images(index, data, count: int):
@@ -177,7 +209,7 @@ def parity_markdown(rows: dict) -> str:
 
 def main(argv=None) -> int:
     parser, args = parse_args(argv)
-    model_path, model, data, train_split, val_split, out = _sources(parser, args)
+    model_path, model, data, train_split, val_split, out, loss = _sources(parser, args)
 
     import keras
 
@@ -213,6 +245,17 @@ def main(argv=None) -> int:
                 f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
             print(f"  {os.path.basename(path)}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
                   f"{sum(info['ops'].values())} builtin ops, {gpu}")
+        if args.qat:
+            path = os.path.join(out, "banet_qat_int8.tflite")
+            code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"))
+            if code:
+                print(f"error: QAT failed (exit {code}); see its output above", file=sys.stderr)
+                return 2
+            with open(path, "rb") as f:
+                content = f.read()
+            files["qat_int8"] = path
+            report["files"]["qat_int8"] = {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content),
+                                           "size_bytes": len(content)}
     except ExportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -1,0 +1,216 @@
+"""The same BANet graph in tf_keras, with the weights of a Keras 3 model.
+
+tensorflow-model-optimization (QAT) accepts only tf_keras models, so
+`to_tf_keras` rebuilds a model from `build_banet` (or one loaded from
+`.keras`) layer by layer in tf_keras: every stock layer from its own config,
+the four BANet layers from the tf_keras classes below, which run the very
+functions of `banet_tf.layers`. Nested models (the backbone) are inlined, so
+the result is one flat functional model, as tfmot needs, and every layer keeps
+its name. The weights are then copied layer by layer by name.
+
+Import this module only in a process meant for tf_keras (QAT runs in its
+own; see `banet_tf.deploy.qat`).
+"""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import tensorflow as tf
+import tf_keras
+
+from banet_tf import layers as banet_layers
+
+
+class ImagePreprocessing(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.ImagePreprocessing`."""
+
+    def __init__(self, mode="torch", **kwargs):
+        super().__init__(**kwargs)
+        self.mode = mode
+
+    def call(self, images):
+        return banet_layers.preprocess_images(images, self.mode, self.compute_dtype)
+
+    def get_config(self):
+        return {**super().get_config(), "mode": self.mode}
+
+
+class DepthToSpace(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.DepthToSpace`."""
+
+    def __init__(self, block_size, **kwargs):
+        super().__init__(**kwargs)
+        self.block_size = block_size
+
+    def call(self, inputs):
+        return inputs if self.block_size == 1 else tf.nn.depth_to_space(inputs, self.block_size)
+
+    def get_config(self):
+        return {**super().get_config(), "block_size": self.block_size}
+
+
+class AttentionFusion(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.AttentionFusion`."""
+
+    def call(self, inputs):
+        return banet_layers.fuse_attention(*inputs)
+
+
+class DirectionalAttention(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.DirectionalAttention`: the same n kernels and biases, in the same order.
+
+    The kernels live in attributes `kernel_1..kernel_n` (and `bias_1..`), so
+    that a QuantizeConfig can replace each with its fake-quantized value.
+    """
+
+    def __init__(self, direction, markov=False, kernel_size=9, **kwargs):
+        super().__init__(**kwargs)
+        self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
+
+    def build(self, input_shape):
+        n, k = int(input_shape[-1]), self.kernel_size
+        self.ranges = [banet_layers.attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
+        for i, (lo, hi) in enumerate(self.ranges, start=1):
+            setattr(self, f"kernel_{i}", self.add_weight(f"kernel_{i}", (k, k, hi - lo, 1)))
+        for i in range(1, n + 1):
+            setattr(self, f"bias_{i}", self.add_weight(f"bias_{i}", (1,), initializer="zeros"))
+        super().build(input_shape)
+
+    @property
+    def kernel_names(self):
+        return [f"kernel_{i}" for i in range(1, len(self.ranges) + 1)]
+
+    def call(self, inputs):
+        n = len(self.ranges)
+        kernels = [getattr(self, f"kernel_{i}") for i in range(1, n + 1)]
+        biases = [getattr(self, f"bias_{i}") for i in range(1, n + 1)]
+        return banet_layers.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
+
+    def get_config(self):
+        return {**super().get_config(), "direction": self.direction, "markov": self.markov,
+                "kernel_size": self.kernel_size}
+
+
+CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, AttentionFusion,
+                                                DirectionalAttention)}
+
+
+class TranslationError(ValueError):
+    """A layer of the Keras 3 model that has no tf_keras counterpart here."""
+
+
+def _layer_config(layer) -> tuple[type, dict]:
+    """The tf_keras class of a Keras 3 layer and the config arguments that class takes."""
+    name = type(layer).__name__
+    cls = CUSTOM_LAYERS.get(name) or getattr(tf_keras.layers, name, None)
+    if cls is None:
+        raise TranslationError(f"layer {layer.name!r} ({name}) has no tf_keras counterpart")
+    config = layer.get_config()
+    accepted = set(inspect.signature(cls.__init__).parameters) | {"name", "trainable"}
+    # Initializers, regularizers and constraints do not matter: the weights are copied.
+    skip = ("_initializer", "_regularizer", "_constraint")
+    kwargs = {k: v for k, v in config.items() if k in accepted and not k.endswith(skip) and k != "dtype"}
+    policy = layer.dtype_policy.name
+    if policy != "float32":
+        raise TranslationError(f"layer {layer.name!r} computes in {policy}: QAT needs a float32 model")
+    return cls, kwargs
+
+
+def _affine_weights(layer) -> tuple[np.ndarray, np.ndarray] | None:
+    """`(kernel, bias)` of the 1x1 (depthwise for BN) convolution that computes `layer` exactly, or None.
+
+    Inference-mode BatchNormalization is `x * gamma / sqrt(var + eps) + beta - mean * gamma / sqrt(var + eps)`;
+    `ImagePreprocessing` is a per-channel scale and shift, after a channel
+    permutation in caffe mode. Both are read off the layer itself.
+    """
+    import keras
+
+    if isinstance(layer, keras.layers.BatchNormalization):
+        weights = {w.path.split("/")[-1]: np.asarray(w.numpy(), np.float64) for w in layer.weights}
+        channels = weights["moving_mean"].shape[0]
+        scale = weights.get("gamma", np.ones(channels)) / np.sqrt(weights["moving_variance"] + layer.epsilon)
+        bias = weights.get("beta", np.zeros(channels)) - weights["moving_mean"] * scale
+        return scale.reshape(1, 1, channels, 1).astype(np.float32), bias.astype(np.float32)
+    if type(layer).__name__ == "ImagePreprocessing":
+        basis = np.concatenate([np.zeros((1, 3)), np.eye(3)]).reshape(1, 4, 1, 3).astype(np.float32)
+        out = np.asarray(banet_layers.preprocess_images(basis, layer.mode), np.float64).reshape(4, 3)
+        return (out[1:] - out[0]).astype(np.float32)[None, None], out[0].astype(np.float32)
+    return None
+
+
+def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
+    """A flat tf_keras model of the same graph as the Keras 3 functional `model`, with its weights.
+
+    Args:
+        model: A functional Keras 3 BANet model.
+        affine: Rewrite the per-pixel affine layers as 1x1 convolutions of
+            the same function: `ImagePreprocessing`, and every
+            BatchNormalization that no convolution precedes (BANet's
+            pre-activation BNs; a BN after a convolution stays, for tfmot to
+            fold). For QAT: int8 runtimes quantize a convolution's weights,
+            while a standalone BN would stay float between a dequantize and a
+            quantize. The BNs' statistics are frozen there, as they would be
+            in any short fine-tune.
+
+    Raises:
+        TranslationError: a layer without a tf_keras counterpart, a
+            non-float32 layer, or two layers of one name after inlining.
+    """
+    import keras
+
+    translated: dict[int, tuple] = {}  # id(Keras 3 layer) -> (Keras 3 layer, tf_keras layer, weights)
+    convolutions = (keras.layers.Conv2D, keras.layers.DepthwiseConv2D)
+
+    def after_convolution(layer):
+        node = layer._inbound_nodes[0]
+        return any(isinstance(t._keras_history[0], convolutions) for t in node.input_tensors)
+
+    def operation_fn(layer):
+        if isinstance(layer, keras.Model):
+            return lambda *args, **kwargs: layer._run_through_graph(args[0] if len(args) == 1 else list(args),
+                                                                     operation_fn)
+        if id(layer) not in translated:
+            rewrite = affine and not (isinstance(layer, keras.layers.BatchNormalization) and after_convolution(layer))
+            weights = _affine_weights(layer) if rewrite else None
+            if weights is not None:
+                # A per-channel scale is a 1x1 depthwise convolution; the preprocessing's 3x3 matrix a 1x1 one.
+                depthwise = isinstance(layer, keras.layers.BatchNormalization)
+                target = (tf_keras.layers.DepthwiseConv2D(1, name=layer.name) if depthwise
+                          else tf_keras.layers.Conv2D(weights[0].shape[-1], 1, name=layer.name))
+                weights = list(weights)
+            else:
+                cls, kwargs = _layer_config(layer)
+                target = cls(**kwargs)
+                if affine and isinstance(target, tf_keras.layers.BatchNormalization):
+                    target.trainable = False
+                weights = layer.get_weights()
+            translated[id(layer)] = (layer, target, weights)
+        target = translated[id(layer)][1]
+        # Keras 3 records its call defaults (mask=None, ...), which tf_keras layers may not take.
+        return lambda *args, **kwargs: target(*args, **{k: v for k, v in kwargs.items() if v is not None})
+
+    shape = tuple(model.input.shape[1:])
+    images = tf_keras.Input(shape, name=model.input.name if hasattr(model.input, "name") else "images")
+    outputs = model._run_through_graph(images, operation_fn)
+    result = tf_keras.Model(images, outputs, name=model.name)
+    names = [layer.name for layer in result.layers]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise TranslationError(f"{model.name}: layer names {duplicates} occur twice once the backbone is inlined")
+    for source, target, weights in translated.values():
+        if len(weights) != len(target.weights) or any(
+                tuple(w.shape) != tuple(v.shape) for w, v in zip(weights, target.weights)):
+            raise TranslationError(
+                f"layer {source.name!r}: weights {[w.shape for w in weights]} do not match the tf_keras layer's "
+                f"{[tuple(v.shape) for v in target.weights]}")
+        target.set_weights(weights)
+    return result
+
+
+def max_difference(model, tk_model, images: np.ndarray) -> float:
+    """Largest absolute difference of the two models' outputs on `images`."""
+    a = np.asarray(model(images, training=False))
+    b = np.asarray(tk_model(images, training=False))
+    return float(np.max(np.abs(a - b)))

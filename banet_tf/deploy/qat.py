@@ -1,0 +1,314 @@
+"""Quantization-aware fine-tuning with tensorflow-model-optimization, then an int8 `.tflite`.
+
+    python -m banet_tf.deploy.qat --run runs/kitti_full_mobilenet_v2 --steps 200 --out banet_qat_int8.tflite
+
+`deploy/export_tflite.py --qat` runs this module in its own process: tfmot
+works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
+for the whole process. The run's Keras 3 model is rebuilt in tf_keras
+(`banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
+default 8-bit scheme, and the model is fine-tuned for K steps on the run's
+own training pipeline and loss. It is then converted with builtin int8 ops
+only, taking uint8 RGB as the PTQ model does.
+
+The per-pixel affine layers (the input normalisation and the BNs that no
+convolution precedes) become 1x1 convolutions of the same function, so that
+they are quantized like any convolution rather than left float; BN
+statistics are frozen during the fine-tune. What is quantized mirrors the
+PTQ export: the backbone, the D2S modules, the
+attention and the softmax are int8; Eq. 3's product and sum, the sigmoid and
+the scaling to metres are left without fake-quantization, so the converter
+keeps them float and the depth is float32 metres, not 256 levels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+# tfmot imports tf_keras through tf.keras; make that explicit before TensorFlow loads.
+os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
+
+import numpy as np  # noqa: E402
+import tensorflow as tf  # noqa: E402
+import tensorflow_model_optimization as tfmot  # noqa: E402
+import tf_keras  # noqa: E402
+
+from banet_tf import fileio  # noqa: E402
+from banet_tf.deploy import legacy  # noqa: E402
+
+quantize = tfmot.quantization.keras
+MovingAverageQuantizer = quantize.quantizers.MovingAverageQuantizer
+LastValueQuantizer = quantize.quantizers.LastValueQuantizer
+
+# Layers left float (no fake-quantization): the converter keeps their ops in float32.
+FLOAT_LAYERS = ("depth_logits", "depth_normalized", "depth")
+
+
+class OutputQuantizeConfig(quantize.QuantizeConfig):
+    """No weights; the output is fake-quantized per tensor (moving-average range)."""
+
+    def get_weights_and_quantizers(self, layer):
+        return []
+
+    def get_activations_and_quantizers(self, layer):
+        return []
+
+    def set_quantize_weights(self, layer, quantize_weights):
+        pass
+
+    def set_quantize_activations(self, layer, quantize_activations):
+        pass
+
+    def get_output_quantizers(self, layer):
+        return [MovingAverageQuantizer(num_bits=8, per_axis=False, symmetric=False, narrow_range=False)]
+
+    def get_config(self):
+        return {}
+
+
+class NoQuantizeConfig(OutputQuantizeConfig):
+    """Nothing fake-quantized.
+
+    For the float tail this keeps the layer's ops float. For the layers whose
+    int8 kernels need the input's scale on their output anyway (depth-to-space,
+    average pooling, bilinear upsampling: each stays within its input's range),
+    the converter carries the input's quantization through, where an output
+    range of their own would cost a requantization of a full-resolution map.
+    """
+
+    def get_output_quantizers(self, layer):
+        return []
+
+
+class DirectionalAttentionQuantizeConfig(OutputQuantizeConfig):
+    """Each a_i's kernel fake-quantized symmetrically, as the converter quantizes the assembled kernel.
+
+    The converter quantizes a convolution's kernel per output channel, and
+    output channel i of the assembled kernel is exactly `a_i`'s kernel (plus
+    exact zeros), so one per-tensor range per kernel is the same scheme.
+    """
+
+    def get_weights_and_quantizers(self, layer):
+        return [(getattr(layer, name), LastValueQuantizer(num_bits=8, per_axis=False, symmetric=True,
+                                                          narrow_range=True))
+                for name in layer.kernel_names]
+
+    def set_quantize_weights(self, layer, quantize_weights):
+        for name, value in zip(layer.kernel_names, quantize_weights):
+            setattr(layer, name, value)
+
+
+SCALE_PRESERVING = (legacy.DepthToSpace, tf_keras.layers.AveragePooling2D, tf_keras.layers.UpSampling2D)
+
+
+def quantize_configs() -> dict:
+    """Custom objects for `quantize_scope`: the configs and the BANet layers."""
+    return {**legacy.CUSTOM_LAYERS, "OutputQuantizeConfig": OutputQuantizeConfig,
+            "NoQuantizeConfig": NoQuantizeConfig,
+            "DirectionalAttentionQuantizeConfig": DirectionalAttentionQuantizeConfig}
+
+
+def _config_for(layer):
+    """The QuantizeConfig of a layer that tfmot's default registry does not cover (None: tfmot's own)."""
+    if layer.name in FLOAT_LAYERS or isinstance(layer, SCALE_PRESERVING):
+        return NoQuantizeConfig()
+    if isinstance(layer, legacy.DirectionalAttention):
+        return DirectionalAttentionQuantizeConfig()
+    return None
+
+
+def quantize_model(tk_model: tf_keras.Model) -> tf_keras.Model:
+    """The tf_keras BANet with fake-quantization inserted (tfmot's default 8-bit scheme plus the configs above).
+
+    `tk_model` comes from `legacy.to_tf_keras(model, affine=True)`: its only
+    BatchNormalization layers follow convolutions, which tfmot folds.
+    """
+    def annotate(layer):
+        if isinstance(layer, tf_keras.layers.InputLayer):
+            return layer
+        config = _config_for(layer)
+        if config is None:
+            return quantize.quantize_annotate_layer(layer)
+        return quantize.quantize_annotate_layer(layer, quantize_config=config)
+
+    with quantize.quantize_scope(quantize_configs()):
+        annotated = tf_keras.models.clone_model(tk_model, clone_function=annotate)
+        annotated.set_weights(tk_model.get_weights())
+        return quantize.quantize_apply(annotated)
+
+
+def _activation_range_variables(qat_model) -> dict[str, list]:
+    """`{float layer name: [min, max variables]}` of every output/activation fake-quantizer, and the input's."""
+    found: dict[str, list] = {}
+    for layer in qat_model.layers:
+        inner = getattr(layer, "layer", None)
+        for variable in layer.weights:
+            short = variable.name.split("/")[-1].split(":")[0]
+            if type(layer).__name__ == "QuantizeLayer":  # the model input's fake-quantizer
+                key = "__input__"
+            elif inner is not None and (short.startswith(("output_", "post_activation_", "pre_activation_"))):
+                key = inner.name
+            else:
+                continue
+            if short.endswith(("_min", "_max")):
+                found.setdefault(key, []).append(variable)
+    return found
+
+
+def initialise_ranges(tk_model, qat_model, images) -> int:
+    """Sets each activation fake-quantizer's range to the float model's observed range on `images`.
+
+    tfmot starts every range at [-6, 6] and moves it by a 0.999 moving average,
+    so a short fine-tune would keep ranges far from the real ones (the depth
+    head's maps span other scales). Starting from the calibrated float ranges,
+    as post-training quantization does, fine-tuning only refines them.
+
+    Returns:
+        How many ranges were set.
+    """
+    variables = _activation_range_variables(qat_model)
+    names = [name for name in variables if name != "__input__"]
+    probe = tf_keras.Model(tk_model.input, [tk_model.get_layer(name).output for name in names])
+
+    @tf.function
+    def ranges(x):
+        outputs = probe(x, training=False)
+        outputs = outputs if isinstance(outputs, (list, tuple)) else [outputs]
+        return tf.stack([tf.reduce_min(o) for o in outputs]), tf.stack([tf.reduce_max(o) for o in outputs])
+
+    low, high = None, None
+    for image in images:
+        lo, hi = (t.numpy() for t in ranges(tf.constant(image)))
+        low = lo if low is None else np.minimum(low, lo)
+        high = hi if high is None else np.maximum(high, hi)
+    if low is None:
+        raise ValueError("no calibration images to initialise the quantization ranges")
+    bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0))))
+    bounds["__input__"] = (0.0, 255.0)
+    for name, pair in variables.items():
+        lo, hi = bounds[name]
+        for variable in pair:
+            variable.assign(tf.fill(variable.shape, lo if variable.name.split(":")[0].endswith("_min") else hi))
+    return len(variables)
+
+
+def convert_qat(qat_model, input_size) -> bytes:
+    """The fine-tuned model as an int8 `.tflite`: uint8 RGB in, float32 metres out, builtin ops only."""
+    from banet_tf.deploy.export import ExportError, _checked
+
+    h, w = input_size
+    function = tf.function(lambda images: qat_model(images, training=False))
+    concrete = function.get_concrete_function(tf.TensorSpec((1, h, w, 3), tf.float32, name="images"))
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete], qat_model)
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    # The fake-quant ranges of the QAT graph are the quantization; the input range is [0, 255] at scale 1.
+    converter.inference_input_type = tf.uint8
+    try:
+        content = converter.convert()
+    except Exception as error:  # the converter raises ConverterError and plain exceptions alike
+        raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
+    return _checked(content, "qat_int8")
+
+
+def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10) -> list[float]:
+    """K steps of Adam on the fake-quantized model; returns the loss of each step. Stops on a NaN loss."""
+    optimizer = tf_keras.optimizers.Adam(learning_rate)
+
+    @tf.function
+    def step(images, depth, mask):
+        with tf.GradientTape() as tape:
+            loss = loss_fn(qat_model(images, training=True), depth, mask)
+        grads = tape.gradient(loss, qat_model.trainable_variables)
+        optimizer.apply_gradients(zip(grads, qat_model.trainable_variables))
+        return loss
+
+    losses, start = [], time.perf_counter()
+    for n, batch in enumerate(dataset.take(steps), start=1):
+        losses.append(float(step(batch["image"], batch["depth"], batch["mask"])))
+        if not np.isfinite(losses[-1]):
+            raise FloatingPointError(f"QAT step {n}: the loss is {losses[-1]}")
+        if n % log_every == 0 or n == steps:
+            rate = n / (time.perf_counter() - start)
+            print(f"  qat step {n}/{steps}: loss {np.mean(losses[-log_every:]):.4f} ({rate:.2f} steps/s)", flush=True)
+    return losses
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m banet_tf.deploy.qat", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--model", required=True, help="the trained .keras model")
+    parser.add_argument("--data", required=True, help="the run's data config as JSON (config.json's \"data\")")
+    parser.add_argument("--split", required=True, help="split to fine-tune and calibrate on (the run's training split)")
+    parser.add_argument("--out", required=True, help="the .tflite to write (atomically)")
+    parser.add_argument("--report", help="also write the step losses and timings here as JSON")
+    parser.add_argument("--loss", choices=("silog", "l1"), default="silog", help="training loss (the run's)")
+    parser.add_argument("--variance-focus", type=float, default=0.85, help="SILog's lambda (the run's)")
+    parser.add_argument("--steps", type=int, default=100, help="fine-tuning steps K (default 100)")
+    parser.add_argument("--batch-size", type=int, default=4, help="fine-tuning batch size (default 4)")
+    parser.add_argument("--learning-rate", type=float, default=1e-5, help="Adam's learning rate (default 1e-5)")
+    parser.add_argument("--calibration-samples", type=int, default=16,
+                        help="images whose float ranges start the fake-quantizers (default 16)")
+    args = parser.parse_args(argv)
+    for name in ("steps", "batch_size", "calibration_samples"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not args.learning_rate > 0:
+        parser.error(f"--learning-rate must be > 0, got {args.learning_rate}")
+    if not os.path.isfile(args.model):
+        parser.error(f"model file not found: {args.model}")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from banet_tf.config import DataConfig, from_dict
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.export import ExportError, input_size_of
+    from banet_tf.losses import get_loss
+    from banet_tf.models.estimator import load_model
+
+    data = from_dict(DataConfig, json.loads(args.data))
+    model = load_model(args.model)
+    input_size = input_size_of(model)
+    tk_model = legacy.to_tf_keras(model, affine=True)
+    index = index_dataset(data, args.split, progress=False)
+    calibration = [np.asarray(b["image"], np.float32)
+                   for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
+    gap = legacy.max_difference(model, tk_model, calibration[0])
+    print(f"tf_keras rebuild of {model.name}: {len(tk_model.layers)} layers, max |depth difference| "
+          f"{gap:.2e} m against Keras 3", flush=True)
+    del model
+    qat_model = quantize_model(tk_model)
+    count = initialise_ranges(tk_model, qat_model, calibration)
+    print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
+    dataset = build_dataset(index, data, "train", args.batch_size, repeat=None)
+    start = time.perf_counter()
+    try:
+        losses = fine_tune(qat_model, dataset, get_loss(args.loss, args.variance_focus), args.steps,
+                           args.learning_rate)
+    except FloatingPointError as error:
+        print(f"error: {error}; nothing written", file=sys.stderr)
+        return 3
+    train_s = time.perf_counter() - start
+    print("converting to int8 ...", flush=True)
+    try:
+        content = convert_qat(qat_model, input_size)
+    except ExportError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    fileio.write_bytes(args.out, content)
+    print(f"wrote {args.out} ({len(content) / 1e6:.2f} MB)")
+    if args.report:
+        fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
+                                        "batch_size": args.batch_size, "learning_rate": args.learning_rate,
+                                        "keras3_tf_keras_max_diff_m": gap, "losses": losses,
+                                        "train_s": round(train_s, 1), "ranges_initialised": count})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
