@@ -37,7 +37,8 @@ def trained_run(tmp_path_factory):
 def exported(trained_run):
     result = subprocess.run(
         [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8",
-         "--calibration-samples", "8"], capture_output=True, text=True, timeout=900, cwd=ROOT)
+         "--calibration-samples", "8", "--qat", "--qat-steps", "4", "--qat-batch-size", "2"],
+        capture_output=True, text=True, timeout=1200, cwd=ROOT)
     return trained_run / "export", result
 
 
@@ -60,10 +61,32 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert len(np.unique(DepthModel(str(folder / "banet_int8.tflite")).predict(network_input))) > 256
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
-    assert set(parity["rows"]) == {"keras", "float32", "int8"}
+    assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}
     assert parity["rows"]["int8"]["latency_ms"] > 0 and "| int8 |" in (folder / "parity.md").read_text()
     # The exit status is the threshold check.
     assert (result.returncode == 1) == bool(parity["breaches"])
+
+
+@pytest.mark.slow
+def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(exported):
+    folder, result = exported
+    assert result.returncode in (0, 1), result.stderr[-3000:]
+    info = json.loads((folder / "export.json").read_text())["files"]["qat_int8"]
+    assert not info["flex_ops"] and not info["dynamic_tensors"]
+    assert info["input"] == {"shape": [1, 96, 320, 3], "dtype": "uint8"} and info["output"]["dtype"] == "float32"
+    # Integer throughout but the float tail: no float islands between dequantize/quantize pairs.
+    assert info["ops"].get("DEQUANTIZE", 0) <= 2 and info["ops"]["CONV_2D"] >= 50
+    assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
+    qat = json.loads((folder / "qat.json").read_text())
+    assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
+    # The tf_keras rebuild computes the Keras 3 model's function (float32 rounding apart).
+    assert qat["keras3_tf_keras_max_diff_m"] < 80.0 * 1e-5
+    # Fine-tuning moves this briefly trained model, in either direction (the report gates |delta|);
+    # what must hold is that the QAT model is no worse than float beyond the thresholds.
+    row = json.loads((folder / "parity.json").read_text())["rows"]["qat_int8"]
+    split = next(name for name in row["delta"] if name != "middlebury")
+    delta = row["delta"][split]
+    assert delta["absrel"] <= 1.0 and delta["d25"] >= -1.0 and delta["silog"] <= 1.0, delta
 
 
 @pytest.mark.slow

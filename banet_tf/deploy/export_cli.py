@@ -48,7 +48,7 @@ def parse_args(argv=None):
                         help="also quantization-aware fine-tuning (tfmot, in its own process) and its int8 export")
     parser.add_argument("--qat-steps", type=int, default=100, help="QAT fine-tuning steps K (default 100)")
     parser.add_argument("--qat-batch-size", type=int, default=4, help="QAT batch size (default 4)")
-    parser.add_argument("--qat-learning-rate", type=float, default=1e-5, help="QAT Adam learning rate (default 1e-5)")
+    parser.add_argument("--qat-learning-rate", type=float, default=3e-6, help="QAT Adam learning rate (default 3e-6)")
     parser.add_argument("--parity-samples", type=int, default=None,
                         help="score the first N samples of the split only (default: all)")
     parser.add_argument("--max-absrel-delta", type=float, default=1.0,

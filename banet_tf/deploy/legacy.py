@@ -112,6 +112,9 @@ def _layer_config(layer) -> tuple[type, dict]:
     # Initializers, regularizers and constraints do not matter: the weights are copied.
     skip = ("_initializer", "_regularizer", "_constraint")
     kwargs = {k: v for k, v in config.items() if k in accepted and not k.endswith(skip) and k != "dtype"}
+    if cls is tf_keras.layers.BatchNormalization:
+        # The op Keras 3 runs (tf.nn.batch_normalization), not the fused kernel: the same rounding.
+        kwargs["fused"] = False
     policy = layer.dtype_policy.name
     if policy != "float32":
         raise TranslationError(f"layer {layer.name!r} computes in {policy}: QAT needs a float32 model")

@@ -29,6 +29,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python deploy/pipeline.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="export and run this finished run folder instead of training a new one")
     parser.add_argument("--runs", default="runs", help="folder of run folders (default runs)")
+    parser.add_argument("--qat", action="store_true",
+                        help="also quantization-aware fine-tuning and its int8 model in the export (about 5 more "
+                             "minutes on 2 cores)")
     args = parser.parse_args(argv)
 
     if args.run is None:
@@ -40,7 +43,8 @@ def main(argv=None) -> int:
         run = latest_run(args.runs)
     else:
         run = args.run
-    export_code = _stage("2/3 export and parity", [os.path.join(ROOT, "deploy", "export_tflite.py"), "--run", run])
+    export_code = _stage("2/3 export and parity", [os.path.join(ROOT, "deploy", "export_tflite.py"), "--run", run,
+                                                   *(["--qat"] if args.qat else [])])
     if export_code not in (0, 1):
         return export_code
 

@@ -248,7 +248,7 @@ def parse_args(argv=None):
     parser.add_argument("--variance-focus", type=float, default=0.85, help="SILog's lambda (the run's)")
     parser.add_argument("--steps", type=int, default=100, help="fine-tuning steps K (default 100)")
     parser.add_argument("--batch-size", type=int, default=4, help="fine-tuning batch size (default 4)")
-    parser.add_argument("--learning-rate", type=float, default=1e-5, help="Adam's learning rate (default 1e-5)")
+    parser.add_argument("--learning-rate", type=float, default=3e-6, help="Adam's learning rate (default 3e-6)")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
     args = parser.parse_args(argv)
