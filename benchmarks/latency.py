@@ -1,0 +1,123 @@
+"""LiteRT latency of every BANet variant, float32 and int8, against the compute floor of its MACs.
+
+    python benchmarks/latency.py                                   # mobilenet_v2 at 192x608
+    python benchmarks/latency.py --backbone densenet161 --input-size 384x512 --variants full vanilla
+
+For each variant: build it (random weights: latency does not depend on their
+values), export the SavedModel, convert float32 and int8 with the project's
+export code (builtin ops only; int8 calibrated on a few random frames), then
+time `invoke` under LiteRT: warm-up, median of `--runs` (at least 50) runs,
+`--threads` threads. Prints a table with MACs, latencies, MAC throughput
+relative to vanilla int8 and the int8/float32 ratio, and writes it as JSON.
+A benchmark, not a test: nothing is asserted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from banet_tf import fileio  # noqa: E402
+from banet_tf.config import BACKBONES, VARIANTS, parse_input_size  # noqa: E402
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--backbone", default="mobilenet_v2", choices=BACKBONES, help="default mobilenet_v2")
+    parser.add_argument("--input-size", default="192x608", help="HxW, multiples of 32 (default 192x608)")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
+                        help="variants to time (default all six; vanilla is always included as the reference)")
+    parser.add_argument("--runs", type=int, default=50, help="timed invocations per model (default 50, min 50)")
+    parser.add_argument("--threads", type=int, default=2, help="LiteRT threads (default 2)")
+    parser.add_argument("--calibration-samples", type=int, default=4, help="random frames for int8 (default 4)")
+    parser.add_argument("--out", help="JSON result (default runs/bench/latency_<backbone>_<HxW>.json)")
+    args = parser.parse_args(argv)
+    try:
+        args.input_size = parse_input_size(args.input_size)
+    except ValueError as error:
+        parser.error(str(error))
+    if args.runs < 50:
+        parser.error(f"--runs must be at least 50, got {args.runs}")
+    if args.threads < 1 or args.calibration_samples < 1:
+        parser.error("--threads and --calibration-samples must be >= 1")
+    if "vanilla" not in args.variants:
+        args.variants = ["vanilla", *args.variants]
+    h, w = args.input_size
+    args.out = args.out or os.path.join("runs", "bench", f"latency_{args.backbone}_{h}x{w}.json")
+    return args
+
+
+def time_variant(variant: str, args, workdir: str) -> dict:
+    from banet_tf.deploy.export import convert, export_saved_model
+    from banet_tf.models.estimator import build_banet
+    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.summary import summarize
+
+    model = build_banet(variant, args.backbone, args.input_size)
+    macs = summarize(model)["macs"]["total"]
+    saved = export_saved_model(model, os.path.join(workdir, variant, "saved_model"))
+    rng = np.random.default_rng(0)
+    frames = [rng.uniform(0, 255, (1, *args.input_size, 3)).astype(np.float32)
+              for _ in range(args.calibration_samples)]
+    row = {"variant": variant, "macs": int(macs)}
+    float_content = None
+    for fmt in ("float32", "int8"):
+        start = time.perf_counter()
+        content = convert(saved, fmt, (lambda: iter(frames)) if fmt == "int8" else None, float_content=float_content)
+        float_content = float_content or content
+        path = os.path.join(workdir, variant, f"{fmt}.tflite")
+        fileio.write_bytes(path, content)
+        runtime = DepthModel(path, threads=args.threads)
+        timing = runtime.benchmark(args.runs, warmup=5)
+        row[fmt] = {"median_ms": round(timing["median_ms"], 2), "p90_ms": round(timing["p90_ms"], 2),
+                    "ops": len(runtime.op_names()), "size_mb": round(len(content) / 1e6, 2),
+                    "convert_s": round(time.perf_counter() - start, 1)}
+        print(f"  {variant} {fmt}: {timing['median_ms']:.1f} ms median of {args.runs} "
+              f"({row[fmt]['ops']} ops)", flush=True)
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    vanilla = next(r for r in rows if r["variant"] == "vanilla")
+    reference = vanilla["macs"] / vanilla["int8"]["median_ms"]
+    lines = ["| variant | G MACs | float32 ms | int8 ms | int8 / float32 | int8 MAC throughput vs vanilla | "
+             "floor (MACs vs vanilla) |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        throughput = r["macs"] / r["int8"]["median_ms"] / reference
+        r["int8_over_float32"] = round(r["int8"]["median_ms"] / r["float32"]["median_ms"], 3)
+        r["int8_throughput_vs_vanilla"] = round(throughput, 3)
+        r["macs_vs_vanilla"] = round(r["macs"] / vanilla["macs"], 3)
+        lines.append(f"| {r['variant']} | {r['macs'] / 1e9:.2f} | {r['float32']['median_ms']:.1f} | "
+                     f"{r['int8']['median_ms']:.1f} | {r['int8_over_float32']:.2f} | {throughput:.0%} | "
+                     f"{r['macs_vs_vanilla']:.2f}x |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    h, w = args.input_size
+    print(f"{args.backbone} at {h}x{w}, {args.threads} threads, median of {args.runs} runs", flush=True)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="banet_latency_") as workdir:
+        for variant in args.variants:
+            rows.append(time_variant(variant, args, workdir))
+    markdown = table(rows)
+    print(markdown)
+    fileio.write_json(args.out, {"backbone": args.backbone, "input_size": [h, w], "threads": args.threads,
+                                 "runs": args.runs, "rows": rows, "table": markdown, "cpus": os.cpu_count(),
+                                 "machine": platform.processor() or platform.machine()})
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
