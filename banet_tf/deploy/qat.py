@@ -1,6 +1,9 @@
 """Quantization-aware fine-tuning with tensorflow-model-optimization, then an int8 `.tflite`.
 
-    python -m banet_tf.deploy.qat --run runs/kitti_full_mobilenet_v2 --steps 200 --out banet_qat_int8.tflite
+    python deploy/export_tflite.py --qat --qat-steps 100     # the usual way: the export runs this module
+
+    python -m banet_tf.deploy.qat --model runs/r/best.keras --data "$(jq -c .data runs/r/config.json)" \
+        --split train --steps 100 --out banet_qat_int8.tflite
 
 `deploy/export_tflite.py --qat` runs this module in its own process: tfmot
 works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
@@ -259,6 +262,12 @@ def parse_args(argv=None):
         parser.error(f"--learning-rate must be > 0, got {args.learning_rate}")
     if not os.path.isfile(args.model):
         parser.error(f"model file not found: {args.model}")
+    try:
+        args.data = json.loads(args.data)
+    except json.JSONDecodeError as error:
+        parser.error(f"--data is not JSON ({error}): {args.data[:200]!r}")
+    if not isinstance(args.data, dict):
+        parser.error(f"--data must be a JSON object of DataConfig fields, got {type(args.data).__name__}")
     return args
 
 
@@ -271,7 +280,7 @@ def main(argv=None) -> int:
     from banet_tf.losses import get_loss
     from banet_tf.models.estimator import load_model
 
-    data = from_dict(DataConfig, json.loads(args.data))
+    data = from_dict(DataConfig, args.data)
     model = load_model(args.model)
     input_size = input_size_of(model)
     tk_model = legacy.to_tf_keras(model, affine=True)
@@ -294,7 +303,7 @@ def main(argv=None) -> int:
         print(f"error: {error}; nothing written", file=sys.stderr)
         return 3
     train_s = time.perf_counter() - start
-    print("converting to int8 ...", flush=True)
+    print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
     try:
         content = convert_qat(qat_model, input_size)
     except ExportError as error:
