@@ -251,3 +251,21 @@ def test_kitti_submission_zip_without_tensorflow(exported, trained_run, tmp_path
                              script=os.path.join(ROOT, "deploy", "kitti_submission.py"))
     assert code == 2 and "test_depth_prediction_anonymous" in result.stderr
     assert not (tmp_path / "none.zip").exists()
+
+
+def test_breaches_are_two_sided_and_say_which_way():
+    from banet_tf.deploy.export_cli import breaches
+
+    def row(absrel, d25, silog):
+        return {"delta": {"val": {"absrel": absrel, "d25": d25, "silog": silog}}}
+
+    limits = {"absrel": 1.0, "d25": 1.0, "silog": 1.0}
+    rows = {"keras": row(0, 0, 0), "int8": row(0.5, -0.5, 0.9), "qat_int8": row(-1.9, 5.3, -1.9)}
+    found = breaches(rows, limits)
+    assert found == ["qat_int8 on val: |delta AbsRel| 1.90 > 1.0 (better than float)",
+                     "qat_int8 on val: |delta d25| 5.30 > 1.0 (better than float)"]
+    rows["int8"] = row(1.2, -1.5, 1.1)
+    assert breaches(rows, limits, gated=["val"])[:3] == [
+        "int8 on val: |delta AbsRel| 1.20 > 1.0", "int8 on val: |delta d25| 1.50 > 1.0",
+        "int8 on val: delta SILog +1.10 > +1.0"]
+    assert breaches(rows, limits, gated=["middlebury"]) == []

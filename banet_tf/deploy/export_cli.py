@@ -172,7 +172,12 @@ def parity_rows(rows: dict, reference: str = "keras") -> dict:
 
 
 def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
-    """Each threshold a quantized model breaks, as a sentence (on the evaluation sets in `gated`, default all)."""
+    """Each threshold a quantized model breaks, as a sentence (on the evaluation sets in `gated`, default all).
+
+    The AbsRel and d25 limits are two-sided, as parity is: a quantized model
+    that scores better than float beyond them also differs from it (usually
+    QAT, whose fine-tuning moves the weights). The sentence says which way.
+    """
     found = []
     for label, row in rows.items():
         if label not in QUANTIZED:
@@ -180,10 +185,16 @@ def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
         for data_name, delta in row["delta"].items():
             if gated is not None and data_name not in gated:
                 continue
+
+            def direction(better):
+                return " (better than float)" if better else ""
+
             if abs(delta["absrel"]) > limits["absrel"]:
-                found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}")
+                found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}"
+                             + direction(delta["absrel"] < 0))
             if abs(delta["d25"]) > limits["d25"]:
-                found.append(f"{label} on {data_name}: |delta d25| {abs(delta['d25']):.2f} > {limits['d25']}")
+                found.append(f"{label} on {data_name}: |delta d25| {abs(delta['d25']):.2f} > {limits['d25']}"
+                             + direction(delta["d25"] > 0))
             if delta["silog"] > limits["silog"]:
                 found.append(f"{label} on {data_name}: delta SILog {delta['silog']:+.2f} > +{limits['silog']}")
     return found
