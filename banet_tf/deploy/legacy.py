@@ -195,7 +195,7 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
         return lambda *args, **kwargs: target(*args, **{k: v for k, v in kwargs.items() if v is not None})
 
     shape = tuple(model.input.shape[1:])
-    images = tf_keras.Input(shape, name=model.input.name if hasattr(model.input, "name") else "images")
+    images = tf_keras.Input(shape, name=model.input.name)
     outputs = model._run_through_graph(images, operation_fn)
     result = tf_keras.Model(images, outputs, name=model.name)
     names = [layer.name for layer in result.layers]

@@ -152,7 +152,7 @@ def _activation_range_variables(qat_model) -> dict[str, list]:
             short = variable.name.split("/")[-1].split(":")[0]
             if type(layer).__name__ == "QuantizeLayer":  # the model input's fake-quantizer
                 key = "__input__"
-            elif inner is not None and (short.startswith(("output_", "post_activation_", "pre_activation_"))):
+            elif inner is not None and short.startswith(("output_", "post_activation_", "pre_activation_")):
                 key = inner.name
             else:
                 continue
