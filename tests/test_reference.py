@@ -20,8 +20,11 @@ STRIDES = (2, 4, 8, 16, 32)
 N = len(STRIDES)
 
 
-def batch_norm(x, layer):
+def batch_norm(x, layer, channel=None):
+    """BN with `layer`'s statistics; `channel`: the one channel of a packed BN that applies to `x`."""
     gamma, beta, mean, variance = layer.get_weights()
+    if channel is not None:
+        gamma, beta, mean, variance = (p[channel:channel + 1] for p in (gamma, beta, mean, variance))
     return (x - mean) / np.sqrt(variance + layer.epsilon) * gamma + beta
 
 
@@ -64,20 +67,25 @@ def upsample_bilinear(x, factor):
     return along(along(x, 1), 2)
 
 
-def d2s_module(head, stage, stride, name, context, output_activation):
-    """D(s) of Fig. 2: BN, ReLU, 1x1 conv to stride^2 channels, depth-to-space, + context, (BN, ReLU)."""
-    x = relu(batch_norm(stage, head.get_layer(f"{name}_bn")))
-    local_map = depth_to_space(conv_same(x, head.get_layer(f"{name}_conv").get_weights()[0]), stride)
+def d2s_module(head, stage, stride, role, i, context, output_activation):
+    """D(s_i) of Fig. 2 for stage i (0-based) of `role`: BN, ReLU, 1x1 conv to stride^2 channels,
+    depth-to-space, + context, (BN, ReLU). Map i's weights are read out of the role's packed layers."""
+    name = f"d2s_{role}"
+    x = relu(batch_norm(stage, head.get_layer(f"{name}_{i + 1}_bn")))
+    local_map = depth_to_space(conv_same(x, head.get_layer(f"{name}_{i + 1}_conv").get_weights()[0]), stride)
     if context == "global":
         batch, h, w, _ = local_map.shape
         pooled = local_map.reshape(batch, h // 32, 32, w // 32, 32).mean(axis=(2, 4))
-        kernel, bias = head.get_layer(f"{name}_context_fc").get_weights()
+        kernel, bias = head.get_layer(f"{name}_context_fc").get_weights()  # all N FCs, depthwise
+        cells = pooled[0].size
+        kernel, bias = kernel[:, :, i, :].reshape(cells, cells), bias[i * cells:(i + 1) * cells]
         cells = relu(pooled.reshape(batch, -1) @ kernel + bias).reshape(batch, h // 32, w // 32, 1)
         context_map = upsample_bilinear(cells, 32)
     else:
-        context_map = conv_same(local_map, *head.get_layer(f"{name}_context_conv").get_weights())
+        layer = head.get_layer(f"{name}_context_conv")  # the role's N 9x9s, conv i on map i
+        context_map = conv_same(local_map, np.asarray(layer.kernels[i]), np.asarray(layer.biases[i]))
     x = local_map + context_map
-    return relu(batch_norm(x, head.get_layer(f"{name}_out_bn"))) if output_activation else x
+    return relu(batch_norm(x, head.get_layer(f"{name}_out_bn"), channel=i)) if output_activation else x
 
 
 def reference_head(head, stages, variant):
@@ -91,8 +99,8 @@ def reference_head(head, stages, variant):
                   "local": ("forward", "backward"), "forward": ("forward",), "backward": ("backward",)}[variant]
     out, parts = {}, []
     for direction in directions:
-        maps = [d2s_module(head, s, b, f"d2s_{direction}_{i}", context, True)
-                for i, (s, b) in enumerate(zip(stages, STRIDES), start=1)]
+        maps = [d2s_module(head, s, b, direction, i, context, True)
+                for i, (s, b) in enumerate(zip(stages, STRIDES))]
         layer = head.get_layer(f"{direction}_attention")
         kernels = [np.asarray(k) for k in layer.kernels]
         biases = [np.asarray(b) for b in layer.biases]
@@ -102,8 +110,8 @@ def reference_head(head, stages, variant):
             attention.append(conv_same(np.concatenate(maps[lo:hi], axis=-1), kernels[i], biases[i]))
         out[f"{direction}_attention"] = np.concatenate(attention, axis=-1)
         parts.append(out[f"{direction}_attention"])
-    features = np.concatenate([d2s_module(head, s, b, f"d2s_feature_{i}", context, False)
-                               for i, (s, b) in enumerate(zip(stages, STRIDES), start=1)], axis=-1)
+    features = np.concatenate([d2s_module(head, s, b, "feature", i, context, False)
+                               for i, (s, b) in enumerate(zip(stages, STRIDES))], axis=-1)
     logits = conv_same(np.concatenate(parts, axis=-1), *head.get_layer("attention_logits").get_weights())
     weights = np.exp(logits - logits.max(-1, keepdims=True))
     weights /= weights.sum(-1, keepdims=True)  # Eq. 2's softmax over the N stages

@@ -6,13 +6,15 @@ import numpy as np
 import pytest
 
 from banet_tf import VARIANTS, build_banet, load_model
-from banet_tf.layers import AttentionFusion, DepthToSpace, ImagePreprocessing
+from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing, MapwiseConvolution
 from conftest import random_images
 
 
 @pytest.mark.parametrize(
     "layer",
-    [ImagePreprocessing(mode="caffe", name="pre"), DepthToSpace(4, name="d2s"), AttentionFusion(name="fusion")],
+    [ImagePreprocessing(mode="caffe", name="pre"), DepthToSpace(4, name="d2s"), AttentionFusion(name="fusion"),
+     DirectionalAttention("backward", markov=True, kernel_size=5, name="attention"),
+     MapwiseConvolution(7, name="context")],
     ids=lambda layer: type(layer).__name__,
 )
 def test_layer_config_round_trip(layer):

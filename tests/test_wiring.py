@@ -133,3 +133,41 @@ def test_directional_attention_is_the_papers_separate_convolutions(direction, ma
     # The paper's parameters, no more: 81 weights per visible map and one bias per a_i.
     visible = sum(hi - lo for lo, hi in (attention_inputs(N, i, direction, markov) for i in range(N)))
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == 81 * visible + N
+
+
+@pytest.mark.parametrize("size,kernel,channels,block", [
+    ((24, 40), 9, (5, 5), 2),   # the attention's shape
+    ((16, 24), 3, (10, 5), 2),  # a kernel smaller than two blocks
+    ((16, 24), 9, (2, 3), 4),
+    ((8, 12), 5, (1, 1), 2),
+    ((7, 9), 9, (5, 5), 2),     # odd sides: the plain convolution
+])
+def test_convolution_on_space_to_depth_blocks_is_the_plain_convolution(size, kernel, channels, block, rng):
+    import tensorflow as tf
+
+    from banet_tf.layers import conv_same_on_blocks
+
+    x = rng.normal(size=(2, *size, channels[0])).astype("float32")
+    weights = rng.normal(size=(kernel, kernel, *channels)).astype("float32")
+    bias = rng.normal(size=(channels[1],)).astype("float32")
+    expected = np.asarray(tf.nn.conv2d(x, weights, 1, "SAME") + bias)
+    got = np.asarray(conv_same_on_blocks(tf.constant(x), tf.constant(weights), tf.constant(bias), block))
+    # Float32 sums of up to 405 products of unit normals, in another order.
+    np.testing.assert_allclose(got, expected, atol=5e-5, rtol=1e-5)
+
+
+def test_mapwise_convolution_is_one_convolution_per_map(rng):
+    import tensorflow as tf
+
+    from banet_tf.layers import MapwiseConvolution
+
+    layer = MapwiseConvolution(9)
+    maps = rng.normal(size=(2, 24, 40, N)).astype("float32")
+    layer.build(maps.shape)
+    for bias in layer.biases:
+        bias.assign(rng.normal(size=(1,)).astype("float32"))
+    out = np.asarray(layer(maps))
+    for i in range(N):
+        expected = tf.nn.conv2d(maps[..., i:i + 1], layer.kernels[i], 1, "SAME") + layer.biases[i]
+        np.testing.assert_allclose(out[..., i], np.asarray(expected)[..., 0], rtol=1e-5, atol=1e-5)
+    assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)

@@ -69,9 +69,12 @@ class DirectionalAttention(tf_keras.layers.Layer):
         super().__init__(**kwargs)
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
 
+    def input_ranges(self, n: int) -> list[tuple[int, int]]:
+        return [banet_layers.attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
+
     def build(self, input_shape):
         n, k = int(input_shape[-1]), self.kernel_size
-        self.ranges = [banet_layers.attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
+        self.ranges = self.input_ranges(n)
         for i, (lo, hi) in enumerate(self.ranges, start=1):
             setattr(self, f"kernel_{i}", self.add_weight(f"kernel_{i}", (k, k, hi - lo, 1)))
         for i in range(1, n + 1):
@@ -93,8 +96,23 @@ class DirectionalAttention(tf_keras.layers.Layer):
                 "kernel_size": self.kernel_size}
 
 
+class MapwiseConvolution(DirectionalAttention):
+    """tf_keras twin of `banet_tf.layers.MapwiseConvolution`: kernel i sees map i only."""
+
+    def __init__(self, kernel_size=9, **kwargs):
+        super().__init__("forward", markov=False, kernel_size=kernel_size, **kwargs)
+
+    def input_ranges(self, n: int) -> list[tuple[int, int]]:
+        return [(i, i + 1) for i in range(n)]
+
+    def get_config(self):
+        config = super().get_config()
+        del config["direction"], config["markov"]
+        return config
+
+
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, AttentionFusion,
-                                                DirectionalAttention)}
+                                                DirectionalAttention, MapwiseConvolution)}
 
 
 class TranslationError(ValueError):

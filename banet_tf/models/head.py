@@ -7,10 +7,8 @@ back from a model (see `banet_tf.models.estimator.expose_intermediates`):
 =====================  ===========================================  ==========
 layer name             paper symbol                                  shape
 =====================  ===========================================  ==========
-`d2s_feature_{i}`      f_i = D^F_i(s_i)                              H x W x 1
-`d2s_forward_{i}`      s^f_i = D^f_i(s_i)                            H x W x 1
-`d2s_backward_{i}`     s^b_i = D^b_i(s_i)                            H x W x 1
-`d2s_forward_maps`     s^f_1 (+) ... (+) s^f_N                        H x W x N
+`d2s_forward_maps`     s^f_1 (+) ... (+) s^f_N, s^f_i = D^f_i(s_i)    H x W x N
+`d2s_backward_maps`    s^b_1 (+) ... (+) s^b_N                        H x W x N
 `forward_attention`    G^f = a^f_1 (+) ... (+) a^f_N, each a^f_i a     H x W x N
                        9x9 conv over s^f_1..s^f_i (one layer,
                        `DirectionalAttention`)
@@ -18,11 +16,16 @@ layer name             paper symbol                                  shape
                        s^b_i..s^b_N
 `attention_logits`     G(G^f (+) G^b), 3x3 conv                       H x W x N
 `attention`            A = softmax over the N channels                H x W x N
-`features`             F = f_1 (+) ... (+) f_N                        H x W x N
+`features`             F = f_1 (+) ... (+) f_N, f_i = D^F_i(s_i)      H x W x N
 `depth_logits`         D_u = sum_i A_i * f_i                          H x W x 1
 =====================  ===========================================  ==========
 
-(+) is channel concatenation and i runs over the N = 5 stages.
+(+) is channel concatenation and i runs over the N = 5 stages. Each role's N
+D2S modules are built packed (`d2s_maps`): per stage only the BN, ReLU, 1x1
+conv and depth-to-space; the context, the addition and the last BN + ReLU run
+once on the N maps together, each map with its own weights. A head of a few
+dozen ops runs far faster under LiteRT than one of 15 separate
+full-resolution branches, and computes the same function.
 
 Reference: Aich et al., "Bidirectional Attention Network for Monocular Depth
 Estimation", Section III-A, Eq. 1-3 and Fig. 2.
@@ -33,7 +36,7 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention
+from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, MapwiseConvolution
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -65,67 +68,87 @@ def _directions(variant):
     }[variant]
 
 
-def global_context(local_map, name):
-    """The global-context branch of a D2S module: pool, FC, upsample.
+def global_context(local_maps, name):
+    """The global-context branch of the D2S modules, for N packed maps: pool, FC, upsample.
 
-    Average-pools 32x32 windows of the single-channel map, mixes all
-    `n = H/32 * W/32` cells with one fully connected layer (n -> n, ReLU),
-    and upsamples bilinearly back to H x W. Its parameter count therefore
+    Each map is average-pooled in 32x32 windows, its `n = H/32 * W/32` cells
+    are mixed by its own fully connected layer (n -> n, ReLU), and the result
+    is upsampled bilinearly back to H x W. The parameter count therefore
     depends on the input size, as the paper's tables show.
 
+    The N maps share the ops: one pooling, one upsampling, and the N FCs as
+    one depthwise convolution whose kernel covers the whole pooled map, with
+    `n` outputs per map (`kernel[y, x, i, m]` is FC i's weight from cell
+    `(y, x)` to output cell `m`). That is the same function as N separate
+    `Dense` layers with the same weights, in a handful of ops instead of N
+    full-resolution branches.
+
     Args:
-        local_map: (B, H, W, 1) tensor, H and W multiples of 32.
+        local_maps: (B, H, W, N) tensor, H and W multiples of 32.
         name: Prefix of the layer names.
 
     Returns:
-        (B, H, W, 1) context map, to be added to `local_map`.
+        (B, H, W, N) context maps, to be added to `local_maps`.
     """
-    height, width = local_map.shape[1] // GLOBAL_CONTEXT_POOL, local_map.shape[2] // GLOBAL_CONTEXT_POOL
+    _, h, w, n = local_maps.shape
+    height, width = h // GLOBAL_CONTEXT_POOL, w // GLOBAL_CONTEXT_POOL
     cells = height * width
-    x = keras.layers.AveragePooling2D(GLOBAL_CONTEXT_POOL, name=f"{name}_pool")(local_map)
-    x = keras.layers.Flatten(name=f"{name}_flatten")(x)
-    x = keras.layers.Dense(cells, activation="relu", name=f"{name}_fc")(x)
-    x = keras.layers.Reshape((height, width, 1), name=f"{name}_reshape")(x)
+    x = keras.layers.AveragePooling2D(GLOBAL_CONTEXT_POOL, name=f"{name}_pool")(local_maps)
+    # (B, 1, 1, N * cells): channel i * cells + m is output cell m of map i.
+    x = keras.layers.DepthwiseConv2D((height, width), depth_multiplier=cells, activation="relu",
+                                     name=f"{name}_fc")(x)
+    x = keras.layers.Reshape((n, height, width), name=f"{name}_reshape")(x)
+    x = keras.layers.Permute((2, 3, 1), name=f"{name}_cells")(x)
     return keras.layers.UpSampling2D(
         GLOBAL_CONTEXT_POOL, interpolation="bilinear", name=f"{name}_upsample"
     )(x)
 
 
-def d2s_module(stage, stride, name, context="global", output_activation=True):
-    """The D2S module D(s) of the paper's Fig. 2 (grey box).
+def d2s_maps(stages, strides, name, context="global", output_activation=True, output_name=None):
+    """The D2S modules D(s_1) (+) ... (+) D(s_N) of one role, packed as (B, H, W, N).
 
-    BN + ReLU, a 1x1 conv to `stride^2` channels, depth-to-space to one
-    full-resolution channel, plus a context map, then BN + ReLU.
+    Per stage, the paper's D2S module (Fig. 2, grey box): BN + ReLU, a 1x1
+    conv to `stride^2` channels and depth-to-space to one full-resolution
+    map. The N maps are then concatenated, and the rest of every module runs
+    on the packed maps at once, each map with its own weights: the context
+    (`global_context`, or BANet-Local's 9x9 convs, `MapwiseConvolution`), the
+    addition, and the last BN + ReLU (a BN over N channels is N
+    single-channel BNs).
 
     Args:
-        stage: Backbone stage `s_i`, (B, H/stride, W/stride, C).
-        stride: The stage's stride; also the D2S block size.
-        name: Layer-name prefix; the module's output layer is named `name`.
-        context: `"global"` (pool + FC + upsample) or `"local"` (one 9x9 conv,
-            BANet-Local).
+        stages: `[s_1, ..., s_N]`.
+        strides: Their strides; also the D2S block sizes.
+        name: Layer-name prefix; stage i's layers are `{name}_{i}_bn`,
+            `_relu`, `_conv` and `_d2s`, the packed ones `{name}_local`,
+            `{name}_context*`, `{name}_add`, `{name}_out_bn`, and the output
+            is `output_name` (default `{name}_maps`).
+        context: `"global"` (pool + FC + upsample) or `"local"` (one 9x9 conv
+            per map, BANet-Local).
         output_activation: False for the feature modules D^F, which leave out
             the last BN + ReLU (green in Fig. 2) so that f_i can be negative.
 
     Returns:
-        (B, H, W, 1) tensor.
+        (B, H, W, N) tensor.
     """
-    x = keras.layers.BatchNormalization(name=f"{name}_bn")(stage)
-    x = keras.layers.ReLU(name=f"{name}_relu")(x)
-    x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_conv")(x)
-    local_map = DepthToSpace(stride, name=f"{name}_d2s")(x)
+    local = []
+    for i, (stage, stride) in enumerate(zip(stages, strides), start=1):
+        x = keras.layers.BatchNormalization(name=f"{name}_{i}_bn")(stage)
+        x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
+        x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
+        local.append(DepthToSpace(stride, name=f"{name}_{i}_d2s")(x))
+    local_maps = _concat(local, name=f"{name}_local")
     if context == "global":
-        context_map = global_context(local_map, name=f"{name}_context")
+        context_maps = global_context(local_maps, name=f"{name}_context")
     elif context == "local":
-        context_map = keras.layers.Conv2D(
-            1, LOCAL_CONTEXT_KERNEL, padding="same", name=f"{name}_context_conv"
-        )(local_map)
+        context_maps = MapwiseConvolution(LOCAL_CONTEXT_KERNEL, name=f"{name}_context_conv")(local_maps)
     else:
         raise ValueError(f"Unknown context {context!r}. Valid contexts: global, local.")
+    output_name = output_name or f"{name}_maps"
     if not output_activation:
-        return keras.layers.Add(name=name)([local_map, context_map])
-    x = keras.layers.Add(name=f"{name}_add")([local_map, context_map])
+        return keras.layers.Add(name=output_name)([local_maps, context_maps])
+    x = keras.layers.Add(name=f"{name}_add")([local_maps, context_maps])
     x = keras.layers.BatchNormalization(name=f"{name}_out_bn")(x)
-    return keras.layers.ReLU(name=name)(x)
+    return keras.layers.ReLU(name=output_name)(x)
 
 
 def _concat(tensors, name):
@@ -138,7 +161,7 @@ def attention_maps(maps, direction, markov=False):
     """The forward or backward attention maps a_1..a_N of Eq. 1, stacked.
 
     Args:
-        maps: `[s_1, ..., s_N]`, the D2S outputs of one direction.
+        maps: (B, H, W, N): `s_1 (+) ... (+) s_N`, the D2S outputs of one direction.
         direction: `"forward"` (a_i sees s_1..s_i) or `"backward"` (s_i..s_N).
         markov: BANet-Markov: a_i sees only s_{i-1}, s_i (forward) or
             s_i, s_{i+1} (backward).
@@ -147,9 +170,8 @@ def attention_maps(maps, direction, markov=False):
         (B, H, W, N): a_1..a_N, the paper's G^f (or G^b), from one
         `DirectionalAttention` layer named `{direction}_attention`.
     """
-    stacked = _concat(maps, name=f"d2s_{direction}_maps")
     return DirectionalAttention(direction, markov=markov, kernel_size=ATTENTION_KERNEL,
-                                name=f"{direction}_attention")(stacked)
+                                name=f"{direction}_attention")(maps)
 
 
 def banet_head(stages, variant="full"):
@@ -190,18 +212,12 @@ def banet_head(stages, variant="full"):
     outputs = {}
     attention_parts = []
     for direction in _directions(variant):
-        maps = [
-            d2s_module(s, stride, name=f"d2s_{direction}_{i}", context=context)
-            for i, (s, stride) in enumerate(zip(stages, strides), start=1)
-        ]
+        maps = d2s_maps(stages, strides, name=f"d2s_{direction}", context=context)
         outputs[f"{direction}_attention"] = attention_maps(maps, direction, markov=markov)
         attention_parts.append(outputs[f"{direction}_attention"])
 
-    features = [
-        d2s_module(s, stride, name=f"d2s_feature_{i}", context=context, output_activation=False)
-        for i, (s, stride) in enumerate(zip(stages, strides), start=1)
-    ]
-    outputs["features"] = _concat(features, name="features")
+    outputs["features"] = d2s_maps(stages, strides, name="d2s_feature", context=context,
+                                   output_activation=False, output_name="features")
     x = _concat(attention_parts, name="attention_inputs")
     outputs["attention_logits"] = keras.layers.Conv2D(
         len(stages), FUSION_KERNEL, padding="same", name="attention_logits"
