@@ -162,9 +162,9 @@ def assemble_attention_kernel(kernels, ranges, dtype="float32"):
     return tf.concat(columns, axis=3)
 
 
-# The attention convolution runs on 2x2 space-to-depth blocks of the maps (see
-# `directional_attention`).
-ATTENTION_BLOCK = 2
+# The attention and local-context convolutions run on 4x4 space-to-depth blocks
+# of the maps (`conv_same_on_blocks`).
+ATTENTION_BLOCK = 4
 
 
 @functools.lru_cache(maxsize=None)
@@ -206,10 +206,12 @@ def conv_same_on_blocks(x, kernel, bias, block: int = ATTENTION_BLOCK):
 
     The same function (`space_to_depth_kernel_index`); for maps with few
     channels it is much cheaper, as a convolution with b*b times the channels
-    on 1/b^2 of the pixels suits the CPU's GEMM kernels (under LiteRT a 9x9
-    5->5 convolution at 192x608 takes 18.6 ms in int8, its 5x5 20->20 block
-    form 11.5 ms). Falls back to the plain convolution when a side of `x` is
-    unknown or does not divide by `block`.
+    on 1/b^2 of the pixels suits the CPU's GEMM kernels. Under LiteRT (2
+    threads) a 9x9 5->5 convolution at 192x608 takes 18.7 ms in int8 and
+    12.7 ms in float32; its 3x3 80->80 form on 4x4 blocks, with the
+    space-to-depth and back, 11.1 and 12.7 ms (2x2 blocks: 11.8 and 14.4 ms).
+    Falls back to the plain convolution when a side of `x` is unknown or does
+    not divide by `block`.
     """
     h, w = x.shape[1], x.shape[2]
     if block == 1 or h is None or w is None or h % block or w % block:

@@ -58,7 +58,13 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     from banet_tf.runtime.litert import DepthModel
 
     network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
-    assert len(np.unique(DepthModel(str(folder / "banet_int8.tflite")).predict(network_input))) > 256
+    int8 = DepthModel(str(folder / "banet_int8.tflite"))
+    assert len(np.unique(int8.predict(network_input))) > 256
+    # Eq. 2's softmax is in the float tail too; the 3x3 conv before it is int8.
+    tensors = {t["index"]: t for t in int8.interpreter.get_tensor_details()}
+    dtypes = {op["op_name"]: np.dtype(tensors[op["outputs"][0]]["dtype"]).name
+              for op in int8.interpreter._get_ops_details() if op["op_name"] in ("SOFTMAX", "SUM", "LOGISTIC")}
+    assert dtypes == {"SOFTMAX": "float32", "SUM": "float32", "LOGISTIC": "float32"}, dtypes
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
     assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}

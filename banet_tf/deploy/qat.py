@@ -46,8 +46,10 @@ quantize = tfmot.quantization.keras
 MovingAverageQuantizer = quantize.quantizers.MovingAverageQuantizer
 LastValueQuantizer = quantize.quantizers.LastValueQuantizer
 
-# Layers left float (no fake-quantization): the converter keeps their ops in float32.
-FLOAT_LAYERS = ("depth_logits", "depth_normalized", "depth")
+# Layers left float (no fake-quantization): the converter keeps their ops in float32. The
+# same float tail as post-training int8 (`export.INT8_FLOAT_LAYERS`): the softmax, Eq. 3,
+# the sigmoid and the scaling to metres.
+FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized", "depth")
 
 
 class OutputQuantizeConfig(quantize.QuantizeConfig):
