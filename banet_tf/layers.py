@@ -240,7 +240,8 @@ class DirectionalAttention(keras.layers.Layer):
     where `a_i` may not look. That is the same function (the zeros are
     exact), at a fraction of the cost: five one-channel-output 9x9
     convolutions are dominated by per-op overhead and memory traffic on a
-    CPU, and after export the assembled kernel is one constant.
+    CPU, and after export the assembled kernel is one constant. The
+    convolution itself runs on space-to-depth blocks (`conv_same_on_blocks`).
 
     Called on the maps stacked as (B, H, W, n); returns `a_1..a_n` stacked
     as (B, H, W, n), `G^f` (or `G^b`) of the paper.

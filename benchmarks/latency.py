@@ -102,6 +102,22 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+# The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput,
+# and at <= 0.5x its own float32 latency.
+THROUGHPUT_GOAL = 0.8
+INT8_OVER_FLOAT_GOAL = 0.5
+
+
+def goals(rows: list[dict]) -> dict:
+    """Which variants meet each speed goal (after `table`, which fills in the ratios)."""
+    return {
+        f"int8_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
+            {r["variant"]: r["int8_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
+        f"int8_over_float32 <= {INT8_OVER_FLOAT_GOAL}":
+            {r["variant"]: r["int8_over_float32"] <= INT8_OVER_FLOAT_GOAL for r in rows},
+    }
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     h, w = args.input_size
@@ -112,8 +128,13 @@ def main(argv=None) -> int:
             rows.append(time_variant(variant, args, workdir))
     markdown = table(rows)
     print(markdown)
+    met = goals(rows)
+    for goal, by_variant in met.items():
+        print(f"{goal}: met by {', '.join(v for v, ok in by_variant.items() if ok) or 'none'}; "
+              f"not by {', '.join(v for v, ok in by_variant.items() if not ok) or 'none'}")
     fileio.write_json(args.out, {"backbone": args.backbone, "input_size": [h, w], "threads": args.threads,
-                                 "runs": args.runs, "rows": rows, "table": markdown, "cpus": os.cpu_count(),
+                                 "runs": args.runs, "rows": rows, "table": markdown, "goals": met,
+                                 "cpus": os.cpu_count(),
                                  "machine": platform.processor() or platform.machine()})
     print(f"wrote {args.out}")
     return 0

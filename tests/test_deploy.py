@@ -275,3 +275,9 @@ def test_breaches_are_two_sided_and_say_which_way():
         "int8 on val: |delta AbsRel| 1.20 > 1.0", "int8 on val: |delta d25| 1.50 > 1.0",
         "int8 on val: delta SILog +1.10 > +1.0"]
     assert breaches(rows, limits, gated=["middlebury"]) == []
+
+
+def test_the_cli_offers_exactly_the_formats_the_exporter_converts():
+    from banet_tf.deploy import export, export_cli
+
+    assert export_cli.FORMATS == export.FORMATS

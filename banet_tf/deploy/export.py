@@ -129,7 +129,7 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
         content = _convert(_converter(saved_model_dir), fmt, representative_images, float_content)
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
-    return _checked(content, fmt)
+    return check_deployable(content, fmt)
 
 
 def _convert(converter, fmt, representative_images, float_content) -> bytes:
@@ -159,7 +159,8 @@ def _convert(converter, fmt, representative_images, float_content) -> bytes:
     return bytes(modify_model_io_type(content, tf.uint8, tf.float32))
 
 
-def _checked(content: bytes, fmt: str) -> bytes:
+def check_deployable(content: bytes, fmt: str) -> bytes:
+    """`content` itself if a device runtime can run it; `ExportError` if it needs Flex ops or has dynamic shapes."""
     report = inspect_tflite(content)
     if report["flex_ops"]:
         raise ExportError(f"the {fmt} model needs Flex (select TF) ops {report['flex_ops']}: not deployable")

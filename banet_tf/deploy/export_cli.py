@@ -27,6 +27,8 @@ from banet_tf import fileio
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
+# `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
+# to load (a test checks that the two agree).
 FORMATS = ("float32", "float16", "dynamic", "int8")
 
 

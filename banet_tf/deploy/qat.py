@@ -202,7 +202,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
 
 def convert_qat(qat_model, input_size) -> bytes:
     """The fine-tuned model as an int8 `.tflite`: uint8 RGB in, float32 metres out, builtin ops only."""
-    from banet_tf.deploy.export import ExportError, _checked
+    from banet_tf.deploy.export import ExportError, check_deployable
 
     h, w = input_size
     function = tf.function(lambda images: qat_model(images, training=False))
@@ -216,7 +216,7 @@ def convert_qat(qat_model, input_size) -> bytes:
         content = converter.convert()
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
-    return _checked(content, "qat_int8")
+    return check_deployable(content, "qat_int8")
 
 
 def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10) -> list[float]:
