@@ -1,8 +1,9 @@
 """The BANet head: D2S modules, bidirectional attention and fusion.
 
-Built from stock Keras layers plus `DepthToSpace` and `AttentionFusion`, each
-named after the paper's symbol so that every intermediate map can be read
-back from a model (see `banet_tf.models.estimator.expose_intermediates`):
+Built from stock Keras layers plus `DepthToSpace`, `DirectionalAttention`,
+`MapwiseConvolution` (BANet-Local) and `AttentionFusion`, each named after the
+paper's symbol so that every intermediate map can be read back from a model
+(see `banet_tf.models.estimator.expose_intermediates`):
 
 =====================  ===========================================  ==========
 layer name             paper symbol                                  shape
@@ -23,8 +24,8 @@ layer name             paper symbol                                  shape
 (+) is channel concatenation and i runs over the N = 5 stages. Each role's N
 D2S modules are built packed (`d2s_maps`): per stage only the BN, ReLU, 1x1
 conv and depth-to-space; the context, the addition and the last BN + ReLU run
-once on the N maps together, each map with its own weights. A head of a few
-dozen ops runs far faster under LiteRT than one of 15 separate
+once on the N maps together, each map with its own weights. A head of about
+seventy ops runs far faster under LiteRT than one of 15 separate
 full-resolution branches, and computes the same function.
 
 Reference: Aich et al., "Bidirectional Attention Network for Monocular Depth
