@@ -294,8 +294,26 @@ class DirectionalAttention(keras.layers.Layer):
                 "kernel_size": self.kernel_size}
 
 
+class MapwiseInputs:
+    """Mixin for a `DirectionalAttention` class: output i sees map i only; no direction in the config.
+
+    Shared by `MapwiseConvolution` and its tf_keras twin.
+    """
+
+    def __init__(self, kernel_size=9, **kwargs):
+        super().__init__("forward", markov=False, kernel_size=kernel_size, **kwargs)
+
+    def input_ranges(self, n: int) -> list[tuple[int, int]]:
+        return [(i, i + 1) for i in range(n)]
+
+    def get_config(self):
+        config = super().get_config()
+        del config["direction"], config["markov"]
+        return config
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
-class MapwiseConvolution(DirectionalAttention):
+class MapwiseConvolution(MapwiseInputs, DirectionalAttention):
     """n `k x k` convolutions on n stacked maps, convolution i on map i only.
 
     BANet-Local's local context (Section III-A): each D2S module's 9x9 conv,
@@ -309,14 +327,3 @@ class MapwiseConvolution(DirectionalAttention):
     Args:
         kernel_size: The side of each kernel (9 in the paper).
     """
-
-    def __init__(self, kernel_size=9, **kwargs):
-        super().__init__("forward", markov=False, kernel_size=kernel_size, **kwargs)
-
-    def input_ranges(self, n: int) -> list[tuple[int, int]]:
-        return [(i, i + 1) for i in range(n)]
-
-    def get_config(self):
-        config = super().get_config()
-        del config["direction"], config["markov"]
-        return config

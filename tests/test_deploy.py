@@ -60,11 +60,13 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
     int8 = DepthModel(str(folder / "banet_int8.tflite"))
     assert len(np.unique(int8.predict(network_input))) > 256
-    # Eq. 2's softmax is in the float tail too; the 3x3 conv before it is int8.
+    # Eq. 2's softmax is in the float tail too; every convolution, the 3x3 one before it included, is int8.
     tensors = {t["index"]: t for t in int8.interpreter.get_tensor_details()}
-    dtypes = {op["op_name"]: np.dtype(tensors[op["outputs"][0]]["dtype"]).name
-              for op in int8.interpreter._get_ops_details() if op["op_name"] in ("SOFTMAX", "SUM", "LOGISTIC")}
-    assert dtypes == {"SOFTMAX": "float32", "SUM": "float32", "LOGISTIC": "float32"}, dtypes
+    dtypes: dict[str, set] = {}
+    for op in int8.interpreter._get_ops_details():
+        dtypes.setdefault(op["op_name"], set()).add(np.dtype(tensors[op["outputs"][0]]["dtype"]).name)
+    assert dtypes["SOFTMAX"] == dtypes["SUM"] == dtypes["LOGISTIC"] == {"float32"}, dtypes
+    assert dtypes["CONV_2D"] == dtypes["DEPTHWISE_CONV_2D"] == {"int8"}, dtypes
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
     assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}

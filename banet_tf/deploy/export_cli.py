@@ -180,6 +180,9 @@ def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
     that scores better than float beyond them also differs from it (usually
     QAT, whose fine-tuning moves the weights). The sentence says which way.
     """
+    def direction(better):
+        return " (better than float)" if better else ""
+
     found = []
     for label, row in rows.items():
         if label not in QUANTIZED:
@@ -187,10 +190,6 @@ def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
         for data_name, delta in row["delta"].items():
             if gated is not None and data_name not in gated:
                 continue
-
-            def direction(better):
-                return " (better than float)" if better else ""
-
             if abs(delta["absrel"]) > limits["absrel"]:
                 found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}"
                              + direction(delta["absrel"] < 0))

@@ -96,19 +96,8 @@ class DirectionalAttention(tf_keras.layers.Layer):
                 "kernel_size": self.kernel_size}
 
 
-class MapwiseConvolution(DirectionalAttention):
+class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
     """tf_keras twin of `banet_tf.layers.MapwiseConvolution`: kernel i sees map i only."""
-
-    def __init__(self, kernel_size=9, **kwargs):
-        super().__init__("forward", markov=False, kernel_size=kernel_size, **kwargs)
-
-    def input_ranges(self, n: int) -> list[tuple[int, int]]:
-        return [(i, i + 1) for i in range(n)]
-
-    def get_config(self):
-        config = super().get_config()
-        del config["direction"], config["markov"]
-        return config
 
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, AttentionFusion,
