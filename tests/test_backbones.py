@@ -65,8 +65,8 @@ def test_imagenet_weights_offline_fail_naming_the_url(offline, name):
     assert "offline" in message
 
 
-def test_densenet161_imagenet_weights_not_available_yet():
-    with pytest.raises(BackboneWeightsError, match="ImageNet weights for backbone 'densenet161' are not available yet"):
+def test_densenet161_imagenet_weights_point_to_the_converter():
+    with pytest.raises(BackboneWeightsError, match="python -m banet_tf.weights.convert_torchvision"):
         build_banet(backbone="densenet161", input_size=(64, 64), backbone_weights="imagenet")
 
 

@@ -114,9 +114,10 @@ def build_backbone(name: str, input_size: tuple[int, int], weights: str | None =
     input_shape = (*input_size, 3)
     if weights == "imagenet" and spec.application is None:
         raise BackboneWeightsError(
-            f"ImageNet weights for backbone {name!r} are not available yet: keras.applications has "
-            "no DenseNet161. Use backbone_weights=None, a converted .weights.h5 file, or a backbone "
-            "with keras.applications weights (densenet121, densenet169, densenet201, resnet50, mobilenet_v2)."
+            f"ImageNet weights for backbone {name!r} do not come from keras.applications, which has no "
+            "DenseNet161. Convert torchvision's checkpoint once: python -m banet_tf.weights.convert_torchvision "
+            "densenet161-8d451a50.pth --out weights/densenet161_imagenet.weights.h5, then pass "
+            "backbone_weights='weights/densenet161_imagenet.weights.h5' (or None for random initialisation)."
         )
 
     if spec.application is None:

@@ -1,0 +1,1 @@
+"""Backbone weights from other frameworks, converted into Keras `.weights.h5` files."""
