@@ -99,28 +99,54 @@ def colorize_depth(depth_m: np.ndarray, max_depth_m: float | None = None) -> np.
     if max_depth_m is None:
         max_depth_m = colour_scale(depth_m)
     max_depth_m = max(float(max_depth_m), 1e-3)
-    normalized = np.clip(np.where(valid, depth_m, 0) / max_depth_m, 0, 1)
-    colored = cv2.applyColorMap(np.uint8(255 - normalized * 255), cv2.COLORMAP_MAGMA)
-    colored[~valid] = 0
-    return np.concatenate([colored, _legend(depth_m.shape[0], max_depth_m)], axis=1)
+    digits = 0 if max_depth_m >= 10 else 1
+    colored = colorize_map(np.where(valid, depth_m, 0), 0.0, max_depth_m, cv2.COLORMAP_MAGMA, reverse=True,
+                           label=lambda v: f"{v:.{digits}f} m")
+    colored[:, : depth_m.shape[1]][~valid] = 0
+    return colored
 
 
-def _legend(height: int, max_depth_m: float, ticks: int = 5) -> np.ndarray:
+def colorize_map(values: np.ndarray, low: float, high: float, colormap: int = cv2.COLORMAP_VIRIDIS,
+                 reverse: bool = False, label=lambda v: f"{v:.2f}") -> np.ndarray:
+    """A colour-mapped (h, w) map with a legend bar of `low..high` on its right.
+
+    Args:
+        values: (h, w) values; those outside `low..high` take the end colours.
+        low, high: The ends of the colour scale (`high > low`).
+        colormap: An OpenCV colour map.
+        reverse: Maps `low` to the colour map's top end instead of its bottom.
+        label: Formats a legend tick value.
+
+    Returns:
+        (h, w + legend, 3) uint8 BGR image.
+    """
+    values = np.asarray(values, np.float32)
+    span = max(float(high) - float(low), 1e-12)
+    normalized = np.clip((np.nan_to_num(values, nan=low) - low) / span, 0, 1)
+    if reverse:
+        normalized = 1 - normalized
+    colored = cv2.applyColorMap(np.uint8(np.round(normalized * 255)), colormap)
+    return np.concatenate([colored, _legend(values.shape[0], low, high, colormap, reverse, label)], axis=1)
+
+
+def _legend(height: int, low: float, high: float, colormap: int, reverse: bool, label, ticks: int = 5) -> np.ndarray:
     font_scale = max(0.35, min(1.0, height / 600))
-    bar_w, text_w = max(12, height // 25), int(70 * font_scale) + 10
-    legend = np.full((height, bar_w + text_w + 8, 3), 255, np.uint8)
-    ramp = np.linspace(255, 0, height, dtype=np.float32)[:, None].repeat(bar_w, axis=1)
-    # Top of the bar is far (dark), bottom is near (bright), as in the image.
-    legend[:, 4 : 4 + bar_w] = cv2.applyColorMap(np.uint8(255 - ramp), cv2.COLORMAP_MAGMA)
-    for k in range(ticks):
-        frac = k / (ticks - 1)
-        y = int(round((1 - frac) * (height - 1)))
-        label = f"{frac * max_depth_m:.0f} m" if max_depth_m >= 10 else f"{frac * max_depth_m:.1f} m"
-        (_, text_h), baseline = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)
+    labels = [label(low + k / (ticks - 1) * (high - low)) for k in range(ticks)]
+    text_w = max(cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)[0][0] for t in labels)
+    bar_w = max(12, height // 25)
+    legend = np.full((height, bar_w + text_w + 16, 3), 255, np.uint8)
+    # Top of the bar is `high`, bottom is `low`.
+    ramp = np.linspace(1, 0, height, dtype=np.float32)[:, None].repeat(bar_w, axis=1)
+    if reverse:
+        ramp = 1 - ramp
+    legend[:, 4 : 4 + bar_w] = cv2.applyColorMap(np.uint8(np.round(ramp * 255)), colormap)
+    for k, text in enumerate(labels):
+        y = int(round((1 - k / (ticks - 1)) * (height - 1)))
+        (_, text_h), baseline = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, font_scale, 1)
         text_y = min(max(y + text_h // 2, text_h + 1), height - baseline - 1)
         cv2.line(legend, (4 + bar_w, y), (8 + bar_w, y), (0, 0, 0), 1)
         cv2.putText(
-            legend, label, (10 + bar_w, text_y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 1, cv2.LINE_AA
+            legend, text, (10 + bar_w, text_y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 1, cv2.LINE_AA
         )
     return legend
 
