@@ -1,26 +1,65 @@
-"""With DenseNet161 the trainable parameters equal the paper's tables (DESIGN.md section 1)."""
+"""Every paper config in `configs/` loads, builds, and has its table row's parameter count.
 
+With DenseNet161 the trainable parameters equal the paper's tables (DESIGN.md
+section 1): 26,472,000 in the backbone plus the head of the variant, whose
+global-context FC grows with the input size (so KITTI's and DIODE's rows differ).
+"""
+
+import glob
+import os
+
+import keras
 import pytest
 
-from banet_tf import build_banet
+from banet_tf.config import VARIANTS
+from banet_tf.models.estimator import build_banet_from_config
+from banet_tf.paper import TABLES
 from banet_tf.summary import summarize
+from banet_tf.training import options
 
-PAPER_MILLIONS = {
-    (384, 512): {"vanilla": 28.73, "forward": 32.58, "backward": 32.58, "markov": 35.64, "local": 35.08, "full": 35.64},
-    (192, 608): {"vanilla": 28.73, "forward": 32.34, "backward": 32.34, "markov": 35.28, "local": 35.08, "full": 35.28},
-}
-CASES = [(size, variant, m) for size, row in PAPER_MILLIONS.items() for variant, m in row.items()]
+CONFIGS = os.path.join(os.path.dirname(__file__), "..", "configs")
+CASES = [(key, variant) for key in TABLES for variant in VARIANTS]
+
+
+def test_there_is_one_config_per_paper_row():
+    files = sorted(os.path.basename(p) for p in glob.glob(os.path.join(CONFIGS, "*.yaml")))
+    assert files == sorted(f"{key}_{variant}.yaml" for key, variant in CASES)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("input_size, variant, paper_millions", CASES, ids=[f"{v}-{s[0]}x{s[1]}" for s, v, _ in CASES])
-def test_trainable_parameters_match_the_paper(input_size, variant, paper_millions):
-    model = build_banet(variant=variant, backbone="densenet161", input_size=input_size)
+@pytest.mark.parametrize("key, variant", CASES, ids=[f"{k}_{v}" for k, v in CASES])
+def test_paper_config_builds_with_the_papers_parameter_count(key, variant):
+    table, path = TABLES[key], os.path.join(CONFIGS, f"{key}_{variant}.yaml")
+    data, model_config, train, sample = options.resolve(["--config", path, "--data-root", "/data/root"])
+    assert not sample
+    # The recipe of the paper's Section IV for this table.
+    assert (data.dataset, model_config.variant, model_config.backbone) == (table.dataset, variant, "densenet161")
+    assert model_config.input_size == table.input_size and data.input_size == table.input_size
+    assert data.max_depth_m == model_config.max_depth_m == table.max_depth_m
+    assert data.downsample == 2 and data.flip
+    assert data.crop_size == ((352, 1216) if table.dataset == "kitti" else None)
+    if table.dataset == "diode":
+        assert data.scene_type == table.scene_type
+    assert (train.epochs, train.batch_size, train.learning_rate, train.min_learning_rate) == (50, 32, 1e-4, 1e-5)
+    assert (train.plateau_patience, train.plateau_factor, train.weight_decay) == (10, 0.1, 0.0)
+    assert train.loss == ("silog" if table.dataset == "kitti" else "l1")
+    assert train.val_split == table.split and train.name == f"{key}_{variant}"
+    assert model_config.backbone_weights == "weights/densenet161_imagenet.weights.h5"
+
+    # Built as configured, but from random weights: the converted ImageNet file is not in the repository.
+    keras.backend.clear_session()
+    model = build_banet_from_config(type(model_config)(**{**model_config.__dict__, "backbone_weights": None}))
     summary = summarize(model)
     trainable = summary["parameters"]["trainable"]
     assert trainable == sum(int(w.numpy().size) for w in model.trainable_weights)
-    assert abs(trainable / 1e6 - paper_millions) / paper_millions < 0.005
-    # The construction reproduces the tables to their two decimals.
-    assert round(trainable / 1e6, 2) == paper_millions
+    # The construction reproduces the table to its two decimals.
+    assert round(trainable / 1e6, 2) == table.rows[variant]["params_m"]
     # torchvision's DenseNet161 without its classifier: 26,472,000 parameters.
     assert summary["parameters"]["by_part"]["backbone"]["trainable"] == 26_472_000
+
+
+def test_a_config_without_a_data_root_is_refused(capsys):
+    with pytest.raises(SystemExit):
+        options.resolve(["--config", os.path.join(CONFIGS, "kitti_full.yaml")])
+    err = capsys.readouterr().err
+    assert "kitti_full.yaml" in err and "--data-root" in err

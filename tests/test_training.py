@@ -73,7 +73,7 @@ def test_bad_options_fail_with_the_value(tmp_path, capsys):
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"train": {"epoch": 3}}))
     with pytest.raises(SystemExit):
-        options.resolve(["--config", str(bad)])
+        options.resolve(["--config", str(bad), "--data-root", "/d"])
     assert "Unknown TrainConfig field(s) ['epoch']" in capsys.readouterr().err
 
 
@@ -264,7 +264,27 @@ def test_evaluate_writes_the_table_row(reference_run):
     for name, value in metrics["val"].items():
         assert report["row"][name] == pytest.approx(value, rel=1e-4)
     markdown = (run_dir / "evaluation.md").read_text()
-    assert "| paper, BANet-Full, KITTI val | 35.28 |" in markdown and "absrel" in markdown.splitlines()[0]
+    assert "| paper, BANet-Full, KITTI val | 35.28 | - | 10.64 |" in markdown and "absrel" in markdown.splitlines()[0]
+    assert report["paper"]["table"] == "Table IV: KITTI val" and report["paper"]["row"]["d25"] == 93.75
+
+
+@pytest.mark.slow
+def test_evaluate_a_model_file_on_its_own_range(reference_run, kitti_root, tmp_path, capsys):
+    from banet_tf.training import evaluate
+
+    run_dir, _ = reference_run
+    out = tmp_path / "eval"
+    assert evaluate.main(["--model", str(run_dir / "best.keras"), "--dataset", "kitti", "--data-root",
+                          str(kitti_root[0]), "--split", "val", "--max-samples", "2", "--out", str(out)]) == 0
+    report = json.loads((out / "evaluation.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    # The same model on the same two images as --run: the same row.
+    for name in ("absrel", "rmse", "d25"):
+        assert report["row"][name] == pytest.approx(metrics["val"][name], rel=1e-4)
+    assert report["paper"]["label"] == "paper, BANet-Full, KITTI val"
+    with pytest.raises(SystemExit):
+        evaluate.main(["--model", str(tmp_path / "none.keras"), "--dataset", "kitti", "--data-root", "/d"])
+    assert "model file not found" in capsys.readouterr().err
 
 
 def test_plateau_schedule(tmp_path):

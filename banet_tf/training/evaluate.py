@@ -5,7 +5,7 @@
 
 Writes `evaluation.json` and `evaluation.md`: parameters in millions, ms per
 image (Keras, this machine), and the nine KITTI-devkit metrics, beside the
-paper's BANet-Full row on KITTI val for reference.
+paper's row for the same variant and dataset (Tables I-IV, `banet_tf.paper`).
 """
 
 from __future__ import annotations
@@ -18,9 +18,31 @@ import sys
 from banet_tf import fileio
 from banet_tf.metrics import METRIC_NAMES
 
-# Table IV of the paper: BANet-Full on KITTI val.
-PAPER_KITTI_FULL = {"silog": 10.64, "sqrel": 1.81, "absrel": 8.25, "mae": 1.60, "rmse": 3.30, "irmse": 8.47,
-                    "d25": 93.75, "d56": 98.81, "d95": 99.68, "params_m": 35.28}
+# The frame each dataset's samples are evaluated at, before half-sampling: KITTI's crop, DIODE's full frame.
+EVALUATED_FRAME = {"kitti": (352, 1216), "diode": (768, 1024)}
+
+
+def default_downsample(dataset: str, input_size: tuple[int, int]) -> int:
+    """The smallest downsampling factor that fits the dataset's frame into `input_size` (2 where unknown)."""
+    if dataset not in EVALUATED_FRAME:
+        return 2
+    return max(1, *(-(-side // size) for side, size in zip(EVALUATED_FRAME[dataset], input_size)))
+
+
+def paper_row(dataset: str, scene_type: str, model_name: str) -> tuple[str, dict, str] | None:
+    """The paper's row of the model's variant on `dataset`: `(label, row, table title)`, or None.
+
+    The variant comes from the model's name, `banet_<variant>_<backbone>` (as `build_banet` names it).
+    """
+    from banet_tf.config import VARIANTS
+    from banet_tf.paper import table_for
+
+    table = table_for(dataset, scene_type)
+    parts = model_name.split("_")
+    variant = parts[1] if len(parts) > 2 and parts[0] == "banet" and parts[1] in VARIANTS else None
+    if table is None or variant is None:
+        return None
+    return f"paper, BANet-{variant.capitalize()}, {table.title.split(': ')[1]}", table.rows[variant], table.title
 
 
 def table_markdown(rows: dict[str, dict]) -> str:
@@ -41,6 +63,9 @@ def main(argv=None) -> int:
     parser.add_argument("--data-root", help="dataset folder (with --model)")
     parser.add_argument("--split", help="split to evaluate (default: the run's validation split, else val_selection/val)")
     parser.add_argument("--scene-type", default="all", help="DIODE scene type (with --model)")
+    parser.add_argument("--downsample", type=int,
+                        help="input half-sampling factor (with --model; default: the smallest that fits the model's "
+                        "input, 2 for the paper's KITTI 352x1216 crops at 192x608 and DIODE 768x1024 at 384x512)")
     parser.add_argument("--max-samples", type=int,
                         help="evaluate the first N samples of the split only (default: the whole split)")
     parser.add_argument("--batch-size", type=int, default=4, help="evaluation batch size (default 4)")
@@ -52,7 +77,7 @@ def main(argv=None) -> int:
     from banet_tf.config import DataConfig, from_dict
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
-    from banet_tf.models.estimator import load_model
+    from banet_tf.models.estimator import OUTPUT_NAME, load_model
     from banet_tf.summary import summarize
     from banet_tf.training.evaluation import evaluate
 
@@ -69,28 +94,39 @@ def main(argv=None) -> int:
     else:
         if not (args.dataset and args.data_root):
             parser.error("--model needs --dataset and --data-root")
-        model = load_model(args.model)
-        size = tuple(model.input.shape[1:3])
-        crop = (352, 1216) if args.dataset == "kitti" else None
-        data = DataConfig(dataset=args.dataset, data_root=args.data_root, scene_type=args.scene_type,
-                          input_size=size, crop_size=crop)
-        split = args.split or ("val_selection" if args.dataset == "kitti" else "val")
         model_path = args.model
         out = args.out or os.path.dirname(os.path.abspath(args.model))
     if not os.path.isfile(model_path):
         parser.error(f"model file not found: {model_path}")
     model = load_model(model_path)
+    if not args.run:
+        # The model's own input size and depth range (its output layer scales the sigmoid to metres).
+        size = tuple(model.input.shape[1:3])
+        crop = (352, 1216) if args.dataset == "kitti" else None
+        downsample = args.downsample or default_downsample(args.dataset, size)
+        data = DataConfig(dataset=args.dataset, data_root=args.data_root, scene_type=args.scene_type,
+                          input_size=size, crop_size=crop, downsample=downsample,
+                          max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))
+        split = args.split or ("val_selection" if args.dataset == "kitti" else "val")
     if args.max_samples is not None and args.max_samples < 1:
         parser.error(f"--max-samples must be a positive count, got {args.max_samples}")
     index = index_dataset(data, split).head(args.max_samples)
     result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
     row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
            **result["metrics"]}
+    paper = paper_row(data.dataset, data.scene_type, model.name)
     report = {"model": os.path.abspath(model_path), "dataset": data.dataset, "split": index.split,
-              "images": result["images"], "row": row, "paper_banet_full_kitti_val": PAPER_KITTI_FULL}
+              "images": result["images"], "row": row,
+              "paper": None if paper is None else {"label": paper[0], "table": paper[2], "row": paper[1]}}
     fileio.write_json(os.path.join(out, "evaluation.json"), report)
-    markdown = table_markdown({os.path.basename(os.path.dirname(os.path.abspath(model_path))) or "model": row,
-                               "paper, BANet-Full, KITTI val": PAPER_KITTI_FULL})
+    rows = {os.path.basename(os.path.dirname(os.path.abspath(model_path))) or "model": row}
+    if paper is not None:
+        # The paper's time is on a GPU (RTX 2080 Ti), not comparable with ms per image here.
+        rows[paper[0]] = {k: v for k, v in paper[1].items() if k != "ms"}
+    markdown = table_markdown(rows)
+    if paper is not None:
+        markdown += (f"\nThe paper's row is {paper[2]}; it timed {paper[1]['ms']:.0f} ms per image on an "
+                     "RTX 2080 Ti GPU.\n")
     fileio.write_text(os.path.join(out, "evaluation.md"), markdown)
     print(markdown, end="")
     print(f"wrote {os.path.join(out, 'evaluation.json')} and evaluation.md ({result['images']} images of {index.split})")

@@ -149,6 +149,9 @@ def resolve(argv=None) -> tuple[DataConfig, ModelConfig, TrainConfig, bool]:
     file_values = read_config_file(args.config) if args.config else {}
     merged = {s: {**file_values.get(s, {}), **given[s]} for s in given}
     dataset = merged["data"].get("dataset", "kitti")
+    if args.config and "data_root" not in merged["data"]:
+        # A recipe file is for a real dataset: never run it on the embedded sample by accident.
+        parser.error(f"{args.config} sets no data.data_root: pass --data-root DIR, the {dataset} dataset folder")
     sample = "data_root" not in merged["data"] and dataset == "kitti"
     if "data_root" not in merged["data"] and dataset != "kitti":
         parser.error(f"--data-root is required for --dataset {dataset}")
