@@ -38,7 +38,8 @@ FLAGS = (
     ("--backbone", "model", "backbone", str,
      f"backbone: {', '.join(BACKBONES)} (default densenet161; mobilenet_v2 for the sample)"),
     ("--backbone-weights", "model", "backbone_weights", str,
-     "backbone weights: 'imagenet' (keras.applications download) or a .weights.h5 file (default: random)"),
+     "backbone weights: 'imagenet' (keras.applications download) or a .weights.h5 file, e.g. DenseNet161's from "
+     "python -m banet_tf.weights.convert_torchvision (default: random)"),
     ("--input-size", "model", "input_size", "size", "network input HxW, multiples of 32 (KITTI 192x608, DIODE 384x512)"),
     ("--max-depth", "model", "max_depth_m", float, "metres of a sigmoid output of 1 (KITTI 80; DIODE 50 indoors, 300 else)"),
     ("--epochs", "train", "epochs", int, "training epochs (paper: 50)"),
@@ -106,7 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
         "L1 on DIODE). Writes runs/<name>/ with config.json, checkpoints, best.keras, TensorBoard logs and "
         "metrics.json.",
     )
-    parser.add_argument("--config", help="JSON or YAML file with data/model/train sections; flags override it")
+    parser.add_argument("--config", help="JSON or YAML file with data/model/train sections, e.g. a paper recipe "
+                        "configs/kitti_full.yaml (one per table row); needs --data-root or data.data_root; "
+                        "flags override it")
     for flag, _, _, kind, text in FLAGS:
         if kind == "flag":
             parser.add_argument(flag, action="store_true", default=None, help=text)
