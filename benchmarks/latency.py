@@ -3,8 +3,9 @@
     python benchmarks/latency.py                                   # mobilenet_v2 at 192x608
     python benchmarks/latency.py --backbone densenet161 --input-size 384x512 --variants full vanilla
 
-For each variant: build it (random weights: latency does not depend on their
-values), export the SavedModel, convert float32 and int8 with the project's
+For each variant: build it (random weights, and BN statistics that differ
+from layer to layer as in a trained model: `trained_like_statistics`),
+export the SavedModel, convert float32 and int8 with the project's
 export code (builtin ops only; int8 calibrated on a few random frames), then
 time `invoke` under LiteRT: warm-up, median of `--runs` (at least 50) runs,
 `--threads` threads. Prints a table with MACs, latencies, MAC throughput
@@ -56,13 +57,37 @@ def parse_args(argv=None):
     return args
 
 
-def time_variant(variant: str, args, workdir: str) -> dict:
+def trained_like_statistics(model, seed: int = 0) -> None:
+    """Gives every BatchNormalization layer its own scale, offset and statistics, as training does.
+
+    Freshly built BNs are all the identity (gamma 1, beta 0, mean 0,
+    variance 1). The converter then drops them or merges the BNs that the
+    D2S modules of different roles apply to the same stage, and the model
+    times faster than any trained one would. The values do not matter
+    otherwise: latency does not depend on them.
+    """
+    import keras
+
+    rng = np.random.default_rng(seed)
+    stack = [model]
+    while stack:
+        layer = stack.pop()
+        stack.extend(getattr(layer, "layers", []))
+        if isinstance(layer, keras.layers.BatchNormalization):
+            shape = layer.moving_mean.shape
+            for variable, low, high in ((layer.moving_mean, -0.2, 0.2), (layer.moving_variance, 0.5, 1.5),
+                                        (layer.gamma, 0.5, 1.5), (layer.beta, -0.2, 0.2)):
+                if variable is not None:
+                    variable.assign(rng.uniform(low, high, shape).astype("float32"))
+
+
+def convert_variant(variant: str, args, workdir: str) -> dict:
     from banet_tf.deploy.export import convert, export_saved_model
     from banet_tf.models.estimator import build_banet
-    from banet_tf.runtime.litert import DepthModel
     from banet_tf.summary import summarize
 
     model = build_banet(variant, args.backbone, args.input_size)
+    trained_like_statistics(model)
     macs = summarize(model)["macs"]["total"]
     saved = export_saved_model(model, os.path.join(workdir, variant, "saved_model"))
     rng = np.random.default_rng(0)
@@ -76,14 +101,28 @@ def time_variant(variant: str, args, workdir: str) -> dict:
         float_content = float_content or content
         path = os.path.join(workdir, variant, f"{fmt}.tflite")
         fileio.write_bytes(path, content)
-        runtime = DepthModel(path, threads=args.threads)
-        timing = runtime.benchmark(args.runs, warmup=5)
-        row[fmt] = {"median_ms": round(timing["median_ms"], 2), "p90_ms": round(timing["p90_ms"], 2),
-                    "ops": len(runtime.op_names()), "size_mb": round(len(content) / 1e6, 2),
+        row[fmt] = {"path": path, "size_mb": round(len(content) / 1e6, 2),
                     "convert_s": round(time.perf_counter() - start, 1)}
-        print(f"  {variant} {fmt}: {timing['median_ms']:.1f} ms median of {args.runs} "
-              f"({row[fmt]['ops']} ops)", flush=True)
+    print(f"  {variant}: converted float32 and int8", flush=True)
     return row
+
+
+def time_models(rows: list[dict], args) -> None:
+    """Times every converted model, one after another, once all conversions are done.
+
+    Timing waits until then so that no conversion's leftover work in the
+    process runs alongside a measurement.
+    """
+    from banet_tf.runtime.litert import DepthModel
+
+    for row in rows:
+        for fmt in ("float32", "int8"):
+            runtime = DepthModel(row[fmt].pop("path"), threads=args.threads)
+            timing = runtime.benchmark(args.runs, warmup=5)
+            row[fmt].update({"median_ms": round(timing["median_ms"], 2), "p90_ms": round(timing["p90_ms"], 2),
+                             "ops": len(runtime.op_names())})
+            print(f"  {row['variant']} {fmt}: {timing['median_ms']:.1f} ms median of {args.runs} "
+                  f"({row[fmt]['ops']} ops)", flush=True)
 
 
 def table(rows: list[dict]) -> str:
@@ -125,7 +164,8 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="banet_latency_") as workdir:
         for variant in args.variants:
-            rows.append(time_variant(variant, args, workdir))
+            rows.append(convert_variant(variant, args, workdir))
+        time_models(rows, args)
     markdown = table(rows)
     print(markdown)
     met = goals(rows)
