@@ -157,7 +157,10 @@ def main(argv=None) -> int:
 
     from banet_tf.models.estimator import load_model
 
-    model = load_model(args.model)
+    try:
+        model = load_model(args.model)
+    except (ValueError, OSError) as error:
+        parser.error(f"could not load {args.model} as a Keras model: {error}")
     try:
         maps = attention_maps(model, rgb)
     except ValueError as error:

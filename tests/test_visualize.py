@@ -96,3 +96,9 @@ def test_bad_inputs_are_named(saved_models, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main([saved_models["full"], str(tmp_path / "nope.png"), "--out", str(tmp_path)])
     assert "nope.png" in capsys.readouterr().err
+    broken = tmp_path / "broken.keras"
+    broken.write_bytes(b"not a zip")
+    with pytest.raises(SystemExit):
+        main([str(broken), "middlebury", "--out", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert "could not load" in err and "broken.keras" in err
