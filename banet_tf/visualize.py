@@ -33,11 +33,11 @@ from banet_tf import fileio
 from banet_tf.runtime import imaging
 
 MIDDLEBURY = "middlebury"
-# Each kind of map, by the name `expose_intermediates` gives it: (file stem, symbol, panel title of stage {i}).
+# Each kind of map, by the name `expose_intermediates` gives it (also its files' stem): (symbol, panel title).
 MAP_KINDS = (
-    ("attention", "attention", "A", "A_{i}: weight of stage {i} (Eq. 2)"),
-    ("forward_attention", "forward_attention", "a", "a^f_{i}: forward attention, stage {i}"),
-    ("backward_attention", "backward_attention", "a", "a^b_{i}: backward attention, stage {i}"),
+    ("attention", "A", "A_{i}: weight of stage {i} (Eq. 2)"),
+    ("forward_attention", "a", "a^f_{i}: forward attention, stage {i}"),
+    ("backward_attention", "a", "a^b_{i}: backward attention, stage {i}"),
 )
 PANEL_WIDTH = 360
 
@@ -104,7 +104,7 @@ def write_figures(maps: dict[str, np.ndarray], out_dir: str, max_depth_m: float 
     input_image = write("input", np.uint8(np.clip(maps["input"][:h, :w], 0, 255))[..., ::-1])
     depth_image = write("depth", imaging.colorize_depth(maps["depth"][:h, :w], max_depth_m))
     rows = [[_titled(input_image, "input"), _titled(depth_image, "predicted depth")]]
-    for name, stem, symbol, title in MAP_KINDS:
+    for name, symbol, title in MAP_KINDS:
         if name not in maps:
             continue
         stack = maps[name][:h, :w]
@@ -114,7 +114,7 @@ def write_figures(maps: dict[str, np.ndarray], out_dir: str, max_depth_m: float 
             high = low + 1.0
         row = []
         for i in range(stack.shape[-1]):
-            key = f"{stem}_{symbol}{i + 1}"
+            key = f"{name}_{symbol}{i + 1}"
             image = write(key, imaging.colorize_map(stack[..., i], low, high))
             row.append(_titled(image, title.format(i=i + 1)))
         rows.append(row)

@@ -5,6 +5,7 @@ section 1): 26,472,000 in the backbone plus the head of the variant, whose
 global-context FC grows with the input size (so KITTI's and DIODE's rows differ).
 """
 
+import dataclasses
 import glob
 import os
 
@@ -48,7 +49,7 @@ def test_paper_config_builds_with_the_papers_parameter_count(key, variant):
 
     # Built as configured, but from random weights: the converted ImageNet file is not in the repository.
     keras.backend.clear_session()
-    model = build_banet_from_config(type(model_config)(**{**model_config.__dict__, "backbone_weights": None}))
+    model = build_banet_from_config(dataclasses.replace(model_config, backbone_weights=None))
     summary = summarize(model)
     trainable = summary["parameters"]["trainable"]
     assert trainable == sum(int(w.numpy().size) for w in model.trainable_weights)

@@ -373,3 +373,18 @@ def test_default_run_names_are_numbered_and_resume_takes_the_newest(tmp_path):
     named = dataclasses.replace(train, name="kitti_full_mobilenet_v2")
     assert resolve_run_dir(data, model, named, numbered=True) == base
     assert resolve_run_dir(data, model, train, numbered=False) == base
+
+
+def test_a_bare_model_file_implies_its_own_size_range_and_downsample():
+    from banet_tf import build_banet
+    from banet_tf.training.evaluation import data_config_for_model, default_eval_split
+
+    model = build_banet("vanilla", backbone="mobilenet_v2", input_size=(64, 96), max_depth=50.0)
+    diode = data_config_for_model(model, "diode", "/d", scene_type="indoors")
+    # 768x1024 frames into 64x96: 12 rows and 11 columns per pixel, so 12; no crop; the model's 50 m.
+    assert (diode.input_size, diode.downsample, diode.crop_size, diode.max_depth_m) == ((64, 96), 12, None, 50.0)
+    assert diode.scene_type == "indoors" and default_eval_split("diode") == "val"
+    kitti = data_config_for_model(model, "kitti", "/k")
+    assert (kitti.crop_size, kitti.downsample) == ((352, 1216), 13) and default_eval_split("kitti") == "val_selection"
+    assert data_config_for_model(model, "csv", "/c").downsample == 2
+    assert data_config_for_model(model, "kitti", "/k", downsample=4).downsample == 4

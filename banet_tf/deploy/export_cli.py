@@ -87,7 +87,7 @@ def _sources(parser, args):
     `loss` is `{"loss": name, "variance_focus": lambda}`, the run's training loss (for QAT).
     """
     from banet_tf.config import DataConfig, from_dict
-    from banet_tf.deploy.export import input_size_of, latest_run
+    from banet_tf.deploy.export import latest_run
 
     if args.model:
         if not (args.dataset and args.data_root):
@@ -96,11 +96,11 @@ def _sources(parser, args):
             parser.error(f"model file not found: {args.model}")
         from banet_tf.models.estimator import load_model
 
+        from banet_tf.training.evaluation import data_config_for_model, default_eval_split
+
         model = load_model(args.model)
-        size = input_size_of(model)
-        data = DataConfig(dataset=args.dataset, data_root=args.data_root, input_size=size,
-                          crop_size=(352, 1216) if args.dataset == "kitti" else None)
-        val = args.split or ("val_selection" if args.dataset == "kitti" else "val")
+        data = data_config_for_model(model, args.dataset, args.data_root)
+        val = args.split or default_eval_split(args.dataset)
         out = args.out or os.path.join(os.path.dirname(os.path.abspath(args.model)), "export")
         loss = {"loss": "silog" if args.dataset == "kitti" else "l1", "variance_focus": 0.85}
         return args.model, model, data, "train", val, out, loss

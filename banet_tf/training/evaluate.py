@@ -18,17 +18,6 @@ import sys
 from banet_tf import fileio
 from banet_tf.metrics import METRIC_NAMES
 
-# The frame each dataset's samples are evaluated at, before half-sampling: KITTI's crop, DIODE's full frame.
-EVALUATED_FRAME = {"kitti": (352, 1216), "diode": (768, 1024)}
-
-
-def default_downsample(dataset: str, input_size: tuple[int, int]) -> int:
-    """The smallest downsampling factor that fits the dataset's frame into `input_size` (2 where unknown)."""
-    if dataset not in EVALUATED_FRAME:
-        return 2
-    return max(1, *(-(-side // size) for side, size in zip(EVALUATED_FRAME[dataset], input_size)))
-
-
 def paper_row(dataset: str, scene_type: str, model_name: str) -> tuple[str, dict, str] | None:
     """The paper's row of the model's variant on `dataset`: `(label, row, table title)`, or None.
 
@@ -77,9 +66,9 @@ def main(argv=None) -> int:
     from banet_tf.config import DataConfig, from_dict
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
-    from banet_tf.models.estimator import OUTPUT_NAME, load_model
+    from banet_tf.models.estimator import load_model
     from banet_tf.summary import summarize
-    from banet_tf.training.evaluation import evaluate
+    from banet_tf.training.evaluation import data_config_for_model, default_eval_split, evaluate
 
     if args.run:
         config_path = os.path.join(args.run, "config.json")
@@ -100,14 +89,8 @@ def main(argv=None) -> int:
         parser.error(f"model file not found: {model_path}")
     model = load_model(model_path)
     if not args.run:
-        # The model's own input size and depth range (its output layer scales the sigmoid to metres).
-        size = tuple(model.input.shape[1:3])
-        crop = (352, 1216) if args.dataset == "kitti" else None
-        downsample = args.downsample or default_downsample(args.dataset, size)
-        data = DataConfig(dataset=args.dataset, data_root=args.data_root, scene_type=args.scene_type,
-                          input_size=size, crop_size=crop, downsample=downsample,
-                          max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))
-        split = args.split or ("val_selection" if args.dataset == "kitti" else "val")
+        data = data_config_for_model(model, args.dataset, args.data_root, args.scene_type, args.downsample)
+        split = args.split or default_eval_split(args.dataset)
     if args.max_samples is not None and args.max_samples < 1:
         parser.error(f"--max-samples must be a positive count, got {args.max_samples}")
     index = index_dataset(data, split).head(args.max_samples)

@@ -145,3 +145,33 @@ def median_depth(index: DatasetIndex, max_samples: int = 500, seed: int = 0) -> 
     if not values.size:
         raise ValueError(f"{index.dataset} {index.split} has no valid ground truth to take a median of")
     return float(np.median(values))
+
+
+# The frame a dataset's samples are evaluated at, before half-sampling: KITTI's crop, DIODE's full frame.
+EVALUATED_FRAME = {"kitti": (352, 1216), "diode": (768, 1024)}
+
+
+def default_eval_split(dataset: str) -> str:
+    """The split the paper reports: KITTI's 1000-image `val_selection`, else `val`."""
+    return "val_selection" if dataset == "kitti" else "val"
+
+
+def data_config_for_model(model, dataset: str, data_root: str, scene_type: str = "all",
+                          downsample: int | None = None):
+    """The `DataConfig` that evaluating a bare `.keras` model on `dataset` implies.
+
+    The input size and the depth range are the model's own (its `depth`
+    layer scales the sigmoid to metres); the downsampling factor, unless
+    given, is the smallest that fits the dataset's frame into the input
+    (2 where the frame size is unknown, as for CSV data).
+    """
+    from banet_tf.config import DataConfig
+    from banet_tf.models.estimator import OUTPUT_NAME
+
+    size = tuple(int(d) for d in model.input.shape[1:3])
+    if downsample is None:
+        frame = EVALUATED_FRAME.get(dataset)
+        downsample = 2 if frame is None else max(1, *(-(-side // s) for side, s in zip(frame, size)))
+    return DataConfig(dataset=dataset, data_root=data_root, scene_type=scene_type, input_size=size,
+                      crop_size=EVALUATED_FRAME["kitti"] if dataset == "kitti" else None, downsample=downsample,
+                      max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))

@@ -168,9 +168,10 @@ def convert(checkpoint: str, out: str, log=print) -> str:
         variable.assign(value)
     with fileio.atomic_path(out) as tmp:
         backbone.save_weights(tmp)
-    dropped = sorted(k for k in canonical_keys(state_dict) if _DROPPED.match(k))
+    # Renaming leaves the dropped keys as they are.
+    dropped = sum(1 for key in state_dict if _DROPPED.match(key))
     log(f"converted {len(assignments)} tensors of {checkpoint} into {out} "
-        f"({sum(v.size for _, v, _ in assignments):,} values; dropped {len(dropped)}: the classifier and "
+        f"({sum(v.size for _, v, _ in assignments):,} values; dropped {dropped}: the classifier and "
         "the BN batch counters)")
     return out
 
