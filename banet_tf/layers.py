@@ -162,71 +162,179 @@ def assemble_attention_kernel(kernels, ranges, dtype="float32"):
     return tf.concat(columns, axis=3)
 
 
-# The attention and local-context convolutions run on 4x4 space-to-depth blocks
-# of the maps (`conv_same_on_blocks`).
-ATTENTION_BLOCK = 4
+# The attention and local-context convolutions run on blocks of 2 rows x 4
+# columns of the maps (`conv_same_on_blocks`).
+ATTENTION_BLOCK = (2, 4)
+
+
+def block_shape(block) -> tuple[int, int]:
+    """`(rows, columns)` of a block: an int `b` is `(b, b)`; the columns must be a multiple of the rows."""
+    rows, columns = (block, block) if isinstance(block, int) else (int(block[0]), int(block[1]))
+    if rows < 1 or columns < rows or columns % rows:
+        raise ValueError(f"A block's columns must be a positive multiple of its rows. Received: block={block!r}")
+    return rows, columns
+
+
+def _block_channel(row: int, column: int, rows: int) -> int:
+    """The position of sub-pixel `(row, column)` among a block's `rows * columns` (see `to_blocks`)."""
+    return (column // rows) * rows * rows + row * rows + column % rows
 
 
 @functools.lru_cache(maxsize=None)
-def space_to_depth_kernel_index(k: int, n_in: int, n_out: int, block: int) -> np.ndarray:
-    """Where each tap of a `(k', k', b*b*n_in, b*b*n_out)` kernel comes from in a flat `(k, k, n_in, n_out)` one.
+def space_to_depth_kernel_index(k: int, n_in: int, n_out: int, block) -> np.ndarray:
+    """Where each tap of a kernel on `to_blocks` blocks comes from in a flat `(k, k, n_in, n_out)` one.
 
     A stride-1 `SAME` convolution with an odd `k x k` kernel on a map whose
-    sides are multiples of `b` equals, exactly, a stride-1 `SAME` convolution
-    with a `k' x k'` kernel (`k' = 2 * ceil((k // 2) / b) + 1`) on the map's
-    `space_to_depth(b)`, followed by `depth_to_space(b)`. Output sub-pixel
-    `(a_o, c_o)` of block `(y, x)` is pixel `(b*y + a_o, b*x + c_o)`; its tap
-    `(u, v)` reads pixel `(b*y + a_o + u - k//2, ...)`, which is sub-pixel
-    `(a_i, c_i)` of block `(y + p, x + q)`. Zero padding outside the map is
-    zero padding outside the blocks, as the sides divide by `b`.
+    sides are multiples of the block's equals, exactly, a stride-1 `SAME`
+    convolution on the map's blocks (`to_blocks`, `p x q` pixels each)
+    followed by `from_blocks`; the block kernel is
+    `(2 * ceil((k // 2) / p) + 1, 2 * ceil((k // 2) / q) + 1, p*q*n_in, p*q*n_out)`.
+    Output sub-pixel `(a_o, c_o)` of block `(y, x)` is pixel
+    `(p*y + a_o, q*x + c_o)`; its tap `(u, v)` reads pixel
+    `(p*y + a_o + u - k//2, q*x + c_o + v - k//2)`, which is sub-pixel
+    `(a_i, c_i)` of block `(y + dy, x + dx)`. Zero padding outside the map is
+    zero padding outside the blocks, as the sides divide by the block's.
 
     Returns:
-        int array of the new kernel's shape; entries that no tap maps to hold
-        `k * k * n_in * n_out`, the index of an appended zero.
+        int array of the block kernel's shape; entries that no tap maps to
+        hold `k * k * n_in * n_out`, the index of an appended zero.
     """
+    rows, columns = block_shape(block)
     r = k // 2
-    r_blocks = -(-r // block)
-    k_blocks = 2 * r_blocks + 1
-    index = np.full((k_blocks, k_blocks, block * block * n_in, block * block * n_out), k * k * n_in * n_out)
+    r_rows, r_columns = -(-r // rows), -(-r // columns)
+    index = np.full((2 * r_rows + 1, 2 * r_columns + 1, rows * columns * n_in, rows * columns * n_out),
+                    k * k * n_in * n_out)
     taps = np.arange(k * k * n_in * n_out).reshape(k, k, n_in, n_out)
-    for a_o in range(block):
-        for c_o in range(block):
-            out = (a_o * block + c_o) * n_out
+    for a_o in range(rows):
+        for c_o in range(columns):
+            out = _block_channel(a_o, c_o, rows) * n_out
             for u in range(k):
-                p, a_i = divmod(a_o + u - r, block)
+                dy, a_i = divmod(a_o + u - r, rows)
                 for v in range(k):
-                    q, c_i = divmod(c_o + v - r, block)
-                    inp = (a_i * block + c_i) * n_in
-                    index[p + r_blocks, q + r_blocks, inp:inp + n_in, out:out + n_out] = taps[u, v]
+                    dx, c_i = divmod(c_o + v - r, columns)
+                    inp = _block_channel(a_i, c_i, rows) * n_in
+                    index[dy + r_rows, dx + r_columns, inp:inp + n_in, out:out + n_out] = taps[u, v]
     return index
 
 
-def conv_same_on_blocks(x, kernel, bias, block: int = ATTENTION_BLOCK):
-    """`conv2d(x, kernel, SAME) + bias` computed on `block x block` space-to-depth blocks of `x`.
+def to_blocks(x, block):
+    """(B, H, W, C) to (B, H/p, W/q, p*q*C): each `p x q` block of pixels as one pixel.
+
+    `space_to_depth(p)`, then a reshape that joins `q/p` neighbouring columns
+    of `p x p` blocks: no data moves for it (NHWC). Sub-pixel `(a, c)` of a
+    block is at channels `_block_channel(a, c, p) * C` onwards.
+    """
+    rows, columns = block_shape(block)
+    _, h, w, c = x.shape
+    if rows > 1:
+        x = tf.nn.space_to_depth(x, rows)
+    if columns > rows:
+        x = tf.reshape(x, [-1, h // rows, w // columns, rows * columns * c])
+    return x
+
+
+def from_blocks(x, block):
+    """The inverse of `to_blocks`."""
+    rows, columns = block_shape(block)
+    _, h, w, c = x.shape
+    if columns > rows:
+        x = tf.reshape(x, [-1, h, w * (columns // rows), c // (columns // rows)])
+    return tf.nn.depth_to_space(x, rows) if rows > 1 else x
+
+
+def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
+    """`conv2d(x, kernel, SAME) + bias` computed on blocks of `x` (`to_blocks`).
 
     The same function (`space_to_depth_kernel_index`); for maps with few
-    channels it is much cheaper, as a convolution with b*b times the channels
-    on 1/b^2 of the pixels suits the CPU's GEMM kernels. Under LiteRT (2
-    threads) a 9x9 5->5 convolution at 192x608 takes 18.7 ms in int8 and
-    12.7 ms in float32; its 3x3 80->80 form on 4x4 blocks, with the
-    space-to-depth and back, 11.1 and 12.7 ms (2x2 blocks: 11.8 and 14.4 ms).
+    channels it is much cheaper, as a convolution with p*q times the channels
+    on 1/(p*q) of the pixels suits the CPU's GEMM kernels. Under LiteRT (2
+    threads) a 9x9 5->5 int8 convolution at 192x608 takes 18.7 ms; on 4x4
+    blocks (a 3x3 80->80 convolution), with the space-to-depth and back,
+    11.0 ms; on 2x4 blocks (5x3, 40->40) 9.6 ms.
     Falls back to the plain convolution when a side of `x` is unknown or does
-    not divide by `block`.
+    not divide by the block's.
     """
+    rows, columns = block_shape(block)
     h, w = x.shape[1], x.shape[2]
-    if block == 1 or h is None or w is None or h % block or w % block:
+    if rows * columns == 1 or h is None or w is None or h % rows or w % columns:
         return tf.nn.conv2d(x, kernel, 1, "SAME") + bias
     k, _, n_in, n_out = (int(d) for d in kernel.shape)
-    index = space_to_depth_kernel_index(k, n_in, n_out, block)
+    index = space_to_depth_kernel_index(k, n_in, n_out, (rows, columns))
     taps = tf.concat([tf.reshape(kernel, [-1]), tf.zeros([1], kernel.dtype)], axis=0)
-    blocks = tf.nn.conv2d(tf.nn.space_to_depth(x, block), tf.gather(taps, index), 1, "SAME")
-    return tf.nn.depth_to_space(blocks + tf.tile(bias, [block * block]), block)
+    blocks = tf.nn.conv2d(to_blocks(x, (rows, columns)), tf.gather(taps, index), 1, "SAME")
+    return from_blocks(blocks + tf.tile(bias, [rows * columns]), (rows, columns))
 
 
 def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
     """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n), as one `same`-padded convolution."""
     bias = tf.cast(tf.concat(biases, axis=0), dtype)
     return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias)
+
+
+def grouped_conv_same(x, kernel, groups: int):
+    """`SAME` stride-1 convolution of `x` (B, H, W, C) with a grouped kernel (kh, kw, C / groups, C_out).
+
+    Output channels `[g * C_out / groups, (g + 1) * C_out / groups)` see input
+    channels `[g * C / groups, (g + 1) * C / groups)` only. TensorFlow runs the
+    grouped convolution forward on a CPU but has no CPU gradient for it, so
+    the gradient is that of the same convolution with the block-diagonal
+    dense kernel (zeros between the groups), which is the same function.
+    """
+    kh, kw, c_group, c_out = (int(d) for d in kernel.shape)
+    out_group = c_out // groups
+    mask = np.kron(np.eye(groups, dtype="float32"), np.ones((c_group, out_group), "float32"))
+
+    @tf.custom_gradient
+    def convolve(x, kernel):
+        def gradient(dy):
+            with tf.GradientTape() as tape:
+                tape.watch(kernel)
+                dense = tf.tile(kernel, [1, 1, groups, 1]) * tf.constant(mask, kernel.dtype)
+            dx = tf.nn.conv2d_transpose(dy, dense, tf.shape(x), 1, "SAME")
+            d_dense = tf.raw_ops.Conv2DBackpropFilter(input=x, filter_sizes=tf.shape(dense), out_backprop=dy,
+                                                      strides=[1, 1, 1, 1], padding="SAME")
+            return dx, tape.gradient(dense, kernel, output_gradients=d_dense)
+
+        return tf.nn.conv2d(x, kernel, 1, "SAME"), gradient
+
+    return convolve(x, kernel)
+
+
+def mapwise_convolution(maps, kernels, biases, block=ATTENTION_BLOCK, dtype="float32"):
+    """n convolutions on the n stacked maps (B, H, W, n), convolution i (kernel (k, k, 1, 1)) on map i only.
+
+    On blocks (`to_blocks`) ordered map by map, one grouped convolution with
+    a group per map computes them all: map i's `p x q` sub-pixels are
+    channels `[i*p*q, (i+1)*p*q)`, and its block kernel is gathered from its
+    own kernel (`space_to_depth_kernel_index`). The maps go there as planes
+    (a transpose of (H*W, n) to (n, H*W)), each plane to blocks, and one
+    more transpose puts the maps next to each other; the way back is the
+    same. Under LiteRT (2 threads, int8, five maps at 192x608) that takes
+    4 ms, against 9.2 ms for the dense 5-map convolution with a diagonal
+    kernel on the same blocks. Falls back to that dense convolution when a
+    side of the maps is unknown or does not divide by the block's.
+    """
+    rows, columns = block_shape(block)
+    _, h, w, n = maps.shape
+    kernels = [tf.cast(kernel, dtype) for kernel in kernels]
+    bias = tf.cast(tf.concat(biases, axis=0), dtype)
+    if h is None or w is None or h % rows or w % columns:
+        ranges = [(i, i + 1) for i in range(n)]
+        return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
+    k = int(kernels[0].shape[0])
+    sub = rows * columns
+    cells = (h // rows) * (w // columns)
+    index = space_to_depth_kernel_index(k, 1, 1, (rows, columns))
+    kernel = tf.concat([tf.gather(tf.concat([tf.reshape(kernel, [-1]), tf.zeros([1], dtype)], axis=0), index)
+                        for kernel in kernels], axis=3)
+    planes = tf.transpose(tf.reshape(maps, [-1, h * w, n]), [0, 2, 1])
+    blocks = to_blocks(tf.reshape(planes, [-1, h, w, 1]), (rows, columns))
+    blocks = tf.transpose(tf.reshape(blocks, [-1, n, cells, sub]), [0, 2, 1, 3])
+    out = grouped_conv_same(tf.reshape(blocks, [-1, h // rows, w // columns, n * sub]), kernel, n)
+    out = out + tf.repeat(bias, sub)
+    out = tf.transpose(tf.reshape(out, [-1, cells, n, sub]), [0, 2, 1, 3])
+    planes = from_blocks(tf.reshape(out, [-1, h // rows, w // columns, sub]), (rows, columns))
+    return tf.reshape(tf.transpose(tf.reshape(planes, [-1, n, h * w]), [0, 2, 1]), [-1, h, w, n])
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)
@@ -279,8 +387,12 @@ class DirectionalAttention(keras.layers.Layer):
         """The (k, k, n, n) kernel of the single convolution: column i is `a_i`'s kernel, zero-padded."""
         return assemble_attention_kernel(self.kernels, self.ranges, self.compute_dtype)
 
+    def convolve(self, inputs, kernels, biases):
+        """The n convolutions with these kernels and biases (the tf_keras twin passes its own)."""
+        return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
+
     def call(self, inputs):
-        return directional_attention(inputs, self.kernels, self.biases, self.ranges, self.compute_dtype)
+        return self.convolve(inputs, self.kernels, self.biases)
 
     def macs_per_pixel(self) -> int:
         """Multiply-accumulates per output pixel of the n convolutions of the paper (zeros not counted)."""
@@ -306,6 +418,9 @@ class MapwiseInputs:
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         return [(i, i + 1) for i in range(n)]
 
+    def convolve(self, inputs, kernels, biases):
+        return mapwise_convolution(inputs, kernels, biases, dtype=self.compute_dtype)
+
     def get_config(self):
         config = super().get_config()
         del config["direction"], config["markov"]
@@ -319,10 +434,11 @@ class MapwiseConvolution(MapwiseInputs, DirectionalAttention):
     BANet-Local's local context (Section III-A): each D2S module's 9x9 conv,
     for the n modules of one role at once. Each map has its own kernel
     (k, k, 1, 1) and bias, the parameters of n single-map convolutions; they
-    run as one convolution whose kernel is diagonal in the maps, in
-    `conv_same_on_blocks`' block form. Under LiteRT that is several times
-    faster than a depthwise convolution on few channels (which does not fill
-    a SIMD vector) or n separate ones.
+    run as one grouped convolution on blocks, a group per map
+    (`mapwise_convolution`). Under LiteRT that is several times faster than
+    a depthwise convolution on few channels (which does not fill a SIMD
+    vector), n separate ones, or one dense convolution with a kernel
+    diagonal in the maps.
 
     Args:
         kernel_size: The side of each kernel (9 in the paper).

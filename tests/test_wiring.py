@@ -141,6 +141,10 @@ def test_directional_attention_is_the_papers_separate_convolutions(direction, ma
     ((16, 24), 9, (2, 3), 4),
     ((8, 12), 5, (1, 1), 2),
     ((7, 9), 9, (5, 5), 2),     # odd sides: the plain convolution
+    ((16, 24), 9, (5, 5), (2, 4)),  # rectangular blocks, as the model runs them
+    ((8, 24), 9, (3, 2), (1, 4)),
+    ((16, 32), 5, (2, 2), (4, 8)),
+    ((6, 20), 9, (5, 5), (2, 8)),   # columns that do not divide: the plain convolution
 ])
 def test_convolution_on_space_to_depth_blocks_is_the_plain_convolution(size, kernel, channels, block, rng):
     import tensorflow as tf
@@ -171,3 +175,29 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
         expected = tf.nn.conv2d(maps[..., i:i + 1], layer.kernels[i], 1, "SAME") + layer.biases[i]
         np.testing.assert_allclose(out[..., i], np.asarray(expected)[..., 0], rtol=1e-5, atol=1e-5)
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
+
+
+@pytest.mark.parametrize("size", [(24, 40), (10, 14)])  # blocks, and the dense fallback
+def test_mapwise_convolution_gradients_are_those_of_the_separate_convolutions(size, rng):
+    """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
+    import tensorflow as tf
+
+    from banet_tf.layers import mapwise_convolution
+
+    maps = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))
+    kernels = [tf.constant(rng.normal(size=(9, 9, 1, 1)).astype("float32")) for _ in range(N)]
+    biases = [tf.constant(rng.normal(size=(1,)).astype("float32")) for _ in range(N)]
+    weights = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))  # a loss that weighs every output
+
+    def gradients(fn):
+        with tf.GradientTape() as tape:
+            tape.watch([maps, *kernels, *biases])
+            loss = tf.reduce_sum(fn() * weights)
+        return tape.gradient(loss, [maps, *kernels, *biases])
+
+    def separate():
+        return tf.concat([tf.nn.conv2d(maps[..., i:i + 1], kernels[i], 1, "SAME") + biases[i]
+                          for i in range(N)], axis=-1)
+
+    for got, expected in zip(gradients(lambda: mapwise_convolution(maps, kernels, biases)), gradients(separate)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)

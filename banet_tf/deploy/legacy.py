@@ -89,6 +89,9 @@ class DirectionalAttention(tf_keras.layers.Layer):
         n = len(self.ranges)
         kernels = [getattr(self, f"kernel_{i}") for i in range(1, n + 1)]
         biases = [getattr(self, f"bias_{i}") for i in range(1, n + 1)]
+        return self.convolve(inputs, kernels, biases)
+
+    def convolve(self, inputs, kernels, biases):
         return banet_layers.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
 
     def get_config(self):
