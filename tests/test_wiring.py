@@ -201,3 +201,11 @@ def test_mapwise_convolution_gradients_are_those_of_the_separate_convolutions(si
 
     for got, expected in zip(gradients(lambda: mapwise_convolution(maps, kernels, biases)), gradients(separate)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("block", [(4, 2), (2, 3), (0, 4)])
+def test_a_block_whose_columns_are_no_multiple_of_its_rows_is_refused(block):
+    from banet_tf.layers import block_shape
+
+    with pytest.raises(ValueError, match=r"columns must be a positive multiple of its rows.*block="):
+        block_shape(block)
