@@ -106,9 +106,54 @@ class DepthToSpace(keras.layers.Layer):
         return {**super().get_config(), "block_size": self.block_size}
 
 
+def to_planes(maps):
+    """(B, H, W, N) to (B, N, H*W): one plane per map (a transpose)."""
+    _, h, w, n = maps.shape
+    return tf.transpose(tf.reshape(maps, [-1, h * w, n]), [0, 2, 1])
+
+
+def from_planes(planes, h: int, w: int):
+    """The inverse of `to_planes`."""
+    n = planes.shape[1]
+    return tf.reshape(tf.transpose(planes, [0, 2, 1]), [-1, h, w, n])
+
+
+def softmax_over_maps(logits):
+    """Eq. 2: the softmax over the N maps (last axis) of (B, H, W, N) logits, computed on planes.
+
+    `exp(l - max l) / sum exp(l - max l)`, the same function as
+    `tf.nn.softmax(logits, -1)`, but as element-wise operations between N
+    planes. A softmax over five channels is a five-element row per pixel:
+    under LiteRT it takes 3.4 ms at 192x608, against about 1 ms for the
+    planes and their transpose.
+    """
+    _, h, w, _ = logits.shape
+    planes = to_planes(logits)
+    planes = tf.exp(planes - tf.reduce_max(planes, axis=1, keepdims=True))
+    return from_planes(planes / tf.reduce_sum(planes, axis=1, keepdims=True), h, w)
+
+
 def fuse_attention(attention, features):
-    """Eq. 3 before the sigmoid: `sum_i A_i * f_i` over the last axis, kept as a channel."""
-    return tf.reduce_sum(attention * features, axis=-1, keepdims=True)
+    """Eq. 3 before the sigmoid: `sum_i A_i * f_i` over the last axis, kept as a channel.
+
+    Summed over planes (`to_planes`): a sum over five channels is as slow as
+    the softmax under LiteRT, and the transpose of `attention` cancels the one
+    that `softmax_over_maps` ends with.
+    """
+    _, h, w, _ = attention.shape
+    total = tf.reduce_sum(to_planes(attention) * to_planes(features), axis=1, keepdims=True)
+    return tf.reshape(total, [-1, h, w, 1])
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class MapSoftmax(keras.layers.Layer):
+    """Eq. 2's softmax over the N maps of (B, H, W, N) logits (`softmax_over_maps`)."""
+
+    def call(self, logits):
+        return softmax_over_maps(logits)
+
+    def compute_output_shape(self, input_shape):
+        return input_shape
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)

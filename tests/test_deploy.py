@@ -65,7 +65,9 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     dtypes: dict[str, set] = {}
     for op in int8.interpreter._get_ops_details():
         dtypes.setdefault(op["op_name"], set()).add(np.dtype(tensors[op["outputs"][0]]["dtype"]).name)
-    assert dtypes["SOFTMAX"] == dtypes["SUM"] == dtypes["LOGISTIC"] == {"float32"}, dtypes
+    # The softmax runs on planes (`softmax_over_maps`): its EXP and DIV, and Eq. 3's SUM.
+    assert "SOFTMAX" not in dtypes
+    assert dtypes["EXP"] == dtypes["DIV"] == dtypes["SUM"] == dtypes["LOGISTIC"] == {"float32"}, dtypes
     assert dtypes["CONV_2D"] == dtypes["DEPTHWISE_CONV_2D"] == {"int8"}, dtypes
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from banet_tf import VARIANTS, build_banet, load_model
-from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing, MapwiseConvolution
+from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing, MapSoftmax,
+                             MapwiseConvolution)
 from conftest import random_images
 
 
@@ -14,7 +15,7 @@ from conftest import random_images
     "layer",
     [ImagePreprocessing(mode="caffe", name="pre"), DepthToSpace(4, name="d2s"), AttentionFusion(name="fusion"),
      DirectionalAttention("backward", markov=True, kernel_size=5, name="attention"),
-     MapwiseConvolution(7, name="context")],
+     MapwiseConvolution(7, name="context"), MapSoftmax(name="softmax")],
     ids=lambda layer: type(layer).__name__,
 )
 def test_layer_config_round_trip(layer):

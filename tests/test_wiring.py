@@ -209,3 +209,18 @@ def test_a_block_whose_columns_are_no_multiple_of_its_rows_is_refused(block):
 
     with pytest.raises(ValueError, match=r"columns must be a positive multiple of its rows.*block="):
         block_shape(block)
+
+
+def test_the_softmax_and_fusion_on_planes_are_the_plain_ones(rng):
+    """Eq. 2 and Eq. 3 as element-wise ops between planes: the same values, stable for large logits."""
+    import tensorflow as tf
+
+    from banet_tf.layers import MapSoftmax, fuse_attention
+
+    logits = rng.normal(scale=300.0, size=(2, 8, 12, N)).astype("float32")  # exp would overflow unshifted
+    attention = np.asarray(MapSoftmax()(logits))
+    assert np.isfinite(attention).all()
+    np.testing.assert_allclose(attention, np.asarray(tf.nn.softmax(logits, axis=-1)), atol=1e-6)
+    features = rng.normal(size=logits.shape).astype("float32")
+    np.testing.assert_allclose(np.asarray(fuse_attention(tf.constant(attention), tf.constant(features))),
+                               (attention * features).sum(-1, keepdims=True), rtol=1e-5, atol=1e-6)

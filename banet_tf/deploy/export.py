@@ -33,8 +33,8 @@ import tensorflow as tf
 FORMATS = ("float32", "float16", "dynamic", "int8")
 # Layers whose ops stay float in the int8 model: Eq. 2's softmax, Eq. 3's sum_i A_i * f_i
 # (from the int8 logits and features), the sigmoid and the scaling to metres. In int8 the
-# depth would have 256 levels; and XNNPACK runs the float softmax, not the int8 one, so
-# keeping it float saves a fallback to the reference kernels (2 ms at 192x608).
+# depth would have 256 levels; and the softmax stays where XNNPACK runs it (the int8
+# SOFTMAX op it does not take fell back to the reference kernels, 2 ms at 192x608).
 INT8_FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized")
 
 
@@ -103,7 +103,7 @@ def _float_tail(float_content: bytes) -> list[str]:
 
     interpreter = Interpreter(model_content=float_content)
     names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
-    # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Softmax`.
+    # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Exp`.
     scope = re.compile(r"/(?:%s)(?:_\d+)?/" % "|".join(map(re.escape, INT8_FLOAT_LAYERS)))
     tail = [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if scope.search(names[i])]
     tail += [names[o["index"]] for o in interpreter.get_output_details()]

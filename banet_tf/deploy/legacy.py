@@ -3,7 +3,7 @@
 tensorflow-model-optimization (QAT) accepts only tf_keras models, so
 `to_tf_keras` rebuilds a model from `build_banet` (or one loaded from
 `.keras`) layer by layer in tf_keras: every stock layer from its own config,
-the four BANet layers from the tf_keras classes below, which run the very
+the BANet layers from the tf_keras classes below, which run the very
 functions of `banet_tf.layers`. Nested models (the backbone) are inlined, so
 the result is one flat functional model, as tfmot needs, and every layer keeps
 its name. The weights are then copied layer by layer by name.
@@ -49,6 +49,13 @@ class DepthToSpace(tf_keras.layers.Layer):
 
     def get_config(self):
         return {**super().get_config(), "block_size": self.block_size}
+
+
+class MapSoftmax(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.MapSoftmax`."""
+
+    def call(self, logits):
+        return banet_layers.softmax_over_maps(logits)
 
 
 class AttentionFusion(tf_keras.layers.Layer):
@@ -103,7 +110,7 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
     """tf_keras twin of `banet_tf.layers.MapwiseConvolution`: kernel i sees map i only."""
 
 
-CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, AttentionFusion,
+CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, AttentionFusion,
                                                 DirectionalAttention, MapwiseConvolution)}
 
 

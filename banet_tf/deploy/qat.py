@@ -17,10 +17,11 @@ The per-pixel affine layers (the input normalisation and the BNs that no
 convolution precedes) become 1x1 convolutions of the same function, so that
 they are quantized like any convolution rather than left float; BN
 statistics are frozen during the fine-tune. What is quantized mirrors the
-PTQ export: the backbone, the D2S modules, the
-attention and the softmax are int8; Eq. 3's product and sum, the sigmoid and
-the scaling to metres are left without fake-quantization, so the converter
-keeps them float and the depth is float32 metres, not 256 levels.
+PTQ export: the backbone, the D2S modules and the
+attention convolutions are int8; Eq. 2's softmax, Eq. 3's product and sum,
+the sigmoid and the scaling to metres are left without fake-quantization, so
+the converter keeps them float and the depth is float32 metres, not 256
+levels.
 """
 
 from __future__ import annotations

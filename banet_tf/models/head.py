@@ -1,8 +1,8 @@
 """The BANet head: D2S modules, bidirectional attention and fusion.
 
 Built from stock Keras layers plus `DepthToSpace`, `DirectionalAttention`,
-`MapwiseConvolution` (BANet-Local) and `AttentionFusion`, each named after the
-paper's symbol so that every intermediate map can be read back from a model
+`MapwiseConvolution` (BANet-Local), `MapSoftmax` and `AttentionFusion`, each
+named after the paper's symbol so that every intermediate map can be read back from a model
 (see `banet_tf.models.estimator.expose_intermediates`):
 
 =====================  ===========================================  ==========
@@ -37,7 +37,7 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, MapwiseConvolution
+from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, MapSoftmax, MapwiseConvolution
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -243,7 +243,7 @@ def banet_head(stages, variant="full"):
     outputs["attention_logits"] = keras.layers.Conv2D(
         len(stages), FUSION_KERNEL, padding="same", name="attention_logits"
     )(x)
-    outputs["attention"] = keras.layers.Softmax(axis=-1, name="attention")(outputs["attention_logits"])
+    outputs["attention"] = MapSoftmax(name="attention")(outputs["attention_logits"])
     outputs["depth_logits"] = AttentionFusion(name="depth_logits")(
         [outputs["attention"], outputs["features"]]
     )
