@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -84,8 +85,21 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     info = json.loads((folder / "export.json").read_text())["files"]["qat_int8"]
     assert not info["flex_ops"] and not info["dynamic_tensors"]
     assert info["input"] == {"shape": [1, 96, 320, 3], "dtype": "uint8"} and info["output"]["dtype"] == "float32"
-    # Integer throughout but the float tail: no float islands between dequantize/quantize pairs.
-    assert info["ops"].get("DEQUANTIZE", 0) <= 2 and info["ops"]["CONV_2D"] >= 50
+    # Integer throughout but the float tail: no float island, i.e. nothing dequantized is quantized again
+    # (the QUANTIZE ops take the uint8 input or requantize int8); what is dequantized feeds the tail only
+    # (the logits, or ops of Eq. 2 that LiteRT can run in int8, such as the max over the maps; the features).
+    assert info["ops"]["CONV_2D"] >= 50
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+    qat_model = Interpreter(model_path=str(folder / "banet_qat_int8.tflite"),
+                            experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
+    tensors = {t["index"]: t for t in qat_model.get_tensor_details()}
+    for op in qat_model._get_ops_details():
+        if op["op_name"] == "QUANTIZE":
+            assert tensors[op["inputs"][0]]["dtype"] != np.float32, tensors[op["inputs"][0]]["name"]
+        if op["op_name"] == "DEQUANTIZE":
+            assert re.search(r"/quant_(attention|depth_logits)/", tensors[op["inputs"][0]]["name"]), \
+                tensors[op["inputs"][0]]["name"]
     assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
     qat = json.loads((folder / "qat.json").read_text())
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from banet_tf import VARIANTS, build_banet, load_model
-from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing, MapSoftmax,
-                             MapwiseConvolution)
+from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing,
+                             MapBatchNormalization, MapSoftmax, MapwiseConvolution)
 from conftest import random_images
 
 
@@ -15,7 +15,8 @@ from conftest import random_images
     "layer",
     [ImagePreprocessing(mode="caffe", name="pre"), DepthToSpace(4, name="d2s"), AttentionFusion(name="fusion"),
      DirectionalAttention("backward", markov=True, kernel_size=5, name="attention"),
-     MapwiseConvolution(7, name="context"), MapSoftmax(name="softmax")],
+     MapwiseConvolution(7, name="context"), MapSoftmax(name="softmax"),
+     MapBatchNormalization(momentum=0.9, name="bn")],
     ids=lambda layer: type(layer).__name__,
 )
 def test_layer_config_round_trip(layer):

@@ -112,6 +112,8 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, AttentionFusion,
                                                 DirectionalAttention, MapwiseConvolution)}
+# The same function as the stock BN (its inference op differs, not its value).
+CUSTOM_LAYERS["MapBatchNormalization"] = tf_keras.layers.BatchNormalization
 
 
 class TranslationError(ValueError):

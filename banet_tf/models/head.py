@@ -37,7 +37,8 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import AttentionFusion, DepthToSpace, DirectionalAttention, MapSoftmax, MapwiseConvolution
+from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, MapBatchNormalization, MapSoftmax,
+                             MapwiseConvolution)
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -148,7 +149,7 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     if not output_activation:
         return keras.layers.Add(name=output_name)([local_maps, context_maps])
     x = keras.layers.Add(name=f"{name}_add")([local_maps, context_maps])
-    x = keras.layers.BatchNormalization(name=f"{name}_out_bn")(x)
+    x = MapBatchNormalization(name=f"{name}_out_bn")(x)
     return keras.layers.ReLU(name=output_name)(x)
 
 
