@@ -177,6 +177,15 @@ class AttentionFusion(keras.layers.Layer):
         return (*attention_shape[:-1], 1)
 
 
+def batchnorm_affine(gamma, beta, mean, variance, epsilon):
+    """`(scale, offset)` of inference-mode BatchNormalization: `x * scale + offset`.
+
+    Works on numpy arrays and TensorFlow tensors alike.
+    """
+    scale = gamma * (variance + epsilon) ** -0.5
+    return scale, beta - mean * scale
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class MapBatchNormalization(keras.layers.BatchNormalization):
     """BatchNormalization over the last axis whose inference runs as a 1x1 depthwise convolution.
@@ -195,14 +204,21 @@ class MapBatchNormalization(keras.layers.BatchNormalization):
         if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
                 or self.axis not in (-1, 3):
             return super().call(inputs, training=training, mask=mask)
-        x = tf.cast(inputs, keras.backend.result_type(inputs.dtype, "float32"))
-        channels = int(inputs.shape[-1])
-        gamma = tf.cast(self.gamma, x.dtype) if self.scale else tf.ones([channels], x.dtype)
-        beta = tf.cast(self.beta, x.dtype) if self.center else tf.zeros([channels], x.dtype)
-        scale = gamma * tf.math.rsqrt(tf.cast(self.moving_variance, x.dtype) + self.epsilon)
-        offset = beta - tf.cast(self.moving_mean, x.dtype) * scale
-        y = tf.nn.depthwise_conv2d(x, tf.reshape(scale, [1, 1, channels, 1]), [1, 1, 1, 1], "VALID") + offset
-        return tf.cast(y, self.compute_dtype)
+        return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+
+
+def batchnorm_as_depthwise(layer, inputs):
+    """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, C) `inputs`, as a 1x1 depthwise conv.
+
+    Computed in float32 at least, as Keras' BN does; returns that dtype.
+    """
+    x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
+    channels = int(inputs.shape[-1])
+    gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
+    beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
+    scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
+                                     tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
+    return tf.nn.depthwise_conv2d(x, tf.reshape(scale, [1, 1, channels, 1]), [1, 1, 1, 1], "VALID") + offset
 
 
 ATTENTION_DIRECTIONS = ("forward", "backward")
@@ -290,6 +306,13 @@ def space_to_depth_kernel_index(k: int, n_in: int, n_out: int, block) -> np.ndar
     return index
 
 
+def block_kernel(kernel, block):
+    """The kernel of `kernel`'s convolution on `to_blocks` blocks, gathered from its taps (exact zeros elsewhere)."""
+    k, _, n_in, n_out = (int(d) for d in kernel.shape)
+    index = space_to_depth_kernel_index(k, n_in, n_out, block_shape(block))
+    return tf.gather(tf.concat([tf.reshape(kernel, [-1]), tf.zeros([1], kernel.dtype)], axis=0), index)
+
+
 def to_blocks(x, block):
     """(B, H, W, C) to (B, H/p, W/q, p*q*C): each `p x q` block of pixels as one pixel.
 
@@ -331,10 +354,7 @@ def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
     h, w = x.shape[1], x.shape[2]
     if rows * columns == 1 or h is None or w is None or h % rows or w % columns:
         return tf.nn.conv2d(x, kernel, 1, "SAME") + bias
-    k, _, n_in, n_out = (int(d) for d in kernel.shape)
-    index = space_to_depth_kernel_index(k, n_in, n_out, (rows, columns))
-    taps = tf.concat([tf.reshape(kernel, [-1]), tf.zeros([1], kernel.dtype)], axis=0)
-    blocks = tf.nn.conv2d(to_blocks(x, (rows, columns)), tf.gather(taps, index), 1, "SAME")
+    blocks = tf.nn.conv2d(to_blocks(x, (rows, columns)), block_kernel(kernel, (rows, columns)), 1, "SAME")
     return from_blocks(blocks + tf.tile(bias, [rows * columns]), (rows, columns))
 
 
@@ -354,19 +374,19 @@ def grouped_conv_same(x, kernel, groups: int):
     dense kernel (zeros between the groups), which is the same function.
     """
     kh, kw, c_group, c_out = (int(d) for d in kernel.shape)
-    out_group = c_out // groups
-    mask = np.kron(np.eye(groups, dtype="float32"), np.ones((c_group, out_group), "float32"))
+    mask = np.kron(np.eye(groups, dtype="float32"), np.ones((c_group, c_out // groups), "float32"))
 
     @tf.custom_gradient
     def convolve(x, kernel):
         def gradient(dy):
-            with tf.GradientTape() as tape:
-                tape.watch(kernel)
-                dense = tf.tile(kernel, [1, 1, groups, 1]) * tf.constant(mask, kernel.dtype)
+            # The dense kernel holds group g's kernel at input channels [g * c_group, (g + 1) * c_group).
+            dense = tf.tile(kernel, [1, 1, groups, 1]) * tf.constant(mask, kernel.dtype)
             dx = tf.nn.conv2d_transpose(dy, dense, tf.shape(x), 1, "SAME")
             d_dense = tf.raw_ops.Conv2DBackpropFilter(input=x, filter_sizes=tf.shape(dense), out_backprop=dy,
                                                       strides=[1, 1, 1, 1], padding="SAME")
-            return dx, tape.gradient(dense, kernel, output_gradients=d_dense)
+            # Back through the mask and the tile: the groups' rows of the dense kernel's gradient, summed.
+            d_kernel = tf.reduce_sum(tf.reshape(d_dense * mask, [kh, kw, groups, c_group, c_out]), axis=2)
+            return dx, d_kernel
 
         return tf.nn.conv2d(x, kernel, 1, "SAME"), gradient
 
@@ -394,20 +414,16 @@ def mapwise_convolution(maps, kernels, biases, block=ATTENTION_BLOCK, dtype="flo
     if h is None or w is None or h % rows or w % columns:
         ranges = [(i, i + 1) for i in range(n)]
         return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
-    k = int(kernels[0].shape[0])
     sub = rows * columns
     cells = (h // rows) * (w // columns)
-    index = space_to_depth_kernel_index(k, 1, 1, (rows, columns))
-    kernel = tf.concat([tf.gather(tf.concat([tf.reshape(kernel, [-1]), tf.zeros([1], dtype)], axis=0), index)
-                        for kernel in kernels], axis=3)
-    planes = tf.transpose(tf.reshape(maps, [-1, h * w, n]), [0, 2, 1])
-    blocks = to_blocks(tf.reshape(planes, [-1, h, w, 1]), (rows, columns))
+    kernel = tf.concat([block_kernel(kernel, (rows, columns)) for kernel in kernels], axis=3)
+    blocks = to_blocks(tf.reshape(to_planes(maps), [-1, h, w, 1]), (rows, columns))
     blocks = tf.transpose(tf.reshape(blocks, [-1, n, cells, sub]), [0, 2, 1, 3])
     out = grouped_conv_same(tf.reshape(blocks, [-1, h // rows, w // columns, n * sub]), kernel, n)
     out = out + tf.repeat(bias, sub)
     out = tf.transpose(tf.reshape(out, [-1, cells, n, sub]), [0, 2, 1, 3])
     planes = from_blocks(tf.reshape(out, [-1, h // rows, w // columns, sub]), (rows, columns))
-    return tf.reshape(tf.transpose(tf.reshape(planes, [-1, n, h * w]), [0, 2, 1]), [-1, h, w, n])
+    return from_planes(tf.reshape(planes, [-1, n, h * w]), h, w)
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)

@@ -95,7 +95,6 @@ def _sources(parser, args):
         if not os.path.isfile(args.model):
             parser.error(f"model file not found: {args.model}")
         from banet_tf.models.estimator import load_model
-
         from banet_tf.training.evaluation import data_config_for_model, default_eval_split
 
         model = load_model(args.model)

@@ -58,6 +58,16 @@ class MapSoftmax(tf_keras.layers.Layer):
         return banet_layers.softmax_over_maps(logits)
 
 
+class MapBatchNormalization(tf_keras.layers.BatchNormalization):
+    """tf_keras twin of `banet_tf.layers.MapBatchNormalization`: its inference runs the same depthwise conv."""
+
+    def call(self, inputs, training=None):
+        # tf_keras' own reading of `training` (the learning phase; False for a frozen layer).
+        if self._get_training_value(training) is not False:
+            return super().call(inputs, training=training)
+        return tf.cast(banet_layers.batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+
+
 class AttentionFusion(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.AttentionFusion`."""
 
@@ -110,10 +120,8 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
     """tf_keras twin of `banet_tf.layers.MapwiseConvolution`: kernel i sees map i only."""
 
 
-CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, AttentionFusion,
-                                                DirectionalAttention, MapwiseConvolution)}
-# The same function as the stock BN (its inference op differs, not its value).
-CUSTOM_LAYERS["MapBatchNormalization"] = tf_keras.layers.BatchNormalization
+CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, MapBatchNormalization,
+                                                AttentionFusion, DirectionalAttention, MapwiseConvolution)}
 
 
 class TranslationError(ValueError):
@@ -131,7 +139,7 @@ def _layer_config(layer) -> tuple[type, dict]:
     # Initializers, regularizers and constraints do not matter: the weights are copied.
     skip = ("_initializer", "_regularizer", "_constraint")
     kwargs = {k: v for k, v in config.items() if k in accepted and not k.endswith(skip) and k != "dtype"}
-    if cls is tf_keras.layers.BatchNormalization:
+    if issubclass(cls, tf_keras.layers.BatchNormalization):
         # The op Keras 3 runs (tf.nn.batch_normalization), not the fused kernel: the same rounding.
         kwargs["fused"] = False
     policy = layer.dtype_policy.name
@@ -152,8 +160,10 @@ def _affine_weights(layer) -> tuple[np.ndarray, np.ndarray] | None:
     if isinstance(layer, keras.layers.BatchNormalization):
         weights = {w.path.split("/")[-1]: np.asarray(w.numpy(), np.float64) for w in layer.weights}
         channels = weights["moving_mean"].shape[0]
-        scale = weights.get("gamma", np.ones(channels)) / np.sqrt(weights["moving_variance"] + layer.epsilon)
-        bias = weights.get("beta", np.zeros(channels)) - weights["moving_mean"] * scale
+        scale, bias = banet_layers.batchnorm_affine(weights.get("gamma", np.ones(channels)),
+                                                    weights.get("beta", np.zeros(channels)),
+                                                    weights["moving_mean"], weights["moving_variance"],
+                                                    layer.epsilon)
         return scale.reshape(1, 1, channels, 1).astype(np.float32), bias.astype(np.float32)
     if type(layer).__name__ == "ImagePreprocessing":
         basis = np.concatenate([np.zeros((1, 3)), np.eye(3)]).reshape(1, 4, 1, 3).astype(np.float32)

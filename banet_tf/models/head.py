@@ -1,9 +1,10 @@
 """The BANet head: D2S modules, bidirectional attention and fusion.
 
 Built from stock Keras layers plus `DepthToSpace`, `DirectionalAttention`,
-`MapwiseConvolution` (BANet-Local), `MapSoftmax` and `AttentionFusion`, each
-named after the paper's symbol so that every intermediate map can be read back from a model
-(see `banet_tf.models.estimator.expose_intermediates`):
+`MapwiseConvolution` (BANet-Local), `MapBatchNormalization`, `MapSoftmax` and
+`AttentionFusion`, each named after the paper's symbol so that every
+intermediate map can be read back from a model (see
+`banet_tf.models.estimator.expose_intermediates`):
 
 =====================  ===========================================  ==========
 layer name             paper symbol                                  shape

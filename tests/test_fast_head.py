@@ -1,0 +1,70 @@
+"""The head converts to the LiteRT operators its fast formulation was built for.
+
+The reference and wiring tests check the function; these check the form, which
+the latency depends on and which a rewrite could lose without changing a value.
+"""
+
+import numpy as np
+import pytest
+
+H, W, N = 64, 128, 5
+
+
+@pytest.fixture(scope="module")
+def operators():
+    """`[(op name, output name, output shape, [input shapes])]` of BANet-Local's float32 .tflite."""
+    import tensorflow as tf
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+    from banet_tf import build_banet
+
+    model = build_banet("local", "mobilenet_v2", (H, W))
+    content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
+    interpreter = Interpreter(model_content=content,
+                              experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
+    tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+    return [(op["op_name"], tensors[op["outputs"][0]]["name"], tuple(tensors[op["outputs"][0]]["shape"]),
+             [tuple(tensors[i]["shape"]) for i in op["inputs"] if i >= 0])
+            for op in interpreter._get_ops_details()]
+
+
+def _named(operators, scope):
+    return [op for op in operators if f"/{scope}" in op[1]]
+
+
+def test_the_softmax_and_fusion_run_on_planes(operators):
+    names = {op[0] for op in operators}
+    assert "SOFTMAX" not in names
+    assert {op[0] for op in _named(operators, "attention_1/")} >= {"TRANSPOSE", "EXP", "DIV"}
+    sums = [op for op in operators if op[0] == "SUM"]
+    assert sums and all(op[2][1] == 1 for op in sums)  # summed over the plane axis, not over channels
+
+
+def test_the_maps_are_stacked_as_planes(operators):
+    for role in ("forward", "backward", "feature"):
+        concat = [op for op in _named(operators, f"d2s_{role}_local") if op[0] == "CONCATENATION"]
+        assert [op[2] for op in concat] == [(1, N * H, W, 1)], concat
+    # No channel concatenation of one-channel full-resolution maps anywhere.
+    assert not [op for op in operators if op[0] == "CONCATENATION" and op[2] == (1, H, W, N)]
+
+
+def test_the_output_bns_are_depthwise_convolutions(operators):
+    for role in ("forward", "backward"):
+        ops = _named(operators, f"d2s_{role}_maps")
+        assert [op[0] for op in ops] == ["DEPTHWISE_CONV_2D"], ops  # the BN, with the ReLU fused
+    assert not [op for op in operators if op[0] == "MUL" and "out_bn" in op[1]]
+
+
+@pytest.mark.parametrize("scope", ["forward_attention", "backward_attention"])
+def test_the_attention_convolutions_run_on_2x4_blocks(operators, scope):
+    (conv,) = [op for op in _named(operators, scope) if op[0] == "CONV_2D"]
+    assert conv[2] == (1, H // 2, W // 4, 8 * N)
+    assert conv[3][1] == (8 * N, 5, 3, 8 * N)  # OHWI: a 9x9 kernel as 5x3 on the blocks
+
+
+@pytest.mark.parametrize("role", ["forward", "backward", "feature"])
+def test_the_local_context_is_one_grouped_convolution(operators, role):
+    (conv,) = [op for op in _named(operators, f"d2s_{role}_context_conv") if op[0] == "CONV_2D"]
+    assert conv[3][0] == (1, H // 2, W // 4, 8 * N)
+    assert conv[3][1] == (8 * N, 5, 3, 8)  # each output sees its own map's 8 sub-pixels: 5 groups
+    assert np.prod(conv[3][1]) == N * 8 * 8 * 15
