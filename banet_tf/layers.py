@@ -207,18 +207,41 @@ class MapBatchNormalization(keras.layers.BatchNormalization):
         return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
 
 
+# A per-channel op on few channels runs on a view of the tensor with at least this many.
+VIEW_CHANNELS = 32
+
+
+def _width_fold(width, channels: int) -> int:
+    """How many neighbouring pixels of a row to view as one: the least power of 2 that makes
+    `VIEW_CHANNELS` channels and divides `width` (1 if none does or `width` is unknown)."""
+    fold = 1
+    while fold * channels < VIEW_CHANNELS and width is not None and width % (2 * fold) == 0:
+        fold *= 2
+    return fold
+
+
 def batchnorm_as_depthwise(layer, inputs):
     """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, C) `inputs`, as a 1x1 depthwise conv.
 
-    Computed in float32 at least, as Keras' BN does; returns that dtype.
+    A per-channel affine map is the same on any view that keeps the
+    channel the fastest axis: with few channels the conv runs on
+    (B, H, W / q, q * C) (a reshape, no data moves) with the scale and offset
+    tiled q times. Under LiteRT (int8, five maps at 192x608) that is 0.24 ms
+    at q = 8, against 0.51 ms on the five channels. Computed in float32 at
+    least, as Keras' BN does; returns that dtype.
     """
     x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
-    channels = int(inputs.shape[-1])
+    _, h, w, channels = inputs.shape
     gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
     beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
     scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
                                      tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
-    return tf.nn.depthwise_conv2d(x, tf.reshape(scale, [1, 1, channels, 1]), [1, 1, 1, 1], "VALID") + offset
+    fold = _width_fold(w, channels) if h is not None else 1
+    if fold > 1:
+        x = tf.reshape(x, [-1, h, w // fold, fold * channels])
+        scale, offset = tf.tile(scale, [fold]), tf.tile(offset, [fold])
+    y = tf.nn.depthwise_conv2d(x, tf.reshape(scale, [1, 1, fold * channels, 1]), [1, 1, 1, 1], "VALID") + offset
+    return tf.reshape(y, [-1, h, w, channels]) if fold > 1 else y
 
 
 ATTENTION_DIRECTIONS = ("forward", "backward")
@@ -358,8 +381,27 @@ def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
     return from_blocks(blocks + tf.tile(bias, [rows * columns]), (rows, columns))
 
 
+def attention_windows(ranges, n: int) -> tuple[int, list[int]]:
+    """`(width, starts)`: the maps `[start_i, start_i + width)` that cover each output's `[lo, hi)`.
+
+    `width` is the widest range; a narrower one gets the window that starts
+    at its `lo`, or ends at map n.
+    """
+    width = max(hi - lo for lo, hi in ranges)
+    return width, [min(lo, n - width) for lo, _ in ranges]
+
+
 def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
-    """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n), as one `same`-padded convolution."""
+    """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n): output i is a `same`-padded convolution of maps `[lo, hi)`.
+
+    One dense convolution with the assembled kernel (`conv_same_on_blocks`),
+    or, when each output sees at most half of the maps (BANet-Markov, the
+    local context), one grouped convolution with a group per output
+    (`windowed_convolution`), which executes none of the zeros between maps.
+    """
+    width, _ = attention_windows(ranges, len(ranges))
+    if 2 * width <= len(ranges):
+        return windowed_convolution(maps, kernels, biases, ranges, dtype=dtype)
     bias = tf.cast(tf.concat(biases, axis=0), dtype)
     return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias)
 
@@ -393,36 +435,53 @@ def grouped_conv_same(x, kernel, groups: int):
     return convolve(x, kernel)
 
 
-def mapwise_convolution(maps, kernels, biases, block=ATTENTION_BLOCK, dtype="float32"):
-    """n convolutions on the n stacked maps (B, H, W, n), convolution i (kernel (k, k, 1, 1)) on map i only.
+def windowed_convolution(maps, kernels, biases, ranges, block=ATTENTION_BLOCK, dtype="float32"):
+    """n convolutions on the n stacked maps (B, H, W, n), convolution i (kernel (k, k, hi - lo, 1)) on maps `[lo, hi)`.
 
-    On blocks (`to_blocks`) ordered map by map, one grouped convolution with
-    a group per map computes them all: map i's `p x q` sub-pixels are
-    channels `[i*p*q, (i+1)*p*q)`, and its block kernel is gathered from its
-    own kernel (`space_to_depth_kernel_index`). The maps go there as planes
-    (a transpose of (H*W, n) to (n, H*W)), each plane to blocks, and one
-    more transpose puts the maps next to each other; the way back is the
-    same. Under LiteRT (2 threads, int8, five maps at 192x608) that takes
-    4 ms, against 9.2 ms for the dense 5-map convolution with a diagonal
-    kernel on the same blocks. Falls back to that dense convolution when a
-    side of the maps is unknown or does not divide by the block's.
+    On blocks (`to_blocks`) ordered window by window, one grouped convolution
+    with a group per output computes them all. Output i's group holds the
+    `p x q` sub-pixels of the w maps of its window (`attention_windows`):
+    channels `[i*w*p*q, (i+1)*w*p*q)`, map by map. Its block kernel is
+    gathered from its own kernel, zero-padded to the window
+    (`space_to_depth_kernel_index`). The maps go there as planes (a transpose
+    of (H*W, n) to (n, H*W)), each plane goes to blocks, the windows' maps
+    are gathered (none when window i is map i), and one more transpose puts
+    the windows next to each other; the way back is the same.
+
+    Under LiteRT (2 threads, int8, five maps at 192x608), the local context
+    (one map per window) takes 4.4 ms, against 9.5 ms for the dense 5-map
+    convolution with a diagonal kernel on the same blocks; BANet-Markov's
+    attention (two maps per window) takes 6.7 ms. Falls back to
+    that dense convolution when a side of the maps is unknown or does not
+    divide by the block's.
     """
     rows, columns = block_shape(block)
     _, h, w, n = maps.shape
     kernels = [tf.cast(kernel, dtype) for kernel in kernels]
     bias = tf.cast(tf.concat(biases, axis=0), dtype)
     if h is None or w is None or h % rows or w % columns:
-        ranges = [(i, i + 1) for i in range(n)]
         return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
-    sub = rows * columns
-    cells = (h // rows) * (w // columns)
-    kernel = tf.concat([block_kernel(kernel, (rows, columns)) for kernel in kernels], axis=3)
-    blocks = to_blocks(tf.reshape(to_planes(maps), [-1, h, w, 1]), (rows, columns))
-    blocks = tf.transpose(tf.reshape(blocks, [-1, n, cells, sub]), [0, 2, 1, 3])
-    out = grouped_conv_same(tf.reshape(blocks, [-1, h // rows, w // columns, n * sub]), kernel, n)
+    width, starts = attention_windows(ranges, n)
+    sub, y, x = rows * columns, h // rows, w // columns
+    # Sub-pixel (a, c) of a block is channel a * columns + c here (see below), _block_channel(a, c) in block_kernel.
+    order = [_block_channel(a, c, rows) for a in range(rows) for c in range(columns)]
+    group_kernels = []
+    for kernel, (lo, hi), start in zip(kernels, ranges, starts):
+        kernel = tf.pad(kernel, [[0, 0], [0, 0], [lo - start, start + width - hi], [0, 0]])
+        kernel = block_kernel(kernel, (rows, columns))  # input channel: sub-pixel * width + map
+        kh, kw = int(kernel.shape[0]), int(kernel.shape[1])
+        kernel = tf.reshape(kernel, [kh, kw, sub, width, sub])
+        kernel = tf.gather(tf.gather(kernel, order, axis=2), order, axis=4)
+        group_kernels.append(tf.reshape(tf.transpose(kernel, [0, 1, 3, 2, 4]), [kh, kw, width * sub, sub]))
+    planes = to_planes(maps)
+    windows = [start + j for start in starts for j in range(width)]
+    if windows != list(range(n)):
+        planes = tf.gather(planes, windows, axis=1)
+    # Planes (m, H, W) as (m, y, rows, x, columns) to blocks (y, x, m, rows, columns): one transpose.
+    blocks = tf.transpose(tf.reshape(planes, [-1, len(windows), y, rows, x, columns]), [0, 2, 4, 1, 3, 5])
+    out = grouped_conv_same(tf.reshape(blocks, [-1, y, x, len(windows) * sub]), tf.concat(group_kernels, axis=3), n)
     out = out + tf.repeat(bias, sub)
-    out = tf.transpose(tf.reshape(out, [-1, cells, n, sub]), [0, 2, 1, 3])
-    planes = from_blocks(tf.reshape(out, [-1, h // rows, w // columns, sub]), (rows, columns))
+    planes = tf.transpose(tf.reshape(out, [-1, y, x, n, rows, columns]), [0, 3, 1, 4, 2, 5])
     return from_planes(tf.reshape(planes, [-1, n, h * w]), h, w)
 
 
@@ -507,9 +566,6 @@ class MapwiseInputs:
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         return [(i, i + 1) for i in range(n)]
 
-    def convolve(self, inputs, kernels, biases):
-        return mapwise_convolution(inputs, kernels, biases, dtype=self.compute_dtype)
-
     def get_config(self):
         config = super().get_config()
         del config["direction"], config["markov"]
@@ -524,7 +580,7 @@ class MapwiseConvolution(MapwiseInputs, DirectionalAttention):
     for the n modules of one role at once. Each map has its own kernel
     (k, k, 1, 1) and bias, the parameters of n single-map convolutions; they
     run as one grouped convolution on blocks, a group per map
-    (`mapwise_convolution`). Under LiteRT that is several times faster than
+    (`windowed_convolution`). Under LiteRT that is several times faster than
     a depthwise convolution on few channels (which does not fill a SIMD
     vector), n separate ones, or one dense convolution with a kernel
     diagonal in the maps.

@@ -48,10 +48,12 @@ def test_the_maps_are_stacked_as_planes(operators):
     assert not [op for op in operators if op[0] == "CONCATENATION" and op[2] == (1, H, W, N)]
 
 
-def test_the_output_bns_are_depthwise_convolutions(operators):
+def test_the_output_bns_are_depthwise_convolutions_on_a_view_with_more_channels(operators):
     for role in ("forward", "backward"):
         ops = _named(operators, f"d2s_{role}_maps")
-        assert [op[0] for op in ops] == ["DEPTHWISE_CONV_2D"], ops  # the BN, with the ReLU fused
+        assert [op[0] for op in ops] == ["DEPTHWISE_CONV_2D", "RESHAPE"], ops  # the BN, with the ReLU fused
+        assert ops[0][2] == (1, H, W // 8, 8 * N)  # eight pixels of a row as one
+        assert ops[1][2] == (1, H, W, N)
     assert not [op for op in operators if op[0] == "MUL" and "out_bn" in op[1]]
 
 

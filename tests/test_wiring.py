@@ -178,14 +178,19 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
 
 
 @pytest.mark.parametrize("size", [(24, 40), (10, 14)])  # blocks, and the dense fallback
-def test_mapwise_convolution_gradients_are_those_of_the_separate_convolutions(size, rng):
+@pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward"])
+def test_windowed_convolution_gradients_are_those_of_the_separate_convolutions(size, inputs, rng):
     """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
     import tensorflow as tf
 
-    from banet_tf.layers import mapwise_convolution
+    from banet_tf.layers import attention_inputs, windowed_convolution
 
+    if inputs == "mapwise":
+        ranges = [(i, i + 1) for i in range(N)]
+    else:
+        ranges = [attention_inputs(N, i, inputs.split("-")[1], markov=True) for i in range(N)]
     maps = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))
-    kernels = [tf.constant(rng.normal(size=(9, 9, 1, 1)).astype("float32")) for _ in range(N)]
+    kernels = [tf.constant(rng.normal(size=(9, 9, hi - lo, 1)).astype("float32")) for lo, hi in ranges]
     biases = [tf.constant(rng.normal(size=(1,)).astype("float32")) for _ in range(N)]
     weights = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))  # a loss that weighs every output
 
@@ -196,10 +201,13 @@ def test_mapwise_convolution_gradients_are_those_of_the_separate_convolutions(si
         return tape.gradient(loss, [maps, *kernels, *biases])
 
     def separate():
-        return tf.concat([tf.nn.conv2d(maps[..., i:i + 1], kernels[i], 1, "SAME") + biases[i]
-                          for i in range(N)], axis=-1)
+        return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
+                          for kernel, bias, (lo, hi) in zip(kernels, biases, ranges)], axis=-1)
 
-    for got, expected in zip(gradients(lambda: mapwise_convolution(maps, kernels, biases)), gradients(separate)):
+    np.testing.assert_allclose(np.asarray(windowed_convolution(maps, kernels, biases, ranges)),
+                               np.asarray(separate()), rtol=1e-4, atol=1e-4)
+    got_gradients = gradients(lambda: windowed_convolution(maps, kernels, biases, ranges))
+    for got, expected in zip(got_gradients, gradients(separate)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
 
 

@@ -94,9 +94,10 @@ def global_context(local_maps, name):
         (B, H, W, N) context maps, to be added to `local_maps`.
     """
     _, h, w, n = local_maps.shape
-    height, width = h // GLOBAL_CONTEXT_POOL, w // GLOBAL_CONTEXT_POOL
+    pool = GLOBAL_CONTEXT_POOL
+    height, width = h // pool, w // pool
     cells = height * width
-    x = keras.layers.AveragePooling2D(GLOBAL_CONTEXT_POOL, name=f"{name}_pool")(local_maps)
+    x = average_pool_in_two_steps(local_maps, pool, name=f"{name}_pool")
     # (B, 1, 1, N * cells): channel i * cells + m is output cell m of map i.
     x = keras.layers.DepthwiseConv2D((height, width), depth_multiplier=cells, activation="relu",
                                      name=f"{name}_fc")(x)
@@ -105,6 +106,25 @@ def global_context(local_maps, name):
     return keras.layers.UpSampling2D(
         GLOBAL_CONTEXT_POOL, interpolation="bilinear", name=f"{name}_upsample"
     )(x)
+
+
+def average_pool_in_two_steps(maps, pool, name):
+    """`AveragePooling2D(pool)` of (B, H, W, N) maps with few channels, as a pooling of rows, then of columns.
+
+    The maps are viewed as (B, H, W / pool, pool * N) (a reshape, no data
+    moves), pooled over `pool` rows, viewed as (B, cells, pool, N) and pooled
+    over the `pool` columns: the mean of equal-sized means is the mean.
+    Under LiteRT (int8, five maps at 192x608) the first step runs on 160
+    channels, which fill the SIMD vectors: 0.3 ms in all, against 0.5 ms for
+    one 32x32 pooling of five channels. The last layer is named `name`.
+    """
+    _, h, w, n = maps.shape
+    height, width = h // pool, w // pool
+    x = keras.layers.Reshape((h, width, pool * n), name=f"{name}_rows")(maps)
+    x = keras.layers.AveragePooling2D((pool, 1), name=f"{name}_row_mean")(x)
+    x = keras.layers.Reshape((height * width, pool, n), name=f"{name}_columns")(x)
+    x = keras.layers.AveragePooling2D((1, pool), name=f"{name}_column_mean")(x)
+    return keras.layers.Reshape((height, width, n), name=name)(x)
 
 
 def d2s_maps(stages, strides, name, context="global", output_activation=True, output_name=None):
