@@ -260,17 +260,18 @@ def attention_inputs(n: int, i: int, direction: str, markov: bool = False) -> tu
     raise ValueError(f"Unknown direction {direction!r}. Valid directions: {', '.join(ATTENTION_DIRECTIONS)}.")
 
 
-def assemble_attention_kernel(kernels, ranges, dtype="float32"):
-    """One (k, k, n, n) kernel from the n kernels of `a_i`, each (k, k, hi - lo, 1) over maps `[lo, hi)`.
+def assemble_attention_kernel(kernels, ranges, dtype="float32", maps=None):
+    """One (k, k, m, n) kernel from the n kernels of `a_i`, each (k, k, hi - lo, 1) over maps `[lo, hi)` of m.
 
     Column i holds `a_i`'s kernel at input channels `[lo, hi)` and exact zeros
-    elsewhere, so one convolution computes all n maps.
+    elsewhere, so one convolution computes all n maps. `maps` (m) defaults
+    to n.
     """
-    n, k = len(ranges), int(kernels[0].shape[0])
+    m = len(ranges) if maps is None else maps
     columns = []
     for kernel, (lo, hi) in zip(kernels, ranges):
         kernel = tf.cast(kernel, dtype)
-        columns.append(tf.pad(kernel, [[0, 0], [0, 0], [lo, n - hi], [0, 0]]) if (lo, hi) != (0, n) else kernel)
+        columns.append(tf.pad(kernel, [[0, 0], [0, 0], [lo, m - hi], [0, 0]]) if (lo, hi) != (0, m) else kernel)
     return tf.concat(columns, axis=3)
 
 
@@ -391,18 +392,57 @@ def attention_windows(ranges, n: int) -> tuple[int, list[int]]:
     return width, [min(lo, n - width) for lo, _ in ranges]
 
 
+def _span(ranges) -> tuple[int, int]:
+    return min(lo for lo, _ in ranges), max(hi for _, hi in ranges)
+
+
+def attention_parts(ranges) -> list[tuple[int, int]]:
+    """The outputs `[t0, t1)` of each dense convolution that computes them: one, or two if that executes fewer MACs.
+
+    A convolution computes outputs `[t0, t1)` from all the maps any of them
+    sees. For the forward attention of five maps, `a_1..a_3` from
+    `s_1..s_3` and `a_4, a_5` from all five execute 19 of the 25 map pairs
+    of one 5 -> 5 convolution (the paper's Eq. 1 has 15); so do `a_1, a_2`
+    from `s_1, s_2` and `a_3..a_5` from all five, but that takes 0.3 ms
+    longer under LiteRT, in int8 at 192x608.
+    """
+    def cost(part):
+        lo, hi = _span(ranges[part[0]:part[1]])
+        return (part[1] - part[0]) * (hi - lo)
+
+    def key(parts):  # fewer map pairs; at a tie, the smaller largest part (measured faster)
+        costs = [cost(part) for part in parts]
+        return sum(costs), max(costs)
+
+    n = len(ranges)
+    return min([[(0, n)], *([(0, t), (t, n)] for t in range(1, n))], key=key)
+
+
 def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
     """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n): output i is a `same`-padded convolution of maps `[lo, hi)`.
 
-    One dense convolution with the assembled kernel (`conv_same_on_blocks`),
-    or, when each output sees at most half of the maps (BANet-Markov, the
-    local context), one grouped convolution with a group per output
-    (`windowed_convolution`), which executes none of the zeros between maps.
+    The n convolutions run on 2x4 blocks, in the form that executes the
+    fewest of the zeros between maps that the assembled kernel
+    (`assemble_attention_kernel`) holds:
+
+    - when each output sees at most half of the maps (BANet-Markov, the local
+      context), one grouped convolution with a group per output
+      (`windowed_convolution`);
+    - when two convolutions, each for a run of outputs and the maps they see,
+      execute fewer map pairs than one (`attention_parts`: the forward and
+      backward attention), those two (`split_convolution`);
+    - otherwise one dense convolution (`conv_same_on_blocks`).
     """
-    width, _ = attention_windows(ranges, len(ranges))
-    if 2 * width <= len(ranges):
-        return windowed_convolution(maps, kernels, biases, ranges, dtype=dtype)
+    kernels = [tf.cast(kernel, dtype) for kernel in kernels]
     bias = tf.cast(tf.concat(biases, axis=0), dtype)
+    rows, columns = block_shape(ATTENTION_BLOCK)
+    _, h, w, n = maps.shape
+    if h is not None and w is not None and not h % rows and not w % columns:
+        if 2 * attention_windows(ranges, n)[0] <= n:
+            return windowed_convolution(maps, kernels, bias, ranges)
+        parts = attention_parts(ranges)
+        if len(parts) > 1:
+            return split_convolution(maps, kernels, bias, ranges, parts)
     return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias)
 
 
@@ -435,54 +475,94 @@ def grouped_conv_same(x, kernel, groups: int):
     return convolve(x, kernel)
 
 
-def windowed_convolution(maps, kernels, biases, ranges, block=ATTENTION_BLOCK, dtype="float32"):
+def planes_to_blocks(planes, h: int, w: int, block=ATTENTION_BLOCK):
+    """(B, m, H*W) planes to (B, H/p, W/q, m*p*q) blocks, map by map; sub-pixel `(a, c)` is `a * q + c` of its map's.
+
+    One transpose, of (m, H/p, p, W/q, q) to (H/p, W/q, m, p, q): under
+    LiteRT (int8, five planes at 192x608) 0.16 ms, against 0.47 ms for a
+    `space_to_depth` of each plane and a transpose that puts the maps side by
+    side.
+    """
+    rows, columns = block_shape(block)
+    m = planes.shape[1]
+    blocks = tf.transpose(tf.reshape(planes, [-1, m, h // rows, rows, w // columns, columns]), [0, 2, 4, 1, 3, 5])
+    return tf.reshape(blocks, [-1, h // rows, w // columns, m * rows * columns])
+
+
+def blocks_to_planes(blocks, h: int, w: int, block=ATTENTION_BLOCK):
+    """The inverse of `planes_to_blocks`."""
+    rows, columns = block_shape(block)
+    m = blocks.shape[-1] // (rows * columns)
+    planes = tf.transpose(tf.reshape(blocks, [-1, h // rows, w // columns, m, rows, columns]), [0, 3, 1, 4, 2, 5])
+    return tf.reshape(planes, [-1, m, h * w])
+
+
+def planes_block_kernel(kernel, block=ATTENTION_BLOCK):
+    """The kernel of `kernel`'s (k, k, m_in, m_out) convolution on `planes_to_blocks` blocks (exact zeros elsewhere)."""
+    rows, columns = block_shape(block)
+    sub = rows * columns
+    _, _, m_in, m_out = (int(d) for d in kernel.shape)
+    kernel = block_kernel(kernel, (rows, columns))  # channel: _block_channel(a, c) * maps + map
+    kh, kw = int(kernel.shape[0]), int(kernel.shape[1])
+    order = [_block_channel(a, c, rows) for a in range(rows) for c in range(columns)]
+    kernel = tf.reshape(kernel, [kh, kw, sub, m_in, sub, m_out])
+    kernel = tf.transpose(tf.gather(tf.gather(kernel, order, axis=2), order, axis=4), [0, 1, 3, 2, 5, 4])
+    return tf.reshape(kernel, [kh, kw, m_in * sub, m_out * sub])
+
+
+def windowed_convolution(maps, kernels, bias, ranges, block=ATTENTION_BLOCK):
     """n convolutions on the n stacked maps (B, H, W, n), convolution i (kernel (k, k, hi - lo, 1)) on maps `[lo, hi)`.
 
-    On blocks (`to_blocks`) ordered window by window, one grouped convolution
-    with a group per output computes them all. Output i's group holds the
-    `p x q` sub-pixels of the w maps of its window (`attention_windows`):
-    channels `[i*w*p*q, (i+1)*w*p*q)`, map by map. Its block kernel is
-    gathered from its own kernel, zero-padded to the window
-    (`space_to_depth_kernel_index`). The maps go there as planes (a transpose
-    of (H*W, n) to (n, H*W)), each plane goes to blocks, the windows' maps
-    are gathered (none when window i is map i), and one more transpose puts
-    the windows next to each other; the way back is the same.
+    One grouped convolution with a group per output, on blocks
+    (`planes_to_blocks`) ordered window by window: output i's group holds
+    the `p x q` sub-pixels of the w maps of its window (`attention_windows`),
+    and its kernel is its own, zero-padded to the window. The maps go there as
+    planes (`to_planes`), the windows' planes are gathered (none when
+    window i is map i), and one transpose makes the blocks; the way back is
+    the same. H and W must divide by the block's sides; `bias` holds the n
+    biases.
 
     Under LiteRT (2 threads, int8, five maps at 192x608), the local context
-    (one map per window) takes 4.4 ms, against 9.5 ms for the dense 5-map
+    (one map per window) takes 3.9 ms, against 9.5 ms for the dense 5-map
     convolution with a diagonal kernel on the same blocks; BANet-Markov's
-    attention (two maps per window) takes 6.7 ms. Falls back to
-    that dense convolution when a side of the maps is unknown or does not
-    divide by the block's.
+    attention (two maps per window) takes 6.2 ms.
     """
     rows, columns = block_shape(block)
     _, h, w, n = maps.shape
-    kernels = [tf.cast(kernel, dtype) for kernel in kernels]
-    bias = tf.cast(tf.concat(biases, axis=0), dtype)
-    if h is None or w is None or h % rows or w % columns:
-        return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
     width, starts = attention_windows(ranges, n)
-    sub, y, x = rows * columns, h // rows, w // columns
-    # Sub-pixel (a, c) of a block is channel a * columns + c here (see below), _block_channel(a, c) in block_kernel.
-    order = [_block_channel(a, c, rows) for a in range(rows) for c in range(columns)]
-    group_kernels = []
-    for kernel, (lo, hi), start in zip(kernels, ranges, starts):
-        kernel = tf.pad(kernel, [[0, 0], [0, 0], [lo - start, start + width - hi], [0, 0]])
-        kernel = block_kernel(kernel, (rows, columns))  # input channel: sub-pixel * width + map
-        kh, kw = int(kernel.shape[0]), int(kernel.shape[1])
-        kernel = tf.reshape(kernel, [kh, kw, sub, width, sub])
-        kernel = tf.gather(tf.gather(kernel, order, axis=2), order, axis=4)
-        group_kernels.append(tf.reshape(tf.transpose(kernel, [0, 1, 3, 2, 4]), [kh, kw, width * sub, sub]))
+    kernel = tf.concat([planes_block_kernel(tf.pad(kernel, [[0, 0], [0, 0], [lo - start, start + width - hi], [0, 0]]),
+                                            block)
+                        for kernel, (lo, hi), start in zip(kernels, ranges, starts)], axis=3)
     planes = to_planes(maps)
     windows = [start + j for start in starts for j in range(width)]
     if windows != list(range(n)):
         planes = tf.gather(planes, windows, axis=1)
-    # Planes (m, H, W) as (m, y, rows, x, columns) to blocks (y, x, m, rows, columns): one transpose.
-    blocks = tf.transpose(tf.reshape(planes, [-1, len(windows), y, rows, x, columns]), [0, 2, 4, 1, 3, 5])
-    out = grouped_conv_same(tf.reshape(blocks, [-1, y, x, len(windows) * sub]), tf.concat(group_kernels, axis=3), n)
-    out = out + tf.repeat(bias, sub)
-    planes = tf.transpose(tf.reshape(out, [-1, y, x, n, rows, columns]), [0, 3, 1, 4, 2, 5])
-    return from_planes(tf.reshape(planes, [-1, n, h * w]), h, w)
+    out = grouped_conv_same(planes_to_blocks(planes, h, w, block), kernel, n) + tf.repeat(bias, rows * columns)
+    return from_planes(blocks_to_planes(out, h, w, block), h, w)
+
+
+def split_convolution(maps, kernels, bias, ranges, parts, block=ATTENTION_BLOCK):
+    """n convolutions on the n stacked maps (B, H, W, n) as one dense convolution per part of the outputs (`attention_parts`).
+
+    Part `[t0, t1)` convolves the planes (`to_planes`) of the maps its
+    outputs see, a contiguous slice, on blocks (`planes_to_blocks`); the
+    parts' output planes are concatenated. H and W must divide by the
+    block's sides; `bias` holds the n biases. Under LiteRT (2 threads, int8,
+    five maps at 192x608) the forward attention takes 8.6 ms this way,
+    against 9.5 ms as one 5 -> 5 convolution.
+    """
+    rows, columns = block_shape(block)
+    _, h, w, _ = maps.shape
+    planes = to_planes(maps)
+    outputs = []
+    for t0, t1 in parts:
+        lo, hi = _span(ranges[t0:t1])
+        kernel = assemble_attention_kernel(kernels[t0:t1], [(a - lo, b - lo) for a, b in ranges[t0:t1]],
+                                           maps=hi - lo)
+        out = tf.nn.conv2d(planes_to_blocks(planes[:, lo:hi], h, w, block), planes_block_kernel(kernel, block), 1,
+                           "SAME")
+        outputs.append(blocks_to_planes(out + tf.repeat(bias[t0:t1], rows * columns), h, w, block))
+    return from_planes(tf.concat(outputs, axis=1), h, w)
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)

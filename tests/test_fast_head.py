@@ -10,15 +10,14 @@ import pytest
 H, W, N = 64, 128, 5
 
 
-@pytest.fixture(scope="module")
-def operators():
-    """`[(op name, output name, output shape, [input shapes])]` of BANet-Local's float32 .tflite."""
+def _operators(variant):
+    """`[(op name, output name, output shape, [input shapes])]` of the variant's float32 .tflite."""
     import tensorflow as tf
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
     from banet_tf import build_banet
 
-    model = build_banet("local", "mobilenet_v2", (H, W))
+    model = build_banet(variant, "mobilenet_v2", (H, W))
     content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
     interpreter = Interpreter(model_content=content,
                               experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
@@ -26,6 +25,17 @@ def operators():
     return [(op["op_name"], tensors[op["outputs"][0]]["name"], tuple(tensors[op["outputs"][0]]["shape"]),
              [tuple(tensors[i]["shape"]) for i in op["inputs"] if i >= 0])
             for op in interpreter._get_ops_details()]
+
+
+@pytest.fixture(scope="module")
+def operators():
+    """BANet-Local's operators (`_operators`)."""
+    return _operators("local")
+
+
+@pytest.fixture(scope="module")
+def markov_operators():
+    return _operators("markov")
 
 
 def _named(operators, scope):
@@ -51,17 +61,30 @@ def test_the_maps_are_stacked_as_planes(operators):
 def test_the_output_bns_are_depthwise_convolutions_on_a_view_with_more_channels(operators):
     for role in ("forward", "backward"):
         ops = _named(operators, f"d2s_{role}_maps")
-        assert [op[0] for op in ops] == ["DEPTHWISE_CONV_2D", "RESHAPE"], ops  # the BN, with the ReLU fused
+        assert ops[0][0] == "DEPTHWISE_CONV_2D", ops  # the BN, with the ReLU fused
         assert ops[0][2] == (1, H, W // 8, 8 * N)  # eight pixels of a row as one
-        assert ops[1][2] == (1, H, W, N)
+        assert {op[0] for op in ops[1:]} <= {"RESHAPE"}, ops
     assert not [op for op in operators if op[0] == "MUL" and "out_bn" in op[1]]
 
 
+@pytest.mark.parametrize("scope,filters", [
+    # OHWI filters: a 9x9 kernel as 5x3 on the blocks, a_1..a_3 from s_1..s_3 and a_4, a_5 from all five maps
+    ("forward_attention", [(3 * 8, 5, 3, 3 * 8), (2 * 8, 5, 3, 5 * 8)]),
+    ("backward_attention", [(2 * 8, 5, 3, 5 * 8), (3 * 8, 5, 3, 3 * 8)]),  # a_1, a_2 from all; a_3..a_5 from s_3..s_5
+])
+def test_the_attention_runs_as_two_convolutions_on_2x4_blocks(operators, scope, filters):
+    convs = [op for op in _named(operators, scope) if op[0] == "CONV_2D"]
+    assert [op[3][1] for op in convs] == filters
+    assert [op[2] for op in convs] == [(1, H // 2, W // 4, f[0]) for f in filters]
+
+
 @pytest.mark.parametrize("scope", ["forward_attention", "backward_attention"])
-def test_the_attention_convolutions_run_on_2x4_blocks(operators, scope):
-    (conv,) = [op for op in _named(operators, scope) if op[0] == "CONV_2D"]
-    assert conv[2] == (1, H // 2, W // 4, 8 * N)
-    assert conv[3][1] == (8 * N, 5, 3, 8 * N)  # OHWI: a 9x9 kernel as 5x3 on the blocks
+def test_the_markov_attention_is_one_grouped_convolution_of_two_map_windows(markov_operators, scope):
+    ops = _named(markov_operators, scope)
+    (conv,) = [op for op in ops if op[0] == "CONV_2D"]
+    assert conv[3][0] == (1, H // 2, W // 4, 2 * 8 * N)  # the five windows' two maps, 8 sub-pixels each
+    assert conv[3][1] == (8 * N, 5, 3, 2 * 8)  # 5 groups: each output sees its window only
+    assert [op[2] for op in ops if op[0] == "GATHER"] == [(1, 2 * N, H * W)]  # the windows' planes
 
 
 @pytest.mark.parametrize("role", ["forward", "backward", "feature"])

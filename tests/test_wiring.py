@@ -178,17 +178,17 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
 
 
 @pytest.mark.parametrize("size", [(24, 40), (10, 14)])  # blocks, and the dense fallback
-@pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward"])
-def test_windowed_convolution_gradients_are_those_of_the_separate_convolutions(size, inputs, rng):
+@pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward", "forward", "backward"])
+def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, inputs, rng):
     """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
     import tensorflow as tf
 
-    from banet_tf.layers import attention_inputs, windowed_convolution
+    from banet_tf.layers import attention_inputs, directional_attention
 
     if inputs == "mapwise":
         ranges = [(i, i + 1) for i in range(N)]
     else:
-        ranges = [attention_inputs(N, i, inputs.split("-")[1], markov=True) for i in range(N)]
+        ranges = [attention_inputs(N, i, inputs.split("-")[-1], markov="markov" in inputs) for i in range(N)]
     maps = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))
     kernels = [tf.constant(rng.normal(size=(9, 9, hi - lo, 1)).astype("float32")) for lo, hi in ranges]
     biases = [tf.constant(rng.normal(size=(1,)).astype("float32")) for _ in range(N)]
@@ -204,9 +204,9 @@ def test_windowed_convolution_gradients_are_those_of_the_separate_convolutions(s
         return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
                           for kernel, bias, (lo, hi) in zip(kernels, biases, ranges)], axis=-1)
 
-    np.testing.assert_allclose(np.asarray(windowed_convolution(maps, kernels, biases, ranges)),
+    np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges)),
                                np.asarray(separate()), rtol=1e-4, atol=1e-4)
-    got_gradients = gradients(lambda: windowed_convolution(maps, kernels, biases, ranges))
+    got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges))
     for got, expected in zip(got_gradients, gradients(separate)):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
 
@@ -234,13 +234,15 @@ def test_the_softmax_and_fusion_on_planes_are_the_plain_ones(rng):
                                (attention * features).sum(-1, keepdims=True), rtol=1e-5, atol=1e-6)
 
 
-def test_map_batch_normalization_is_batch_normalization(rng):
+@pytest.mark.parametrize("width,fold", [(12, 4), (16, 8), (7, 1)])
+def test_map_batch_normalization_is_batch_normalization(width, fold, rng):
     """Its inference runs as a depthwise convolution; in training and inference it is the stock BN."""
     import keras
 
-    from banet_tf.layers import MapBatchNormalization
+    from banet_tf.layers import MapBatchNormalization, _width_fold
 
-    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, 12, N)).astype("float32")
+    assert _width_fold(width, N) == fold  # rows of `fold` pixels viewed as one, or none
+    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, width, N)).astype("float32")
     ours, stock = MapBatchNormalization(), keras.layers.BatchNormalization()
     ours.build(x.shape)
     stock.build(x.shape)
