@@ -186,49 +186,59 @@ def batchnorm_affine(gamma, beta, mean, variance, epsilon):
     return scale, beta - mean * scale
 
 
+def add_maps(stacks):
+    """The sum of (B, H, W, N) map stacks, computed on their planes (`to_planes`)."""
+    _, h, w, _ = stacks[0].shape
+    return from_planes(functools.reduce(tf.add, [to_planes(x) for x in stacks]), h, w)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class MapAddition(keras.layers.Layer):
+    """The sum of (B, H, W, N) map stacks of one shape, computed on planes (`add_maps`).
+
+    The same function as `keras.layers.Add`. Under LiteRT the converter
+    cancels each transpose to planes against a transpose from planes that
+    produced the stack (`banet_tf.models.head.concatenate_maps`, the
+    local context), so the D2S modules' last steps run on the planes that
+    the stacking made and that the attention takes, with no transpose in
+    between (0.3 ms each in int8 for five maps at 192x608).
+    """
+
+    def call(self, inputs):
+        return add_maps(inputs)
+
+    def compute_output_shape(self, input_shape):
+        if len({tuple(shape) for shape in input_shape}) != 1:
+            raise ValueError(f"MapAddition needs stacks of one shape. Received: {input_shape}")
+        return input_shape[0]
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class MapBatchNormalization(keras.layers.BatchNormalization):
-    """BatchNormalization over the last axis whose inference runs as a 1x1 depthwise convolution.
+    """BatchNormalization over the last axis of (B, H, W, N) maps whose inference runs on their planes.
 
     Training is BatchNormalization's own (batch statistics, moving
-    averages). In inference the same per-channel affine map,
+    averages). In inference the same per-map affine map,
     `x * s + (beta - mean * s)` with `s = gamma / sqrt(var + eps)`, is
-    computed as a 1x1 depthwise convolution plus a bias: under LiteRT one
-    DEPTHWISE_CONV_2D (which takes in the ReLU after it) in place of a MUL and
-    an ADD that broadcast five values over every pixel of the packed D2S
-    maps: 0.5 ms against 1.2 ms in int8 at 192x608. On tensors with many
-    channels the two cost the same, so the stage BNs stay stock.
+    applied to the N planes (`to_planes`; `batchnorm_on_planes`): a scale
+    and an offset per plane. Under LiteRT the transpose to planes cancels the
+    one that `MapAddition` ends with, as the attention's cancels the one this
+    ends with; the MUL and the ADD (with the ReLU after it fused) take
+    0.22 ms in int8 for five maps at 192x608. The stage BNs, on many
+    channels, stay stock.
     """
 
     def call(self, inputs, training=None, mask=None):
         if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
                 or self.axis not in (-1, 3):
             return super().call(inputs, training=training, mask=mask)
-        return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+        return tf.cast(batchnorm_on_planes(self, inputs), self.compute_dtype)
 
 
-# A per-channel op on few channels runs on a view of the tensor with at least this many.
-VIEW_CHANNELS = 32
+def batchnorm_on_planes(layer, inputs):
+    """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, N) `inputs`, computed on planes.
 
-
-def _width_fold(width, channels: int) -> int:
-    """How many neighbouring pixels of a row to view as one: the least power of 2 that makes
-    `VIEW_CHANNELS` channels and divides `width` (1 if none does or `width` is unknown)."""
-    fold = 1
-    while fold * channels < VIEW_CHANNELS and width is not None and width % (2 * fold) == 0:
-        fold *= 2
-    return fold
-
-
-def batchnorm_as_depthwise(layer, inputs):
-    """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, C) `inputs`, as a 1x1 depthwise conv.
-
-    A per-channel affine map is the same on any view that keeps the
-    channel the fastest axis: with few channels the conv runs on
-    (B, H, W / q, q * C) (a reshape, no data moves) with the scale and offset
-    tiled q times. Under LiteRT (int8, five maps at 192x608) that is 0.24 ms
-    at q = 8, against 0.51 ms on the five channels. Computed in float32 at
-    least, as Keras' BN does; returns that dtype.
+    Computed in float32 at least, as Keras' BN does; returns that dtype.
     """
     x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
     _, h, w, channels = inputs.shape
@@ -236,12 +246,7 @@ def batchnorm_as_depthwise(layer, inputs):
     beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
     scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
                                      tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
-    fold = _width_fold(w, channels) if h is not None else 1
-    if fold > 1:
-        x = tf.reshape(x, [-1, h, w // fold, fold * channels])
-        scale, offset = tf.tile(scale, [fold]), tf.tile(offset, [fold])
-    y = tf.nn.depthwise_conv2d(x, tf.reshape(scale, [1, 1, fold * channels, 1]), [1, 1, 1, 1], "VALID") + offset
-    return tf.reshape(y, [-1, h, w, channels]) if fold > 1 else y
+    return from_planes(to_planes(x) * scale[:, None] + offset[:, None], h, w)
 
 
 ATTENTION_DIRECTIONS = ("forward", "backward")
@@ -567,17 +572,17 @@ def split_convolution(maps, kernels, bias, ranges, parts, block=ATTENTION_BLOCK)
 
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class DirectionalAttention(keras.layers.Layer):
-    """The forward or backward attention maps `a_1..a_n` of Eq. 1, as one convolution.
+    """The forward or backward attention maps `a_1..a_n` of Eq. 1, as one or two convolutions.
 
     Each `a_i` is a `k x k` convolution (k = 9) over its own subset of the
     maps `s_1..s_n` (`attention_inputs`), with its own kernel and bias: the
-    paper's parameters exactly. The n small convolutions are run as one
-    `n -> n` convolution whose kernel is assembled from theirs, with zeros
-    where `a_i` may not look. That is the same function (the zeros are
-    exact), at a fraction of the cost: five one-channel-output 9x9
-    convolutions are dominated by per-op overhead and memory traffic on a
-    CPU, and after export the assembled kernel is one constant. The
-    convolution itself runs on space-to-depth blocks (`conv_same_on_blocks`).
+    paper's parameters exactly. The n small convolutions run as one or two
+    multi-map convolutions on 2x4 blocks whose kernels are assembled from
+    theirs, with exact zeros where `a_i` may not look
+    (`directional_attention`): the same function, at a fraction of the
+    cost, as five one-channel-output 9x9 convolutions are dominated by
+    per-op overhead and memory traffic on a CPU. After export each assembled
+    kernel is one constant.
 
     Called on the maps stacked as (B, H, W, n); returns `a_1..a_n` stacked
     as (B, H, W, n), `G^f` (or `G^b`) of the paper.

@@ -53,18 +53,24 @@ def test_the_softmax_and_fusion_run_on_planes(operators):
 def test_the_maps_are_stacked_as_planes(operators):
     for role in ("forward", "backward", "feature"):
         concat = [op for op in _named(operators, f"d2s_{role}_local") if op[0] == "CONCATENATION"]
-        assert [op[2] for op in concat] == [(1, N * H, W, 1)], concat
+        assert [op[2] for op in concat] == [(1, N, H * W)], concat
     # No channel concatenation of one-channel full-resolution maps anywhere.
     assert not [op for op in operators if op[0] == "CONCATENATION" and op[2] == (1, H, W, N)]
 
 
-def test_the_output_bns_are_depthwise_convolutions_on_a_view_with_more_channels(operators):
+def test_the_output_bns_run_on_the_planes(operators):
     for role in ("forward", "backward"):
-        ops = _named(operators, f"d2s_{role}_maps")
-        assert ops[0][0] == "DEPTHWISE_CONV_2D", ops  # the BN, with the ReLU fused
-        assert ops[0][2] == (1, H, W // 8, 8 * N)  # eight pixels of a row as one
-        assert {op[0] for op in ops[1:]} <= {"RESHAPE"}, ops
-    assert not [op for op in operators if op[0] == "MUL" and "out_bn" in op[1]]
+        ops = _named(operators, f"d2s_{role}_out_bn") + _named(operators, f"d2s_{role}_maps")
+        assert ops and {op[0] for op in ops} <= {"MUL", "ADD", "RESHAPE"}, ops  # the BN, with the ReLU fused
+        assert all(op[2] == (1, N, H * W) for op in ops if op[0] != "RESHAPE"), ops
+
+
+def test_no_transpose_of_the_maps_between_the_stacking_and_the_attention(operators):
+    """The maps stay planes from their stacking through the context, the sum and the BN to the attention."""
+    moved = [op for op in operators if op[0] == "TRANSPOSE" and op[2] in ((1, N, H * W), (1, H * W, N))]
+    assert all(any(f"/{scope}" in op[1] for scope in ("features", "attention_1/", "depth_logits")) for op in moved), \
+        moved  # only the float tail (Eq. 2 and 3) transposes five maps
+    assert [op[2] for op in operators if op[0] == "TRANSPOSE" and "attention_inputs" in op[1]] == [(1, H * W, 2 * N)]
 
 
 @pytest.mark.parametrize("scope,filters", [

@@ -234,15 +234,25 @@ def test_the_softmax_and_fusion_on_planes_are_the_plain_ones(rng):
                                (attention * features).sum(-1, keepdims=True), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("width,fold", [(12, 4), (16, 8), (7, 1)])
-def test_map_batch_normalization_is_batch_normalization(width, fold, rng):
-    """Its inference runs as a depthwise convolution; in training and inference it is the stock BN."""
+def test_map_addition_is_addition(rng):
     import keras
 
-    from banet_tf.layers import MapBatchNormalization, _width_fold
+    from banet_tf.layers import MapAddition
 
-    assert _width_fold(width, N) == fold  # rows of `fold` pixels viewed as one, or none
-    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, width, N)).astype("float32")
+    stacks = [rng.normal(size=(2, 8, 12, N)).astype("float32") for _ in range(3)]
+    np.testing.assert_allclose(np.asarray(MapAddition()(stacks)), np.asarray(keras.layers.Add()(stacks)),
+                               rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="stacks of one shape"):
+        MapAddition().compute_output_shape([(2, 8, 12, N), (2, 8, 12, N - 1)])
+
+
+def test_map_batch_normalization_is_batch_normalization(rng):
+    """Its inference runs on planes; in training and inference it is the stock BN."""
+    import keras
+
+    from banet_tf.layers import MapBatchNormalization
+
+    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, 12, N)).astype("float32")
     ours, stock = MapBatchNormalization(), keras.layers.BatchNormalization()
     ours.build(x.shape)
     stock.build(x.shape)

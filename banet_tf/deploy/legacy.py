@@ -59,13 +59,20 @@ class MapSoftmax(tf_keras.layers.Layer):
 
 
 class MapBatchNormalization(tf_keras.layers.BatchNormalization):
-    """tf_keras twin of `banet_tf.layers.MapBatchNormalization`: its inference runs the same depthwise conv."""
+    """tf_keras twin of `banet_tf.layers.MapBatchNormalization`: its inference runs on planes alike."""
 
     def call(self, inputs, training=None):
         # tf_keras' own reading of `training` (the learning phase; False for a frozen layer).
         if self._get_training_value(training) is not False:
             return super().call(inputs, training=training)
-        return tf.cast(banet_layers.batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+        return tf.cast(banet_layers.batchnorm_on_planes(self, inputs), self.compute_dtype)
+
+
+class MapAddition(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.MapAddition`."""
+
+    def call(self, inputs):
+        return banet_layers.add_maps(inputs)
 
 
 class AttentionFusion(tf_keras.layers.Layer):
@@ -121,7 +128,8 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
 
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, MapBatchNormalization,
-                                                AttentionFusion, DirectionalAttention, MapwiseConvolution)}
+                                                MapAddition, AttentionFusion, DirectionalAttention,
+                                                MapwiseConvolution)}
 
 
 class TranslationError(ValueError):

@@ -123,6 +123,8 @@ def _config_for(layer):
         return NoQuantizeConfig()
     if isinstance(layer, legacy.DirectionalAttention):
         return DirectionalAttentionQuantizeConfig()
+    if isinstance(layer, legacy.MapAddition):  # as tfmot quantizes Add
+        return OutputQuantizeConfig()
     return None
 
 

@@ -38,8 +38,8 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, MapBatchNormalization, MapSoftmax,
-                             MapwiseConvolution)
+from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, MapAddition, MapBatchNormalization,
+                             MapSoftmax, MapwiseConvolution)
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -109,22 +109,28 @@ def global_context(local_maps, name):
 
 
 def average_pool_in_two_steps(maps, pool, name):
-    """`AveragePooling2D(pool)` of (B, H, W, N) maps with few channels, as a pooling of rows, then of columns.
+    """`AveragePooling2D(pool)` of (B, H, W, N) maps with few channels, on their planes: rows, then columns.
 
-    The maps are viewed as (B, H, W / pool, pool * N) (a reshape, no data
-    moves), pooled over `pool` rows, viewed as (B, cells, pool, N) and pooled
-    over the `pool` columns: the mean of equal-sized means is the mean.
-    Under LiteRT (int8, five maps at 192x608) the first step runs on 160
-    channels, which fill the SIMD vectors: 0.3 ms in all, against 0.5 ms for
-    one 32x32 pooling of five channels. The last layer is named `name`.
+    The N planes (a transpose, which the converter cancels against the one
+    that stacked them, `concatenate_maps`) are viewed as
+    (B, N*H, W / pool, pool) (a reshape, no data moves), pooled over `pool`
+    rows, viewed as (B, N * cells, pool, 1) and pooled over the `pool`
+    columns: the mean of equal-sized means is the mean. Under LiteRT (int8,
+    five maps at 192x608) the first step runs on 32 channels, which fill
+    the SIMD vectors: 0.34 ms in all, against 0.5 ms for one 32x32 pooling of
+    five channels. Stock layers only; the last, named `name`, returns the
+    cells as (B, H / pool, W / pool, N).
     """
     _, h, w, n = maps.shape
     height, width = h // pool, w // pool
-    x = keras.layers.Reshape((h, width, pool * n), name=f"{name}_rows")(maps)
+    x = keras.layers.Reshape((h * w, n), name=f"{name}_pixels")(maps)
+    x = keras.layers.Permute((2, 1), name=f"{name}_planes")(x)
+    x = keras.layers.Reshape((n * h, width, pool), name=f"{name}_rows")(x)
     x = keras.layers.AveragePooling2D((pool, 1), name=f"{name}_row_mean")(x)
-    x = keras.layers.Reshape((height * width, pool, n), name=f"{name}_columns")(x)
+    x = keras.layers.Reshape((n * height * width, pool, 1), name=f"{name}_columns")(x)
     x = keras.layers.AveragePooling2D((1, pool), name=f"{name}_column_mean")(x)
-    return keras.layers.Reshape((height, width, n), name=name)(x)
+    x = keras.layers.Reshape((n, height, width), name=f"{name}_cells")(x)
+    return keras.layers.Permute((2, 3, 1), name=name)(x)
 
 
 def d2s_maps(stages, strides, name, context="global", output_activation=True, output_name=None):
@@ -159,7 +165,7 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
         x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
         x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
         local.append(DepthToSpace(stride, name=f"{name}_{i}_d2s")(x))
-    local_maps = stack_maps(local, name=f"{name}_local")
+    local_maps = concatenate_maps(local, name=f"{name}_local")
     if context == "global":
         context_maps = global_context(local_maps, name=f"{name}_context")
     elif context == "local":
@@ -168,36 +174,41 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
         raise ValueError(f"Unknown context {context!r}. Valid contexts: global, local.")
     output_name = output_name or f"{name}_maps"
     if not output_activation:
-        return keras.layers.Add(name=output_name)([local_maps, context_maps])
-    x = keras.layers.Add(name=f"{name}_add")([local_maps, context_maps])
+        return MapAddition(name=output_name)([local_maps, context_maps])
+    x = MapAddition(name=f"{name}_add")([local_maps, context_maps])
     x = MapBatchNormalization(name=f"{name}_out_bn")(x)
     return keras.layers.ReLU(name=output_name)(x)
 
 
-def stack_maps(maps, name):
-    """N single-channel (B, H, W, 1) maps as one (B, H, W, N) tensor: their channel concatenation.
+def concatenate_maps(maps, name):
+    """The channel concatenation of (B, H, W, n_i) map stacks, computed on planes.
 
-    Built as a concatenation along the rows (N planes, one after another),
-    then one transpose of (N, H*W) to (H*W, N). Under LiteRT a channel
-    concatenation of one-channel maps copies a byte (int8) at a time: 1.4 ms
-    for five maps at 192x608, against 0.4 ms for this form. The last layer is
-    named `name`.
+    Each stack becomes n_i planes of H*W pixels (a transpose; none for a
+    single map), the planes are concatenated one after another, and one
+    transpose of (sum n_i, H*W) to (H*W, sum n_i) makes the channels.
+    Under LiteRT a channel concatenation of few-channel int8 maps copies a
+    few bytes at a time: 1.4 ms for five one-channel maps at 192x608 and
+    0.5 ms for two stacks of five, against 0.4 ms for this form. The
+    converter cancels a stack's transpose to planes against a transpose
+    from planes that produced it (`banet_tf.layers.from_planes`). Stock
+    layers only; the last is named `name`.
     """
     if len(maps) == 1:
         return maps[0]
     _, h, w, _ = maps[0].shape
-    if any(tuple(m.shape[1:]) != (h, w, 1) for m in maps):
-        raise ValueError(f"stack_maps needs one-channel maps of one size. Received: {[tuple(m.shape) for m in maps]}")
-    x = keras.layers.Concatenate(axis=1, name=f"{name}_planes")(maps)
-    x = keras.layers.Reshape((len(maps), h * w), name=f"{name}_planes_flat")(x)
+    if any(tuple(m.shape[1:3]) != (h, w) for m in maps):
+        raise ValueError(f"concatenate_maps needs maps of one size. Received: {[tuple(m.shape) for m in maps]}")
+    planes = []
+    for i, m in enumerate(maps):
+        n = m.shape[-1]
+        if n == 1:
+            planes.append(keras.layers.Reshape((1, h * w), name=f"{name}_planes_{i + 1}")(m))
+        else:
+            x = keras.layers.Reshape((h * w, n), name=f"{name}_pixels_{i + 1}")(m)
+            planes.append(keras.layers.Permute((2, 1), name=f"{name}_planes_{i + 1}")(x))
+    x = keras.layers.Concatenate(axis=1, name=f"{name}_planes")(planes)
     x = keras.layers.Permute((2, 1), name=f"{name}_transpose")(x)
-    return keras.layers.Reshape((h, w, len(maps)), name=name)(x)
-
-
-def _concat(tensors, name):
-    if len(tensors) == 1:
-        return tensors[0]
-    return keras.layers.Concatenate(axis=-1, name=name)(tensors)
+    return keras.layers.Reshape((h, w, x.shape[-1]), name=name)(x)
 
 
 def attention_maps(maps, direction, markov=False):
@@ -261,7 +272,7 @@ def banet_head(stages, variant="full"):
 
     outputs["features"] = d2s_maps(stages, strides, name="d2s_feature", context=context,
                                    output_activation=False, output_name="features")
-    x = _concat(attention_parts, name="attention_inputs")
+    x = concatenate_maps(attention_parts, name="attention_inputs")
     outputs["attention_logits"] = keras.layers.Conv2D(
         len(stages), FUSION_KERNEL, padding="same", name="attention_logits"
     )(x)
