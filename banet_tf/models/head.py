@@ -1,8 +1,8 @@
 """The BANet head: D2S modules, bidirectional attention and fusion.
 
 Built from stock Keras layers plus `DepthToSpace`, `DirectionalAttention`,
-`MapwiseConvolution` (BANet-Local), `MapBatchNormalization`, `MapSoftmax` and
-`AttentionFusion`, each named after the paper's symbol so that every
+`MapwiseConvolution` (BANet-Local), `MapAddition`, `MapBatchNormalization`,
+`MapSoftmax` and `AttentionFusion`, each named after the paper's symbol so that every
 intermediate map can be read back from a model (see
 `banet_tf.models.estimator.expose_intermediates`):
 
@@ -25,9 +25,10 @@ layer name             paper symbol                                  shape
 (+) is channel concatenation and i runs over the N = 5 stages. Each role's N
 D2S modules are built packed (`d2s_maps`): per stage only the BN, ReLU, 1x1
 conv and depth-to-space; the context, the addition and the last BN + ReLU run
-once on the N maps together, each map with its own weights. A head of about
-seventy ops runs far faster under LiteRT than one of 15 separate
-full-resolution branches, and computes the same function.
+once on the N maps together, each map with its own weights, on the maps laid
+out as planes (one after another) wherever that saves a transpose under
+LiteRT. A head of about seventy ops runs far faster under LiteRT than one of
+15 separate full-resolution branches, and computes the same function.
 
 Reference: Aich et al., "Bidirectional Attention Network for Monocular Depth
 Estimation", Section III-A, Eq. 1-3 and Fig. 2.
@@ -79,7 +80,8 @@ def global_context(local_maps, name):
     is upsampled bilinearly back to H x W. The parameter count therefore
     depends on the input size, as the paper's tables show.
 
-    The N maps share the ops: one pooling, one upsampling, and the N FCs as
+    The N maps share the ops: one pooling (`average_pool_in_two_steps`, on
+    the planes), one upsampling, and the N FCs as
     one depthwise convolution whose kernel covers the whole pooled map, with
     `n` outputs per map (`kernel[y, x, i, m]` is FC i's weight from cell
     `(y, x)` to output cell `m`). That is the same function as N separate
@@ -138,11 +140,13 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
 
     Per stage, the paper's D2S module (Fig. 2, grey box): BN + ReLU, a 1x1
     conv to `stride^2` channels and depth-to-space to one full-resolution
-    map. The N maps are then concatenated, and the rest of every module runs
-    on the packed maps at once, each map with its own weights: the context
-    (`global_context`, or BANet-Local's 9x9 convs, `MapwiseConvolution`), the
-    addition, and the last BN + ReLU (a BN over N channels is N
-    single-channel BNs).
+    map. The N maps are then concatenated (`concatenate_maps`), and the rest
+    of every module runs on the packed maps at once, each map with its own
+    weights: the context (`global_context`, or BANet-Local's 9x9 convs,
+    `MapwiseConvolution`), the addition (`MapAddition`), and the last BN +
+    ReLU (`MapBatchNormalization`: a BN over N channels is N single-channel
+    BNs). The pooling, the addition and the BN run on the maps' planes, which
+    the stacking makes and the attention takes.
 
     Args:
         stages: `[s_1, ..., s_N]`.
