@@ -198,10 +198,11 @@ class MapAddition(keras.layers.Layer):
 
     The same function as `keras.layers.Add`. Under LiteRT the converter
     cancels each transpose to planes against a transpose from planes that
-    produced the stack (`banet_tf.models.head.concatenate_maps`, the
-    local context), so the D2S modules' last steps run on the planes that
-    the stacking made and that the attention takes, with no transpose in
-    between (0.3 ms each in int8 for five maps at 192x608).
+    produced the stack (`banet_tf.models.head.concatenate_maps`, BANet-Local's
+    context), so the D2S modules' last steps run on the planes that the
+    stacking made and that the attention takes: in int8 the only transpose
+    left between them is the global context's (0.3 ms for five maps at
+    192x608).
     """
 
     def call(self, inputs):
