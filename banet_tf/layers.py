@@ -564,7 +564,7 @@ def split_convolution(maps, kernels, bias, ranges, parts, block=ATTENTION_BLOCK)
     for t0, t1 in parts:
         lo, hi = _span(ranges[t0:t1])
         kernel = assemble_attention_kernel(kernels[t0:t1], [(a - lo, b - lo) for a, b in ranges[t0:t1]],
-                                           maps=hi - lo)
+                                           kernels[0].dtype, maps=hi - lo)
         out = tf.nn.conv2d(planes_to_blocks(planes[:, lo:hi], h, w, block), planes_block_kernel(kernel, block), 1,
                            "SAME")
         outputs.append(blocks_to_planes(out + tf.repeat(bias[t0:t1], rows * columns), h, w, block))
