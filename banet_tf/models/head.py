@@ -125,8 +125,7 @@ def average_pool_in_two_steps(maps, pool, name):
     """
     _, h, w, n = maps.shape
     height, width = h // pool, w // pool
-    x = keras.layers.Reshape((h * w, n), name=f"{name}_pixels")(maps)
-    x = keras.layers.Permute((2, 1), name=f"{name}_planes")(x)
+    x = _planes(maps, name=f"{name}_planes")
     x = keras.layers.Reshape((n * h, width, pool), name=f"{name}_rows")(x)
     x = keras.layers.AveragePooling2D((pool, 1), name=f"{name}_row_mean")(x)
     x = keras.layers.Reshape((n * height * width, pool, 1), name=f"{name}_columns")(x)
@@ -184,6 +183,15 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     return keras.layers.ReLU(name=output_name)(x)
 
 
+def _planes(maps, name):
+    """(B, H, W, n) maps as (B, n, H*W) planes, in stock layers (the last named `name`): a transpose, none for one map."""
+    _, h, w, n = maps.shape
+    if n == 1:
+        return keras.layers.Reshape((1, h * w), name=name)(maps)
+    x = keras.layers.Reshape((h * w, n), name=f"{name}_pixels")(maps)
+    return keras.layers.Permute((2, 1), name=name)(x)
+
+
 def concatenate_maps(maps, name):
     """The channel concatenation of (B, H, W, n_i) map stacks, computed on planes.
 
@@ -202,14 +210,7 @@ def concatenate_maps(maps, name):
     _, h, w, _ = maps[0].shape
     if any(tuple(m.shape[1:3]) != (h, w) for m in maps):
         raise ValueError(f"concatenate_maps needs maps of one size. Received: {[tuple(m.shape) for m in maps]}")
-    planes = []
-    for i, m in enumerate(maps):
-        n = m.shape[-1]
-        if n == 1:
-            planes.append(keras.layers.Reshape((1, h * w), name=f"{name}_planes_{i + 1}")(m))
-        else:
-            x = keras.layers.Reshape((h * w, n), name=f"{name}_pixels_{i + 1}")(m)
-            planes.append(keras.layers.Permute((2, 1), name=f"{name}_planes_{i + 1}")(x))
+    planes = [_planes(m, name=f"{name}_planes_{i + 1}") for i, m in enumerate(maps)]
     x = keras.layers.Concatenate(axis=1, name=f"{name}_planes")(planes)
     x = keras.layers.Permute((2, 1), name=f"{name}_transpose")(x)
     return keras.layers.Reshape((h, w, x.shape[-1]), name=name)(x)
