@@ -13,9 +13,22 @@ Formats:
 - `dynamic`: int8 weights, activations quantized on the fly.
 - `int8`: full-integer, calibrated on images of the run's own data pipeline.
   The input is uint8 RGB (the model takes [0, 255], so a camera frame goes in
-  as it is, scale 1, zero point 0). The final sigmoid and the scaling to
-  metres stay in float32, so the depth is not limited to the 256 levels of an
-  int8 tensor (0.31 m steps over 80 m).
+  as it is, scale 1, zero point 0, whatever range the calibration images
+  happen to span). The final sigmoid and the scaling to metres stay in
+  float32, so the depth is not limited to the 256 levels of an int8 tensor
+  (0.31 m steps over 80 m).
+
+int8 and the float model's accuracy: the depth is `sigmoid(sum_i A_i f_i)`
+(Eq. 3), so a logit error of 0.05 is a 5 % depth error near the camera, and
+the feature maps `f_i` span tens of logits: 256 levels over such a range
+are too coarse for some trained models and fine for others. `select_float`
+therefore measures the int8 model against the float32 one on calibration
+images and, while their median relative depth difference is above
+`INT8_TARGET`, keeps float the next of `FLOAT_CANDIDATES`: the D2S map
+stacks first (one int8 scale shared by five stages' maps), then the feature
+modules' 1x1 convolutions from the coarsest stage, whose outputs have the
+widest ranges. `layer_errors` gives the QuantizationDebugger's per-layer
+error of the result, for the parity report.
 """
 
 from __future__ import annotations
@@ -36,6 +49,14 @@ FORMATS = ("float32", "float16", "dynamic", "int8")
 # depth would have 256 levels; and the softmax stays where XNNPACK runs it (the int8
 # SOFTMAX op it does not take fell back to the reference kernels, 2 ms at 192x608).
 INT8_FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized")
+# What `select_float` may keep float besides, in the order it tries them: (name, regular
+# expression on the layer names of banet_tf.models.head).
+FLOAT_CANDIDATES = (
+    ("D2S map stacks", r"d2s_[a-z]+_\d_d2s|d2s_[a-z]+_(?:local|context|add|out_bn|maps)\w*|features"),
+    *((f"feature 1x1 conv, stage {i}", f"d2s_feature_{i}_conv") for i in (5, 4, 3, 2, 1)),
+)
+# The median relative difference of int8 depth from float32 depth that `select_float` aims at.
+INT8_TARGET = 0.02
 
 
 class ExportError(RuntimeError):
@@ -97,20 +118,27 @@ def _converter(saved_model_dir: str):
     return converter
 
 
-def _float_tail(float_content: bytes) -> list[str]:
-    """Output tensor names, in the float32 model, of the ops kept float in int8 (and the model's output)."""
+def _op_outputs(float_content: bytes, layer_pattern: str) -> list[str]:
+    """Output tensor names, in the float32 model, of the ops of the layers whose names match `layer_pattern`."""
     from ai_edge_litert.interpreter import Interpreter
 
     interpreter = Interpreter(model_content=float_content)
     names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
     # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Exp`.
-    scope = re.compile(r"/(?:%s)(?:_\d+)?/" % "|".join(map(re.escape, INT8_FLOAT_LAYERS)))
-    tail = [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if scope.search(names[i])]
-    tail += [names[o["index"]] for o in interpreter.get_output_details()]
-    return tail
+    scope = re.compile(r"/(?:%s)(?:_\d+)?/" % layer_pattern)
+    return [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if scope.search(names[i])]
 
 
-def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None) -> bytes:
+def _float_tail(float_content: bytes) -> list[str]:
+    """Output tensor names, in the float32 model, of the ops kept float in int8 (and the model's output)."""
+    from ai_edge_litert.interpreter import Interpreter
+
+    outputs = [t["name"] for t in Interpreter(model_content=float_content).get_output_details()]
+    return _op_outputs(float_content, "|".join(map(re.escape, INT8_FLOAT_LAYERS))) + outputs
+
+
+def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None,
+            select: bool = True, report: dict | None = None) -> bytes:
     """One `.tflite` of the SavedModel, builtin ops only.
 
     Args:
@@ -119,44 +147,201 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
         representative_images: For `int8`: a callable returning an iterable
             of (1, H, W, 3) float32 images in [0, 255].
         float_content: For `int8`: the float32 `.tflite`, which names the
-            tensors that stay float.
+            tensors that stay float and is the reference of `select_float`.
+        select: For `int8`: keep float what `select_float` finds the model
+            needs (False: everything int8 but the float tail).
+        report: For `int8`: a dict that receives `"selection"` (each step of
+            `select_float`; the first keeps its `"content"`, the all-int8
+            model) and `"layer_errors"` (`layer_errors` of the result).
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")
     if fmt == "int8" and (representative_images is None or float_content is None):
         raise ValueError("int8 needs representative_images for calibration and the float32 model")
     try:
-        content = _convert(_converter(saved_model_dir), fmt, representative_images, float_content)
+        if fmt == "int8":
+            content = _convert_int8(_converter(saved_model_dir), representative_images, float_content, select,
+                                    report)
+        else:
+            content = _convert(_converter(saved_model_dir), fmt)
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
     return check_deployable(content, fmt)
 
 
-def _convert(converter, fmt, representative_images, float_content) -> bytes:
+def _convert(converter, fmt) -> bytes:
     if fmt == "float16":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
         converter.target_spec.supported_types = [tf.float16]
     elif fmt == "dynamic":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    if fmt != "int8":
-        return converter.convert()
-    from tensorflow.lite.python.util import modify_model_io_type
+    return converter.convert()
 
+
+def _convert_int8(converter, representative_images, float_content, select, report) -> bytes:
     def calibration():
         return ([image] for image in representative_images())
 
     converter.optimizations = [tf.lite.Optimize.DEFAULT]
     converter.representative_dataset = calibration
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
-    # Selective quantization: everything int8 but the float tail.
-    debugger = tf.lite.experimental.QuantizationDebugger(
-        converter=converter, debug_dataset=calibration,
-        debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
-    )
+    images = [np.asarray(image, np.float32) for _, image in zip(range(SELECTION_IMAGES), representative_images())]
+    # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.
+    with contextlib.redirect_stdout(io.StringIO()):
+        debugger = tf.lite.experimental.QuantizationDebugger(
+            converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
+            debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
+        )
+    debugger.calibrated_model = full_input_range(debugger.calibrated_model, float_content)
+    steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else ())
+    content = steps[-1]["content"]
+    if report is not None:
+        # The all-int8 model (the first step) stays, for a side-by-side latency; the others go.
+        for step in steps[1:]:
+            step.pop("content")
+        report["selection"] = steps
+        report["layer_errors"] = layer_errors(debugger)
+    return content
+
+
+# Calibration images that `select_float` compares int8 with float32 on, and that `layer_errors` runs.
+SELECTION_IMAGES = 16
+LAYER_ERROR_IMAGES = 4
+
+
+def full_input_range(calibrated_model: bytes, float_content: bytes) -> bytes:
+    """The calibrated model with the input's range, and its preprocessing's, widened to all of [0, 255].
+
+    Calibration records the range the images span (a sample without a
+    saturated pixel gives e.g. [0, 232]), and the int8 input would then clip
+    every brighter pixel of a real frame. The preprocessing is a per-channel
+    affine map, so its exact range is that of two constant images, 0 and 255.
+    """
+    from ai_edge_litert.interpreter import Interpreter
+    from tensorflow.lite.tools import flatbuffer_utils
+
+    interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
+    interpreter.allocate_tensors()
+    source = interpreter.get_input_details()[0]
+    ranges: dict[str, list[float]] = {}
+    for value in (0.0, 255.0):
+        interpreter.set_tensor(source["index"], np.full(source["shape"], value, np.float32))
+        interpreter.invoke()
+        for detail in interpreter.get_tensor_details():
+            if detail["index"] == source["index"] or "/preprocessing" in detail["name"]:
+                tensor = interpreter.get_tensor(detail["index"])
+                ranges.setdefault(detail["name"], []).extend([float(tensor.min()), float(tensor.max())])
+    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
+    for tensor in model.subgraphs[0].tensors:
+        name = tensor.name.decode() if isinstance(tensor.name, bytes) else tensor.name
+        quantization = tensor.quantization
+        if name in ranges and quantization is not None and quantization.min is not None and len(quantization.min):
+            quantization.min = [min(min(ranges[name]), float(quantization.min[0]))]
+            quantization.max = [max(max(ranges[name]), float(quantization.max[0]))]
+    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
+
+
+def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:
+    """The calibrated model quantized with these nodes kept float: uint8 RGB in, float32 metres out."""
+    from tensorflow.lite.python.util import modify_model_io_type
+
+    debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
     with contextlib.redirect_stdout(io.StringIO()):
         content = debugger.get_nondebug_quantized_model()
     # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
     return bytes(modify_model_io_type(content, tf.uint8, tf.float32))
+
+
+def relative_difference(content: bytes, float_content: bytes, images) -> float:
+    """The median over all pixels of |depth - float32 depth| / float32 depth, on `images` (1, H, W, 3)."""
+    from banet_tf.runtime.litert import DepthModel
+
+    with tempfile.TemporaryDirectory() as folder:
+        models = []
+        for name, data in (("model", content), ("float32", float_content)):
+            path = os.path.join(folder, f"{name}.tflite")
+            with open(path, "wb") as f:
+                f.write(data)
+            models.append(DepthModel(path))
+        ratios = []
+        for image in images:
+            reference = models[1].predict(image[0])
+            ratios.append(np.abs(models[0].predict(image[0]) - reference) / np.maximum(reference, 1e-6))
+    return float(np.median(np.concatenate([r.ravel() for r in ratios])))
+
+
+def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
+                 target: float = INT8_TARGET) -> list[dict]:
+    """Keeps float, one candidate group at a time, what the int8 model needs to match the float32 one.
+
+    Starts from everything int8 but the float tail. While the median relative
+    difference of the int8 depth from the float32 depth on `images` is above
+    `target`, keeps float the next candidate group (a name and a regular
+    expression on layer names) that the model has.
+
+    Returns:
+        One dict per step: `"float_groups"` (the candidates kept float so
+        far), `"nodes"` (how many ops they hold), `"median_relative_difference"`
+        and `"content"` (the model). The last step is the result.
+    """
+    denylist, groups, steps = _float_tail(float_content), [], []
+    pending = list(candidates)
+    while True:
+        content = _quantize(debugger, denylist)
+        difference = relative_difference(content, float_content, images)
+        steps.append({"float_groups": list(groups), "nodes": len(denylist),
+                      "median_relative_difference": difference, "content": content})
+        if difference <= target:
+            return steps
+        nodes = []
+        while pending and not nodes:
+            name, pattern = pending.pop(0)
+            nodes = [n for n in _op_outputs(float_content, pattern) if n not in denylist]
+        if not nodes:
+            return steps
+        groups.append(name)
+        denylist = denylist + nodes
+
+
+def layer_errors(debugger, top: int = 10) -> list[dict]:
+    """The quantized tensors with the largest error against float, from the QuantizationDebugger.
+
+    Each op is run on the int8 model's own inputs and compared with the same
+    op in float on those inputs dequantized, so an error is the op's own, not
+    accumulated. `rmse_over_std` (the error against the float tensor's spread)
+    ranks them: rounding costs about 0.29 scale steps of RMSE, so a tensor whose
+    spread is few steps (a small map in a wide stack, a range stretched by
+    outliers) stands out. The float reference of an op with a fused ReLU or
+    ReLU6 is taken clipped to the quantized range, as its activation would.
+    """
+    def reference(float_values, quantized, scale, zero_point):
+        info = np.iinfo(quantized.dtype)
+        return np.clip(float_values, (info.min - zero_point) * scale, (info.max - zero_point) * scale)
+
+    def rmse(float_values, quantized, scale, zero_point):
+        error = (quantized.astype(np.float64) - zero_point) * scale - reference(float_values, quantized, scale,
+                                                                                zero_point)
+        return float(np.sqrt(np.mean(error**2)))
+
+    def spread(float_values, quantized, scale, zero_point):
+        return float(np.std(reference(float_values, quantized, scale, zero_point)))
+
+    options = debugger.options
+    debugger.options = tf.lite.experimental.QuantizationDebugOptions(
+        denylisted_nodes=options.denylisted_nodes,
+        layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
+    debugger.run()
+    rows = []
+    for name, metrics in debugger.layer_statistics.items():
+        rmse, std, scale = (float(metrics[key]) for key in ("rmse", "std", "scale"))
+        if not (np.isfinite(rmse) and np.isfinite(std) and std > 0 and scale > 0):
+            continue
+        tensor = re.sub(r"^NumericVerify/", "", name).split(";")[0]
+        rows.append({"tensor": re.sub(r":\d+$", "", tensor), "rmse": float(rmse), "std": float(std),
+                     "scale": float(scale), "rmse_over_scale": float(rmse / scale),
+                     "rmse_over_std": float(rmse / std)})
+    debugger.options = options
+    return sorted(rows, key=lambda row: -row["rmse_over_std"])[:top]
 
 
 def check_deployable(content: bytes, fmt: str) -> bytes:

@@ -51,6 +51,9 @@ def parse_args(argv=None):
     parser.add_argument("--qat-steps", type=int, default=100, help="QAT fine-tuning steps K (default 100)")
     parser.add_argument("--qat-batch-size", type=int, default=4, help="QAT batch size (default 4)")
     parser.add_argument("--qat-learning-rate", type=float, default=3e-6, help="QAT Adam learning rate (default 3e-6)")
+    parser.add_argument("--qat-target", choices=("float", "ground-truth"), default="float",
+                        help="what QAT fits: the float model's own depth (distillation, default: a quantized model "
+                             "should reproduce its float model), or the ground truth with the run's loss")
     parser.add_argument("--parity-samples", type=int, default=None,
                         help="score the first N samples of the split only (default: all)")
     parser.add_argument("--max-absrel-delta", type=float, default=1.0,
@@ -66,6 +69,10 @@ def parse_args(argv=None):
     parser.add_argument("--threads", type=int, default=2, help="LiteRT threads for latency (default 2)")
     parser.add_argument("--latency-runs", type=int, default=20, help="timed invocations per model (default 20)")
     parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
+    parser.add_argument("--all-int8", action="store_true",
+                        help="int8 without the float-layer selection: everything int8 but Eq. 2-3, the sigmoid and "
+                             "the metres (by default, groups of layers stay float while the int8 depth differs from "
+                             "the float32 depth by more than 2 %% median on calibration images)")
     args = parser.parse_args(argv)
     if "float32" not in args.formats:
         args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
@@ -128,7 +135,7 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
                "--data", json.dumps(dataclasses.asdict(data)), "--split", train_split, "--out", out_path,
                "--report", report_path, "--loss", loss["loss"], "--variance-focus", str(loss["variance_focus"]),
                "--steps", str(args.qat_steps), "--batch-size", str(args.qat_batch_size),
-               "--learning-rate", str(args.qat_learning_rate),
+               "--learning-rate", str(args.qat_learning_rate), "--target", args.qat_target,
                "--calibration-samples", str(min(args.calibration_samples, 16))]
     print(f"  QAT: {args.qat_steps} steps of fake-quantized fine-tuning in its own process", flush=True)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -155,11 +162,72 @@ def middlebury_metrics(predict, input_size) -> dict:
     """The nine metrics of a predictor on the real Middlebury scene, at its own resolution."""
     from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.metrics import compute_depth_metrics
+
+    return compute_depth_metrics(middlebury_depth_of(predict, input_size), load_motorcycle()[1])
+
+
+def middlebury_depth_of(predict, input_size):
+    """A predictor's depth of the Middlebury photo, at the photo's resolution."""
+    from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.runtime.imaging import fit_to_input, restore_to_image
 
-    rgb, depth = load_motorcycle()
-    network_input, placement = fit_to_input(rgb, input_size)
-    return compute_depth_metrics(restore_to_image(predict(network_input), placement), depth)
+    network_input, placement = fit_to_input(load_motorcycle()[0], input_size)
+    return restore_to_image(predict(network_input), placement)
+
+
+def median_relative_difference(depth, reference) -> float:
+    """Median over pixels of |depth - reference| / reference, in % (reference > 0)."""
+    import numpy as np
+
+    valid = reference > 0
+    return float(100.0 * np.median(np.abs(depth[valid] - reference[valid]) / reference[valid]))
+
+
+def print_selection(report: dict) -> None:
+    """One line per step of the int8 float-layer selection."""
+    for step in report["selection"]:
+        kept = ", ".join(step["float_groups"]) or "nothing beyond the float tail"
+        print(f"  int8 with {kept} float: median |int8 - float32| / float32 "
+              f"{100 * step['median_relative_difference']:.2f} % on calibration images", flush=True)
+
+
+def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) -> dict:
+    """The int8 model's latency beside the all-int8 one of the same network, timed alternately under LiteRT."""
+    import tempfile
+
+    import numpy as np
+
+    from banet_tf.runtime.litert import DepthModel
+
+    if all_int8 is None:  # nothing beyond the float tail was kept float: the model is the all-int8 one
+        return {"all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "all_int8.tflite")
+        with open(path, "wb") as f:
+            f.write(all_int8)
+        models = [DepthModel(int8_path, threads=threads), DepthModel(path, threads=threads)]
+        # Alternate the two, so that a busy neighbour slows both alike.
+        times = [[], []]
+        for _ in range(5):
+            for i, model in enumerate(models):
+                times[i].append(model.benchmark(runs)["median_ms"])
+    selected, base = float(np.median(times[0])), float(np.median(times[1]))
+    return {"int8_latency_ms": selected, "all_int8_latency_ms": base, "float_layers_latency_cost": selected / base - 1}
+
+
+def int8_markdown(report: dict) -> str:
+    lines = ["### int8: what stays float, and where the error enters\n",
+             "| float beyond the tail | median \\|int8 - float32\\| / float32 (calibration images) |", "|---|---|"]
+    for step in report["selection"]:
+        lines.append(f"| {', '.join(step['float_groups']) or '-'} | {100 * step['median_relative_difference']:.2f} % |")
+    if report.get("all_int8_latency_ms"):
+        lines.append(f"\nLatency: {report['int8_latency_ms']:.2f} ms against {report['all_int8_latency_ms']:.2f} ms "
+                     f"all-int8 ({100 * report['float_layers_latency_cost']:+.1f} %), timed alternately.\n")
+    lines += ["\nLargest per-layer errors (QuantizationDebugger; each op on its own int8 inputs):\n",
+              "| tensor | RMSE / std | RMSE / scale |", "|---|---|---|"]
+    lines += [f"| `{row['tensor']}` | {row['rmse_over_std']:.4f} | {row['rmse_over_scale']:.3f} |"
+              for row in report["layer_errors"]]
+    return "\n".join(lines) + "\n"
 
 
 def parity_rows(rows: dict, reference: str = "keras") -> dict:
@@ -240,12 +308,16 @@ def main(argv=None) -> int:
     calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
         if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size), "files": {}}
+    int8_report: dict = {}
     try:
         float_content = None
         for fmt in args.formats:
-            content = convert(saved_model, fmt, calibration, float_content=float_content)
+            content = convert(saved_model, fmt, calibration, float_content=float_content,
+                              select=not args.all_int8, report=int8_report if fmt == "int8" else None)
             if fmt == "float32":
                 float_content = content
+            if fmt == "int8":
+                print_selection(int8_report)
             path = os.path.join(out, f"banet_{fmt}.tflite")
             fileio.write_bytes(path, content)
             files[fmt] = path
@@ -270,6 +342,9 @@ def main(argv=None) -> int:
     except ExportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
+    all_int8 = int8_report.get("selection", [{}])[0].pop("content", None)
+    if int8_report:
+        report["files"]["int8"]["float_selection"] = int8_report["selection"]
     fileio.write_json(os.path.join(out, "export.json"), report)
     if args.no_parity:
         return 0
@@ -286,10 +361,13 @@ def main(argv=None) -> int:
                       "latency_ms": None,
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
                                   "middlebury": middlebury_metrics(keras_predict, input_size)}}}
-    for fmt, path in files.items():
-        runtime = DepthModel(path, threads=args.threads)
-        rows[fmt] = {"file": os.path.abspath(path), "size_mb": os.path.getsize(path) / 1e6,
+    runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
+    middlebury_depth = {fmt: middlebury_depth_of(runtime.predict, input_size) for fmt, runtime in runtimes.items()}
+    for fmt, runtime in runtimes.items():
+        rows[fmt] = {"file": os.path.abspath(files[fmt]), "size_mb": os.path.getsize(files[fmt]) / 1e6,
                      "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
+                     "middlebury_vs_float32": median_relative_difference(middlebury_depth[fmt],
+                                                                         middlebury_depth["float32"]),
                      "metrics": {data_name: evaluate_predictions(runtime.predict, dataset)["metrics"],
                                  "middlebury": middlebury_metrics(runtime.predict, input_size)}}
         print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
@@ -298,10 +376,17 @@ def main(argv=None) -> int:
     limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
     gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
     failed = breaches(rows, limits, gated)
+    int8_float = None
+    if int8_report:
+        int8_float = {"selection": int8_report["selection"], "layer_errors": int8_report["layer_errors"],
+                      **float_cost(files["int8"], all_int8, args.threads, args.latency_runs)}
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
-                                                          "breaches": failed,
+                                                          "breaches": failed, "int8_float_layers": int8_float,
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
-    markdown = parity_markdown(rows)
+    markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth on the Middlebury " \
+        "photo: " + ", ".join(f"{fmt} {row['middlebury_vs_float32']:.2f} %" for fmt, row in rows.items()
+                              if fmt in QUANTIZED) + ".\n\n"
+    markdown += "" if int8_float is None else int8_markdown(int8_float)
     fileio.write_text(os.path.join(out, "parity.md"), markdown)
     print(markdown)
     print(f"wrote {os.path.join(out, 'parity.json')} and parity.md")

@@ -29,19 +29,23 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python deploy/pipeline.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="export and run this finished run folder instead of training a new one")
     parser.add_argument("--runs", default="runs", help="folder of run folders (default runs)")
+    parser.add_argument("--seed", type=int, help="training seed, passed to training/fit.py (default: its own, 0)")
     parser.add_argument("--qat", action="store_true",
                         help="also quantization-aware fine-tuning and its int8 model in the export (about 5 more "
                              "minutes on 2 cores)")
     args = parser.parse_args(argv)
 
     if args.run is None:
-        code = _stage("1/3 train", [os.path.join(ROOT, "training", "fit.py"), "--out", args.runs])
+        seed = [] if args.seed is None else ["--seed", str(args.seed)]
+        code = _stage("1/3 train", [os.path.join(ROOT, "training", "fit.py"), "--out", args.runs, *seed])
         if code:
             return code
         from banet_tf.deploy.export import latest_run
 
         run = latest_run(args.runs)
     else:
+        if args.seed is not None:
+            parser.error("--seed trains a new run; it does not apply to --run")
         run = args.run
     export_code = _stage("2/3 export and parity", [os.path.join(ROOT, "deploy", "export_tflite.py"), "--run", run,
                                                    *(["--qat"] if args.qat else [])])

@@ -10,8 +10,10 @@ works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
 for the whole process. The run's Keras 3 model is rebuilt in tf_keras
 (`banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
 default 8-bit scheme, and the model is fine-tuned for K steps on the run's
-own training pipeline and loss. It is then converted with builtin int8 ops
-only, taking uint8 RGB as the PTQ model does.
+own training pipeline, towards the float model's own depth (distillation; or,
+with `--target ground-truth`, on the ground truth with the run's loss). It
+is then converted with builtin int8 ops only, taking uint8 RGB as the PTQ
+model does.
 
 The per-pixel affine layers (the input normalisation and the BNs that no
 convolution precedes) become 1x1 convolutions of the same function, so that
@@ -222,14 +224,30 @@ def convert_qat(qat_model, input_size) -> bytes:
     return check_deployable(content, "qat_int8")
 
 
-def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10) -> list[float]:
-    """K steps of Adam on the fake-quantized model; returns the loss of each step. Stops on a NaN loss."""
+def distillation_loss(depth, teacher_depth):
+    """Mean |ln depth - ln teacher depth| over every pixel: the relative difference from the float model."""
+    floor = 1e-3  # metres; a sigmoid output is never exactly 0, but its float32 log may be far below this
+    return tf.reduce_mean(tf.abs(tf.math.log(tf.maximum(depth, floor)) - tf.math.log(tf.maximum(teacher_depth, floor))))
+
+
+def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
+              teacher=None) -> list[float]:
+    """K steps of Adam on the fake-quantized model; returns the loss of each step. Stops on a NaN loss.
+
+    With a `teacher` (the float model), the loss is `distillation_loss` towards
+    the teacher's depth on the same batch and `loss_fn` is not used: the
+    fine-tune then corrects what quantization changed, rather than going on
+    training on the ground truth, which moves a briefly trained model away
+    from the float model it should reproduce.
+    """
     optimizer = tf_keras.optimizers.Adam(learning_rate)
 
     @tf.function
     def step(images, depth, mask):
+        target = None if teacher is None else tf.stop_gradient(teacher(images, training=False))
         with tf.GradientTape() as tape:
-            loss = loss_fn(qat_model(images, training=True), depth, mask)
+            prediction = qat_model(images, training=True)
+            loss = loss_fn(prediction, depth, mask) if teacher is None else distillation_loss(prediction, target)
         grads = tape.gradient(loss, qat_model.trainable_variables)
         optimizer.apply_gradients(zip(grads, qat_model.trainable_variables))
         return loss
@@ -257,6 +275,9 @@ def parse_args(argv=None):
     parser.add_argument("--steps", type=int, default=100, help="fine-tuning steps K (default 100)")
     parser.add_argument("--batch-size", type=int, default=4, help="fine-tuning batch size (default 4)")
     parser.add_argument("--learning-rate", type=float, default=3e-6, help="Adam's learning rate (default 3e-6)")
+    parser.add_argument("--target", choices=("float", "ground-truth"), default="float",
+                        help="what the fine-tune fits: the float model's own depth (distillation, default) or the "
+                             "ground truth with the run's loss")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
     args = parser.parse_args(argv)
@@ -296,6 +317,7 @@ def main(argv=None) -> int:
     print(f"tf_keras rebuild of {model.name}: {len(tk_model.layers)} layers, max |depth difference| "
           f"{gap:.2e} m against Keras 3", flush=True)
     del model
+    teacher = tk_model if args.target == "float" else None
     qat_model = quantize_model(tk_model)
     count = initialise_ranges(tk_model, qat_model, calibration)
     print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
@@ -303,7 +325,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     try:
         losses = fine_tune(qat_model, dataset, get_loss(args.loss, args.variance_focus), args.steps,
-                           args.learning_rate)
+                           args.learning_rate, teacher=teacher)
     except FloatingPointError as error:
         print(f"error: {error}; nothing written", file=sys.stderr)
         return 3
@@ -319,6 +341,7 @@ def main(argv=None) -> int:
     if args.report:
         fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
+                                        "target": args.target,
                                         "keras3_tf_keras_max_diff_m": gap, "losses": losses,
                                         "train_s": round(train_s, 1), "ranges_initialised": count})
     return 0
