@@ -67,7 +67,8 @@ def seed_row(seed: int, runs: str, qat: bool) -> dict:
                           "middlebury_vs_float32_pct": rows[label]["middlebury_vs_float32"],
                           "latency_ms": rows[label]["latency_ms"]}
     selection = parity.get("int8_float_layers") or {}
-    row["float_groups"] = (selection.get("selection") or [{}])[-1].get("float_groups", [])
+    kept = [step for step in selection.get("selection", []) if step["kept"]]
+    row["float_groups"] = kept[-1]["float_groups"] if kept else []
     row["latency_cost"] = selection.get("float_layers_latency_cost", 0.0)
     return row
 

@@ -97,7 +97,9 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     float_content = None
     for fmt in ("float32", "int8"):
         start = time.perf_counter()
-        content = convert(saved, fmt, (lambda: iter(frames)) if fmt == "int8" else None, float_content=float_content)
+        # All int8 but the float tail: the float-layer selection needs trained weights and real images.
+        content = convert(saved, fmt, (lambda: iter(frames)) if fmt == "int8" else None, float_content=float_content,
+                          select=False)
         float_content = float_content or content
         path = os.path.join(workdir, variant, f"{fmt}.tflite")
         fileio.write_bytes(path, content)

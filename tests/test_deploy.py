@@ -61,19 +61,60 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
     int8 = DepthModel(str(folder / "banet_int8.tflite"))
     assert len(np.unique(int8.predict(network_input))) > 256
-    # Eq. 2's softmax is in the float tail too; every convolution, the 3x3 one before it included, is int8.
+    # The input is the camera frame as it is, whatever range the calibration images spanned.
+    assert int8.input_scale == 1.0 and int8.input_zero_point == 0
+    # Eq. 2's softmax is in the float tail too; every convolution, the 3x3 one before it included, is int8,
+    # but for the 1x1 convolutions that the float-layer selection kept float (named in export.json).
+    from banet_tf.deploy.export import FLOAT_CANDIDATES
+
+    from banet_tf.deploy.export import selected
+
+    selection = report["files"]["int8"]["float_selection"]
+    kept = dict(FLOAT_CANDIDATES)
+    patterns = [kept[name] for name in selected(selection)["float_groups"]]
     tensors = {t["index"]: t for t in int8.interpreter.get_tensor_details()}
     dtypes: dict[str, set] = {}
+    float_weights = 0
     for op in int8.interpreter._get_ops_details():
-        dtypes.setdefault(op["op_name"], set()).add(np.dtype(tensors[op["outputs"][0]]["dtype"]).name)
+        output = tensors[op["outputs"][0]]
+        dtype = np.dtype(output["dtype"]).name
+        if op["op_name"] in ("CONV_2D", "DEPTHWISE_CONV_2D") and dtype == "float32":
+            assert any(re.search(f"/(?:{p})_", output["name"]) for p in patterns), output["name"]
+            # A dynamic-range convolution: float output, int8 kernel.
+            assert op["op_name"] == "CONV_2D" and tensors[op["inputs"][1]]["dtype"] == np.int8, output["name"]
+            float_weights += int(np.prod(tensors[op["inputs"][1]]["shape"]))
+            continue
+        dtypes.setdefault(op["op_name"], set()).add(dtype)
     # The softmax runs on planes (`softmax_over_maps`): its EXP and DIV, and Eq. 3's SUM.
     assert "SOFTMAX" not in dtypes
     assert dtypes["EXP"] == dtypes["DIV"] == dtypes["SUM"] == dtypes["LOGISTIC"] == {"float32"}, dtypes
     assert dtypes["CONV_2D"] == dtypes["DEPTHWISE_CONV_2D"] == {"int8"}, dtypes
+    assert (folder / "banet_int8.tflite").stat().st_size <= \
+        0.30 * (folder / "banet_float32.tflite").stat().st_size + float_weights
+    # Each step of the selection is measured, and it stops at the target or when nothing is left to try.
+    from banet_tf.deploy.export import INT8_TARGET
+
+    from banet_tf.deploy.export import MIN_GAIN
+
+    assert selection[0]["tried"] is None and selection[0]["float_groups"] == []
+    assert all(0 <= step["median_relative_difference"] < 1 for step in selection)
+    best = selection[0]
+    for step in selection[1:]:  # each group is tried once the best so far is above the target, kept if it helps
+        assert best["median_relative_difference"] > INT8_TARGET
+        assert step["kept"] == (step["median_relative_difference"] < (1 - MIN_GAIN) * best["median_relative_difference"])
+        assert step["float_groups"] == best["float_groups"] + [step["tried"]] * step["kept"]
+        best = step if step["kept"] else best
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
     assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}
     assert parity["rows"]["int8"]["latency_ms"] > 0 and "| int8 |" in (folder / "parity.md").read_text()
+    assert 0 <= parity["rows"]["int8"]["middlebury_vs_float32"] < 100
+    # The per-layer errors of the QuantizationDebugger: ranked, finite, named after the model's layers.
+    errors = parity["int8_float_layers"]["layer_errors"]
+    assert len(errors) == 10 and all(np.isfinite(e["rmse_over_std"]) and e["rmse_over_scale"] > 0 for e in errors)
+    assert [e["rmse_over_std"] for e in errors] == sorted((e["rmse_over_std"] for e in errors), reverse=True)
+    assert all(e["tensor"].startswith("banet_full_mobilenet_v2") for e in errors)
+    assert "Largest per-layer errors" in (folder / "parity.md").read_text()
     # The exit status is the threshold check.
     assert (result.returncode == 1) == bool(parity["breaches"])
 
@@ -103,6 +144,8 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
     qat = json.loads((folder / "qat.json").read_text())
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
+    # Distillation by default: the loss is the relative difference from the float model, which starts small.
+    assert qat["target"] == "float" and 0 <= qat["losses"][0] < 0.5
     # The tf_keras rebuild computes the Keras 3 model's function (float32 rounding apart).
     assert qat["keras3_tf_keras_max_diff_m"] < 80.0 * 1e-5
     # Fine-tuning moves this briefly trained model, in either direction (the report gates |delta|);
@@ -299,3 +342,38 @@ def test_the_cli_offers_exactly_the_formats_the_exporter_converts():
     from banet_tf.deploy import export, export_cli
 
     assert export_cli.FORMATS == export.FORMATS
+
+
+@pytest.mark.slow
+def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(trained_run, tmp_path):
+    from banet_tf.config import from_dict
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.export import convert, export_saved_model
+    from banet_tf.deploy.export_cli import calibration_images
+    from banet_tf.models.estimator import load_model
+
+    model = load_model(str(trained_run / "best.keras"))
+    data = from_dict(DataConfig, json.loads((trained_run / "config.json").read_text())["data"])
+    images = calibration_images(index_dataset(data, "train", progress=False), data, 16)
+    # One outlier layer: stage 5's feature module with 100 times its weights. Its map then spans 100 times
+    # the range of the four others, which share its int8 scale in the stack, and its own int8 steps are
+    # 100 times coarser (2.6-4.7 % median relative difference all-int8, against 1 % unchanged). The
+    # target is set below that, so that the selection runs whatever this briefly trained model gives.
+    conv = model.get_layer("d2s_feature_5_conv")
+    conv.kernel.assign(conv.kernel.numpy() * 100.0)
+    saved = export_saved_model(model, str(tmp_path / "saved_model"))
+    float_content = convert(saved, "float32")
+    off, on = {}, {}
+    target = 0.005
+    convert(saved, "int8", images, float_content=float_content, select=False, report=off, target=target)
+    convert(saved, "int8", images, float_content=float_content, report=on, target=target)
+    # Without the selection nothing stays float; with it, what the outlier needs stays float and the int8
+    # depth comes at least a quarter closer to float32.
+    from banet_tf.deploy.export import selected
+
+    (alone,) = off["selection"]
+    assert alone["median_relative_difference"] > target and not alone["float_groups"]
+    final = selected(on["selection"])
+    steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
+    assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
+    assert final["median_relative_difference"] <= 0.75 * alone["median_relative_difference"], steps

@@ -69,10 +69,13 @@ def parse_args(argv=None):
     parser.add_argument("--threads", type=int, default=2, help="LiteRT threads for latency (default 2)")
     parser.add_argument("--latency-runs", type=int, default=20, help="timed invocations per model (default 20)")
     parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
+    parser.add_argument("--int8-target", type=float, default=2.0,
+                        help="the median relative difference (%%) of the int8 depth from the float32 depth, on "
+                             "calibration images, below which the float-layer selection stops (default 2)")
     parser.add_argument("--all-int8", action="store_true",
                         help="int8 without the float-layer selection: everything int8 but Eq. 2-3, the sigmoid and "
                              "the metres (by default, groups of layers stay float while the int8 depth differs from "
-                             "the float32 depth by more than 2 %% median on calibration images)")
+                             "the float32 depth by more than --int8-target on calibration images)")
     args = parser.parse_args(argv)
     if "float32" not in args.formats:
         args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
@@ -83,6 +86,8 @@ def parse_args(argv=None):
         parser.error(f"--qat-learning-rate must be > 0, got {args.qat_learning_rate}")
     if args.latency_runs < 20:
         parser.error("--latency-runs must be at least 20 for a stable median")
+    if not args.int8_target > 0:
+        parser.error(f"--int8-target must be > 0 (a percentage), got {args.int8_target}")
     if args.parity_samples is not None and args.parity_samples < 1:
         parser.error(f"--parity-samples must be >= 1, got {args.parity_samples}")
     return parser, args
@@ -126,8 +131,15 @@ def _sources(parser, args):
     return model_path, None, data, data.split, val, args.out or os.path.join(run, "export"), loss
 
 
-def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path: str, report_path: str) -> int:
-    """Runs `banet_tf.deploy.qat` in its own process (tfmot turns tf.keras into tf_keras process-wide)."""
+def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path: str, report_path: str,
+            float_groups=()) -> int:
+    """Runs `banet_tf.deploy.qat` in its own process (tfmot turns tf.keras into tf_keras process-wide).
+
+    `float_groups`: the names (`export.FLOAT_CANDIDATES`) of what the int8
+    export kept float; the QAT model keeps them float too.
+    """
+    from banet_tf.deploy.export import FLOAT_CANDIDATES
+
     import dataclasses
     import subprocess
 
@@ -137,6 +149,9 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
                "--steps", str(args.qat_steps), "--batch-size", str(args.qat_batch_size),
                "--learning-rate", str(args.qat_learning_rate), "--target", args.qat_target,
                "--calibration-samples", str(min(args.calibration_samples, 16))]
+    patterns = dict(FLOAT_CANDIDATES)
+    if float_groups:
+        command += ["--float-layers", "|".join(f"(?:{patterns[name]})" for name in float_groups)]
     print(f"  QAT: {args.qat_steps} steps of fake-quantized fine-tuning in its own process", flush=True)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
@@ -186,8 +201,9 @@ def median_relative_difference(depth, reference) -> float:
 def print_selection(report: dict) -> None:
     """One line per step of the int8 float-layer selection."""
     for step in report["selection"]:
-        kept = ", ".join(step["float_groups"]) or "nothing beyond the float tail"
-        print(f"  int8 with {kept} float: median |int8 - float32| / float32 "
+        tried = "all int8 but the float tail" if step["tried"] is None else \
+            f"{step['tried']} float{'' if step['kept'] else ' (not kept: it does not help)'}"
+        print(f"  int8, {tried}: median |int8 - float32| / float32 "
               f"{100 * step['median_relative_difference']:.2f} % on calibration images", flush=True)
 
 
@@ -217,9 +233,10 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
 
 def int8_markdown(report: dict) -> str:
     lines = ["### int8: what stays float, and where the error enters\n",
-             "| float beyond the tail | median \\|int8 - float32\\| / float32 (calibration images) |", "|---|---|"]
+             "| tried float | kept | median \\|int8 - float32\\| / float32 (calibration images) |", "|---|---|---|"]
     for step in report["selection"]:
-        lines.append(f"| {', '.join(step['float_groups']) or '-'} | {100 * step['median_relative_difference']:.2f} % |")
+        lines.append(f"| {step['tried'] or '- (all int8 but the float tail)'} | {'yes' if step['kept'] else 'no'} | "
+                     f"{100 * step['median_relative_difference']:.2f} % |")
     if report.get("all_int8_latency_ms"):
         lines.append(f"\nLatency: {report['int8_latency_ms']:.2f} ms against {report['all_int8_latency_ms']:.2f} ms "
                      f"all-int8 ({100 * report['float_layers_latency_cost']:+.1f} %), timed alternately.\n")
@@ -295,7 +312,7 @@ def main(argv=None) -> int:
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import (ExportError, convert, export_saved_model, gpu_compatibility, input_size_of,
-                                       inspect_tflite)
+                                       inspect_tflite, selected)
     from banet_tf.models.estimator import load_model
     from banet_tf.runtime.litert import DepthModel
     from banet_tf.training.evaluation import evaluate, evaluate_predictions
@@ -313,7 +330,8 @@ def main(argv=None) -> int:
         float_content = None
         for fmt in args.formats:
             content = convert(saved_model, fmt, calibration, float_content=float_content,
-                              select=not args.all_int8, report=int8_report if fmt == "int8" else None)
+                              select=not args.all_int8, report=int8_report if fmt == "int8" else None,
+                              target=args.int8_target / 100.0)
             if fmt == "float32":
                 float_content = content
             if fmt == "int8":
@@ -330,7 +348,8 @@ def main(argv=None) -> int:
                   f"{sum(info['ops'].values())} builtin ops, {gpu}")
         if args.qat:
             path = os.path.join(out, "banet_qat_int8.tflite")
-            code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"))
+            kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
+            code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"), kept)
             if code:
                 print(f"error: QAT failed (exit {code}); see its output above", file=sys.stderr)
                 return 2

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 import time
 
@@ -119,8 +120,19 @@ def quantize_configs() -> dict:
             "DirectionalAttentionQuantizeConfig": DirectionalAttentionQuantizeConfig}
 
 
-def _config_for(layer):
-    """The QuantizeConfig of a layer that tfmot's default registry does not cover (None: tfmot's own)."""
+def _config_for(layer, float_layers=None):
+    """The QuantizeConfig of a layer that tfmot's default registry does not cover (None: tfmot's own).
+
+    `float_layers` (a regular expression on layer names, or None) adds the
+    layers that the post-training int8 export kept float (its float-layer
+    selection): no fake-quantization, so that they stay float alike, but
+    where such a layer feeds a quantized one, its output is fake-quantized,
+    as the int8 model quantizes it there.
+    """
+    if float_layers and re.fullmatch(float_layers, layer.name):
+        consumers = [node.outbound_layer for node in layer._outbound_nodes]
+        feeds_int8 = any(not (re.fullmatch(float_layers, c.name) or c.name in FLOAT_LAYERS) for c in consumers)
+        return OutputQuantizeConfig() if feeds_int8 else NoQuantizeConfig()
     if layer.name in FLOAT_LAYERS or isinstance(layer, SCALE_PRESERVING):
         return NoQuantizeConfig()
     if isinstance(layer, legacy.DirectionalAttention):
@@ -130,16 +142,17 @@ def _config_for(layer):
     return None
 
 
-def quantize_model(tk_model: tf_keras.Model) -> tf_keras.Model:
+def quantize_model(tk_model: tf_keras.Model, float_layers: str | None = None) -> tf_keras.Model:
     """The tf_keras BANet with fake-quantization inserted (tfmot's default 8-bit scheme plus the configs above).
 
     `tk_model` comes from `legacy.to_tf_keras(model, affine=True)`: its only
     BatchNormalization layers follow convolutions, which tfmot folds.
+    `float_layers`: see `_config_for`.
     """
     def annotate(layer):
         if isinstance(layer, tf_keras.layers.InputLayer):
             return layer
-        config = _config_for(layer)
+        config = _config_for(tk_model.get_layer(layer.name), float_layers)
         if config is None:
             return quantize.quantize_annotate_layer(layer)
         return quantize.quantize_annotate_layer(layer, quantize_config=config)
@@ -278,6 +291,8 @@ def parse_args(argv=None):
     parser.add_argument("--target", choices=("float", "ground-truth"), default="float",
                         help="what the fine-tune fits: the float model's own depth (distillation, default) or the "
                              "ground truth with the run's loss")
+    parser.add_argument("--float-layers", help="regular expression of the layer names to keep float, as the "
+                             "post-training int8 export's float-layer selection did (default: the float tail only)")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
     args = parser.parse_args(argv)
@@ -318,7 +333,7 @@ def main(argv=None) -> int:
           f"{gap:.2e} m against Keras 3", flush=True)
     del model
     teacher = tk_model if args.target == "float" else None
-    qat_model = quantize_model(tk_model)
+    qat_model = quantize_model(tk_model, args.float_layers)
     count = initialise_ranges(tk_model, qat_model, calibration)
     print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
     dataset = build_dataset(index, data, "train", args.batch_size, repeat=None)
@@ -341,7 +356,7 @@ def main(argv=None) -> int:
     if args.report:
         fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
-                                        "target": args.target,
+                                        "target": args.target, "float_layers": args.float_layers,
                                         "keras3_tf_keras_max_diff_m": gap, "losses": losses,
                                         "train_s": round(train_s, 1), "ranges_initialised": count})
     return 0
