@@ -135,14 +135,18 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     qat_model = Interpreter(model_path=str(folder / "banet_qat_int8.tflite"),
                             experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
     tensors = {t["index"]: t for t in qat_model.get_tensor_details()}
-    for op in qat_model._get_ops_details():
-        if op["op_name"] == "QUANTIZE":
-            assert tensors[op["inputs"][0]]["dtype"] != np.float32, tensors[op["inputs"][0]]["name"]
-        if op["op_name"] == "DEQUANTIZE":
-            assert re.search(r"/quant_(attention|depth_logits)/", tensors[op["inputs"][0]]["name"]), \
-                tensors[op["inputs"][0]]["name"]
-    assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
     qat = json.loads((folder / "qat.json").read_text())
+    # Float islands are allowed in what the int8 export's float-layer selection kept float, which QAT mirrors.
+    kept = qat["float_layers"]
+    float_island = re.compile(r"/quant_(?:%s)/" % kept) if kept else None
+    for op in qat_model._get_ops_details():
+        source = tensors[op["inputs"][0]]
+        if op["op_name"] == "QUANTIZE" and source["dtype"] == np.float32:
+            assert float_island and float_island.search(source["name"]), source["name"]
+        if op["op_name"] == "DEQUANTIZE":
+            assert re.search(r"/quant_(attention|depth_logits)/", source["name"]) or (
+                float_island and float_island.search(source["name"])), source["name"]
+    assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
     # Distillation by default: the loss is the relative difference from the float model, which starts small.
     assert qat["target"] == "float" and 0 <= qat["losses"][0] < 0.5
@@ -366,7 +370,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     off, on = {}, {}
     target = 0.005
     convert(saved, "int8", images, float_content=float_content, select=False, report=off, target=target)
-    convert(saved, "int8", images, float_content=float_content, report=on, target=target)
+    content = convert(saved, "int8", images, float_content=float_content, report=on, target=target)
     # Without the selection nothing stays float; with it, what the outlier needs stays float and the int8
     # depth comes at least a quarter closer to float32.
     from banet_tf.deploy.export import selected
@@ -377,3 +381,11 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
     assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
     assert final["median_relative_difference"] <= 0.75 * alone["median_relative_difference"], steps
+    # The convolution kept float computes in float from an int8 kernel (dynamic range): a quarter of the size.
+    from ai_edge_litert.interpreter import Interpreter
+
+    interpreter = Interpreter(model_content=content)
+    tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+    (conv_op,) = [op for op in interpreter._get_ops_details() if op["op_name"] == "CONV_2D"
+                  and "/d2s_feature_5_conv" in tensors[op["outputs"][0]]["name"]]
+    assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32 and tensors[conv_op["inputs"][1]]["dtype"] == np.int8

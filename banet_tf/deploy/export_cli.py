@@ -216,7 +216,7 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
     from banet_tf.runtime.litert import DepthModel
 
     if all_int8 is None:  # nothing beyond the float tail was kept float: the model is the all-int8 one
-        return {"all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
+        return {"int8_latency_ms": None, "all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "all_int8.tflite")
         with open(path, "wb") as f:
@@ -307,15 +307,10 @@ def main(argv=None) -> int:
     parser, args = parse_args(argv)
     model_path, model, data, train_split, val_split, out, loss = _sources(parser, args)
 
-    import keras
-
-    from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import (ExportError, convert, export_saved_model, gpu_compatibility, input_size_of,
                                        inspect_tflite, selected)
     from banet_tf.models.estimator import load_model
-    from banet_tf.runtime.litert import DepthModel
-    from banet_tf.training.evaluation import evaluate, evaluate_predictions
 
     model = model or load_model(model_path)
     input_size = input_size_of(model)
@@ -361,12 +356,29 @@ def main(argv=None) -> int:
     except ExportError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    all_int8 = int8_report.get("selection", [{}])[0].pop("content", None)
+    all_int8 = None
     if int8_report:
+        # The all-int8 model, timed beside the result when the selection kept something float.
+        first = int8_report["selection"][0].pop("content")
+        all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
         report["files"]["int8"]["float_selection"] = int8_report["selection"]
     fileio.write_json(os.path.join(out, "export.json"), report)
     if args.no_parity:
         return 0
+    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out)
+    for line in failed:
+        print(f"parity breach: {line}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
+    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches."""
+    import keras
+
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.training.evaluation import evaluate, evaluate_predictions
 
     index = index_dataset(data, val_split).head(args.parity_samples)
     dataset = build_dataset(index, data, "eval", 1)
@@ -409,9 +421,7 @@ def main(argv=None) -> int:
     fileio.write_text(os.path.join(out, "parity.md"), markdown)
     print(markdown)
     print(f"wrote {os.path.join(out, 'parity.json')} and parity.md")
-    for line in failed:
-        print(f"parity breach: {line}", file=sys.stderr)
-    return 1 if failed else 0
+    return failed
 
 
 if __name__ == "__main__":
