@@ -108,7 +108,9 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     parity = json.loads((folder / "parity.json").read_text())
     assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}
     assert parity["rows"]["int8"]["latency_ms"] > 0 and "| int8 |" in (folder / "parity.md").read_text()
-    assert 0 <= parity["rows"]["int8"]["middlebury_vs_float32"] < 100
+    # Measured against the float32 depth: zero for float32 itself, and not for int8.
+    assert parity["rows"]["float32"]["middlebury_vs_float32"] == 0
+    assert 0 < parity["rows"]["int8"]["middlebury_vs_float32"] < 100
     # The per-layer errors of the QuantizationDebugger: ranked, finite, named after the model's layers.
     errors = parity["int8_float_layers"]["layer_errors"]
     assert len(errors) == 10 and all(np.isfinite(e["rmse_over_std"]) and e["rmse_over_scale"] > 0 for e in errors)
@@ -389,3 +391,27 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     (conv_op,) = [op for op in interpreter._get_ops_details() if op["op_name"] == "CONV_2D"
                   and "/d2s_feature_5_conv" in tensors[op["outputs"][0]]["name"]]
     assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32 and tensors[conv_op["inputs"][1]]["dtype"] == np.int8
+
+
+def test_the_relative_difference_is_the_median_over_every_pixel_of_every_image():
+    from banet_tf.deploy.export import relative_difference
+
+    reference = [np.full((2, 2), 10.0), np.full((1, 3), 4.0)]
+    # 4 pixels 10 % off, 3 pixels 50 % off: the median of the seven is 10 %, the mean would be 27 %.
+    depths = [np.array([[11.0, 9.0], [11.0, 9.0]]), np.array([[6.0, 2.0, 6.0]])]
+    assert relative_difference(depths, reference) == pytest.approx(0.1)
+    assert relative_difference(reference, reference) == 0
+
+
+def test_the_float_tail_and_the_candidates_are_found_by_layer_name():
+    from banet_tf.deploy.export import FLOAT_CANDIDATES, _float_tail, _of_layers
+
+    outputs = ["m/backbone_1/conv", "m/d2s_feature_5_conv_1/convolution", "m/d2s_feature_5_d2s_1/DepthToSpace",
+               "m/d2s_forward_local_planes_5_1/Reshape", "m/d2s_forward_maps_1/Relu;m/d2s_forward_out_bn_1/mul",
+               "m/features_1/Add", "m/attention_logits_1/BiasAdd", "m/attention_1/Exp", "m/depth_logits_1/Sum",
+               "StatefulPartitionedCall:0"]
+    assert _float_tail(outputs) == ["m/attention_1/Exp", "m/depth_logits_1/Sum", "StatefulPartitionedCall:0"]
+    candidates = dict(FLOAT_CANDIDATES)
+    assert _of_layers(outputs, candidates["D2S map stacks"]) == outputs[2:6]
+    assert _of_layers(outputs, candidates["feature 1x1 conv, stage 5"]) == [outputs[1]]
+    assert _of_layers(outputs, candidates["feature 1x1 conv, stage 4"]) == []

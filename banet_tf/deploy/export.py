@@ -121,23 +121,28 @@ def _converter(saved_model_dir: str):
     return converter
 
 
-def _op_outputs(float_content: bytes, layer_pattern: str) -> list[str]:
-    """Output tensor names, in the float32 model, of the ops of the layers whose names match `layer_pattern`."""
+def _op_outputs(float_content: bytes) -> list[str]:
+    """Output tensor names of the float32 model's ops, in order, the model's outputs last."""
     from ai_edge_litert.interpreter import Interpreter
 
     interpreter = Interpreter(model_content=float_content)
     names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
+    outputs = [names[o["index"]] for o in interpreter.get_output_details()]
+    inner = [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if names[i] not in outputs]
+    return inner + outputs
+
+
+def _of_layers(op_outputs: list[str], layer_pattern: str) -> list[str]:
+    """The op outputs of the layers whose names match `layer_pattern`."""
     # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Exp`.
     scope = re.compile(r"/(?:%s)(?:_\d+)?/" % layer_pattern)
-    return [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if scope.search(names[i])]
+    return [name for name in op_outputs if scope.search(name)]
 
 
-def _float_tail(float_content: bytes) -> list[str]:
-    """Output tensor names, in the float32 model, of the ops kept float in int8 (and the model's output)."""
-    from ai_edge_litert.interpreter import Interpreter
-
-    outputs = [t["name"] for t in Interpreter(model_content=float_content).get_output_details()]
-    return _op_outputs(float_content, "|".join(map(re.escape, INT8_FLOAT_LAYERS))) + outputs
+def _float_tail(op_outputs: list[str]) -> list[str]:
+    """The op outputs kept float in int8: those of `INT8_FLOAT_LAYERS`, and the model's output (the last)."""
+    tail = _of_layers(op_outputs[:-1], "|".join(map(re.escape, INT8_FLOAT_LAYERS)))
+    return tail + op_outputs[-1:]
 
 
 def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None,
@@ -195,7 +200,8 @@ def _convert_int8(converter, representative_images, float_content, select, repor
     with contextlib.redirect_stdout(io.StringIO()):
         debugger = tf.lite.experimental.QuantizationDebugger(
             converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
-            debug_options=tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=_float_tail(float_content)),
+            debug_options=tf.lite.experimental.QuantizationDebugOptions(
+                denylisted_nodes=_float_tail(_op_outputs(float_content))),
         )
     debugger.calibrated_model = full_input_range(debugger.calibrated_model, float_content)
     steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
@@ -299,22 +305,22 @@ def dynamic_range_convolutions(content: bytes) -> bytes:
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
 
 
-def relative_difference(content: bytes, float_content: bytes, images) -> float:
-    """The median over all pixels of |depth - float32 depth| / float32 depth, on `images` (1, H, W, 3)."""
+def predictions(content: bytes, images) -> list[np.ndarray]:
+    """The depth of a `.tflite` under LiteRT for each of `images` ((1, H, W, 3) float32 in [0, 255])."""
     from banet_tf.runtime.litert import DepthModel
 
     with tempfile.TemporaryDirectory() as folder:
-        models = []
-        for name, data in (("model", content), ("float32", float_content)):
-            path = os.path.join(folder, f"{name}.tflite")
-            with open(path, "wb") as f:
-                f.write(data)
-            models.append(DepthModel(path))
-        ratios = []
-        for image in images:
-            reference = models[1].predict(image[0])
-            ratios.append(np.abs(models[0].predict(image[0]) - reference) / np.maximum(reference, 1e-6))
-    return float(np.median(np.concatenate([r.ravel() for r in ratios])))
+        path = os.path.join(folder, "model.tflite")
+        with open(path, "wb") as f:
+            f.write(content)
+        model = DepthModel(path)
+        return [model.predict(image[0]) for image in images]
+
+
+def relative_difference(depths, references) -> float:
+    """The median over all pixels of |depth - reference| / reference."""
+    ratios = [np.abs(d - r) / np.maximum(r, 1e-6) for d, r in zip(depths, references)]
+    return float(np.median(np.concatenate([ratio.ravel() for ratio in ratios])))
 
 
 def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
@@ -336,20 +342,21 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         (that model). The result is the last step whose group was kept
         (`selected`).
     """
-    denylist = _float_tail(float_content)
+    op_outputs, references = _op_outputs(float_content), predictions(float_content, images)
+    denylist = _float_tail(op_outputs)
     content = _quantize(debugger, denylist)
-    difference = relative_difference(content, float_content, images)
+    difference = relative_difference(predictions(content, images), references)
     steps = [{"tried": None, "kept": True, "float_groups": [], "nodes": len(denylist),
               "median_relative_difference": difference, "content": content}]
     best = steps[0]
     for name, pattern in candidates:
         if best["median_relative_difference"] <= target:
             break
-        nodes = [n for n in _op_outputs(float_content, pattern) if n not in denylist]
+        nodes = [n for n in _of_layers(op_outputs, pattern) if n not in denylist]
         if not nodes:
             continue
         content = _quantize(debugger, denylist + nodes)
-        difference = relative_difference(content, float_content, images)
+        difference = relative_difference(predictions(content, images), references)
         kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
         step = {"tried": name, "kept": kept, "float_groups": best["float_groups"] + [name] if kept
                 else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),

@@ -173,12 +173,12 @@ def calibration_images(index, data, count: int):
     return images
 
 
-def middlebury_metrics(predict, input_size) -> dict:
-    """The nine metrics of a predictor on the real Middlebury scene, at its own resolution."""
+def middlebury_metrics(depth) -> dict:
+    """The nine metrics of a depth of the real Middlebury scene (`middlebury_depth_of`), at its own resolution."""
     from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.metrics import compute_depth_metrics
 
-    return compute_depth_metrics(middlebury_depth_of(predict, input_size), load_motorcycle()[1])
+    return compute_depth_metrics(depth, load_motorcycle()[1])
 
 
 def middlebury_depth_of(predict, input_size):
@@ -188,14 +188,6 @@ def middlebury_depth_of(predict, input_size):
 
     network_input, placement = fit_to_input(load_motorcycle()[0], input_size)
     return restore_to_image(predict(network_input), placement)
-
-
-def median_relative_difference(depth, reference) -> float:
-    """Median over pixels of |depth - reference| / reference, in % (reference > 0)."""
-    import numpy as np
-
-    valid = reference > 0
-    return float(100.0 * np.median(np.abs(depth[valid] - reference[valid]) / reference[valid]))
 
 
 def print_selection(report: dict) -> None:
@@ -377,6 +369,7 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
 
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.export import relative_difference
     from banet_tf.runtime.litert import DepthModel
     from banet_tf.training.evaluation import evaluate, evaluate_predictions
 
@@ -391,16 +384,16 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
     rows = {"keras": {"file": os.path.abspath(model_path), "size_mb": os.path.getsize(model_path) / 1e6,
                       "latency_ms": None,
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
-                                  "middlebury": middlebury_metrics(keras_predict, input_size)}}}
+                                  "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
     runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
     middlebury_depth = {fmt: middlebury_depth_of(runtime.predict, input_size) for fmt, runtime in runtimes.items()}
     for fmt, runtime in runtimes.items():
         rows[fmt] = {"file": os.path.abspath(files[fmt]), "size_mb": os.path.getsize(files[fmt]) / 1e6,
                      "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
-                     "middlebury_vs_float32": median_relative_difference(middlebury_depth[fmt],
-                                                                         middlebury_depth["float32"]),
+                     "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[fmt]],
+                                                                          [middlebury_depth["float32"]]),
                      "metrics": {data_name: evaluate_predictions(runtime.predict, dataset)["metrics"],
-                                 "middlebury": middlebury_metrics(runtime.predict, input_size)}}
+                                 "middlebury": middlebury_metrics(middlebury_depth[fmt])}}
         print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
               f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
     rows = parity_rows(rows)
