@@ -9,7 +9,8 @@
 works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
 for the whole process. The run's Keras 3 model is rebuilt in tf_keras
 (`banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
-default 8-bit scheme, and the model is fine-tuned for K steps on the run's
+default 8-bit scheme (depthwise kernels per output channel, as the converter
+quantizes them: `QuantizeScheme`), and the model is fine-tuned for K steps on the run's
 own training pipeline, towards the float model's own depth (distillation; or,
 with `--target ground-truth`, on the ground truth with the run's loss). It
 is then converted with builtin int8 ops only, taking uint8 RGB as the PTQ
@@ -24,6 +25,12 @@ attention convolutions are int8; Eq. 2's softmax, Eq. 3's product and sum,
 the sigmoid and the scaling to metres are left without fake-quantization, so
 the converter keeps them float and the depth is float32 metres, not 256
 levels.
+
+The fake-quantized graph is made to be the graph that the converter writes,
+so that the fine-tune corrects the deployed model's error and no other:
+depthwise kernels per channel; the stage convolutions whose maps stay float
+with weights fake-quantized only (`WeightsOnlyQuantizeConfig`); the attention
+kernels left to the converter (see `_config_for`).
 """
 
 from __future__ import annotations
@@ -92,22 +99,69 @@ class NoQuantizeConfig(OutputQuantizeConfig):
         return []
 
 
-class DirectionalAttentionQuantizeConfig(OutputQuantizeConfig):
-    """Each a_i's kernel fake-quantized symmetrically, as the converter quantizes the assembled kernel.
+class WeightsOnlyQuantizeConfig(OutputQuantizeConfig):
+    """The kernel fake-quantized per output channel, as the converter quantizes it; the output left float.
 
-    The converter quantizes a convolution's kernel per output channel, and
-    output channel i of the assembled kernel is exactly `a_i`'s kernel (plus
-    exact zeros), so one per-tensor range per kernel is the same scheme.
+    For a convolution whose every consumer stays float: with its output
+    fake-quantized, the converter would carry that int8 scale on through the
+    float layers' scale-preserving ops (depth-to-space, reshape) up to their
+    concatenation, and quantize the concatenation at one input's scale,
+    clipping the others; the float model the fine-tune saw has no such clip.
     """
 
     def get_weights_and_quantizers(self, layer):
-        return [(getattr(layer, name), LastValueQuantizer(num_bits=8, per_axis=False, symmetric=True,
-                                                          narrow_range=True))
-                for name in layer.kernel_names]
+        return [(layer.kernel, LastValueQuantizer(num_bits=8, per_axis=True, symmetric=True, narrow_range=True))]
 
     def set_quantize_weights(self, layer, quantize_weights):
-        for name, value in zip(layer.kernel_names, quantize_weights):
-            setattr(layer, name, value)
+        layer.kernel = quantize_weights[0]
+
+    def get_output_quantizers(self, layer):
+        return []
+
+
+class DepthwiseWeightsQuantizer(LastValueQuantizer):
+    """A depthwise kernel fake-quantized per output channel, as the converter quantizes it.
+
+    tfmot's default depthwise quantizer takes its per-axis ranges on the
+    kernel's last axis, the depth multiplier (1), so it fake-quantizes the
+    whole kernel with one range (tensorflow/model-optimization#808), while
+    the converter quantizes a DEPTHWISE_CONV_2D kernel per output channel.
+    The fine-tune would then learn to correct an error that the deployed
+    model does not have: with a BN rewritten as a 1x1 depthwise convolution,
+    whose per-channel scales span orders of magnitude, that error is large.
+    Output channel c * multiplier + m is kernel[..., c, m], as in the
+    converter's layout.
+    """
+
+    def __init__(self):
+        super().__init__(num_bits=8, per_axis=True, symmetric=True, narrow_range=True)
+
+    def build(self, tensor_shape, name, layer):
+        channels = int(tensor_shape[-2]) * int(tensor_shape[-1])
+        return {f"{end}_var": layer.add_weight(f"{name}_{end}", shape=(channels,), trainable=False,
+                                               initializer=tf_keras.initializers.Constant(bound))
+                for end, bound in (("min", -6.0), ("max", 6.0))}
+
+    def __call__(self, inputs, training, weights, **kwargs):
+        flat = tf.reshape(inputs, [*inputs.shape[:-2], 1, -1])  # (kh, kw, 1, channels x multiplier)
+        return tf.reshape(super().__call__(flat, training, weights, **kwargs), tf.shape(inputs))
+
+
+class QuantizeRegistry(quantize.default_8bit.Default8BitQuantizeRegistry):
+    """tfmot's default 8-bit registry, with depthwise kernels per output channel (`DepthwiseWeightsQuantizer`)."""
+
+    def get_quantize_config(self, layer):
+        config = super().get_quantize_config(layer)
+        if isinstance(layer, tf_keras.layers.DepthwiseConv2D):
+            config.weight_quantizer = DepthwiseWeightsQuantizer()
+        return config
+
+
+class QuantizeScheme(quantize.default_8bit.Default8BitQuantizeScheme):
+    """tfmot's default 8-bit scheme with `QuantizeRegistry`."""
+
+    def get_quantize_registry(self):
+        return QuantizeRegistry()
 
 
 SCALE_PRESERVING = (legacy.DepthToSpace, tf_keras.layers.AveragePooling2D, tf_keras.layers.UpSampling2D)
@@ -117,7 +171,7 @@ def quantize_configs() -> dict:
     """Custom objects for `quantize_scope`: the configs and the BANet layers."""
     return {**legacy.CUSTOM_LAYERS, "OutputQuantizeConfig": OutputQuantizeConfig,
             "NoQuantizeConfig": NoQuantizeConfig,
-            "DirectionalAttentionQuantizeConfig": DirectionalAttentionQuantizeConfig}
+            "WeightsOnlyQuantizeConfig": WeightsOnlyQuantizeConfig}
 
 
 def _config_for(layer, float_layers=None):
@@ -129,14 +183,24 @@ def _config_for(layer, float_layers=None):
     where such a layer feeds a quantized one, its output is fake-quantized,
     as the int8 model quantizes it there.
     """
+    def is_float(name):
+        return bool(float_layers and re.fullmatch(float_layers, name)) or name in FLOAT_LAYERS
+
+    consumers = [node.outbound_layer for node in layer._outbound_nodes]
+    feeds_int8 = any(not is_float(c.name) for c in consumers)
     if float_layers and re.fullmatch(float_layers, layer.name):
-        consumers = [node.outbound_layer for node in layer._outbound_nodes]
-        feeds_int8 = any(not (re.fullmatch(float_layers, c.name) or c.name in FLOAT_LAYERS) for c in consumers)
         return OutputQuantizeConfig() if feeds_int8 else NoQuantizeConfig()
+    if float_layers and consumers and not feeds_int8 and isinstance(layer, tf_keras.layers.Conv2D) \
+            and not isinstance(layer, tf_keras.layers.DepthwiseConv2D):
+        return WeightsOnlyQuantizeConfig()
     if layer.name in FLOAT_LAYERS or isinstance(layer, SCALE_PRESERVING):
         return NoQuantizeConfig()
     if isinstance(layer, legacy.DirectionalAttention):
-        return DirectionalAttentionQuantizeConfig()
+        # Kernels without fake-quantization: the converter then folds the n kernels into the constant
+        # block kernels of the fast form and quantizes those per output channel, as for post-training
+        # int8. Fake-quantized, each kernel would be an int8 tensor of its own scale, assembled at run
+        # time by concatenations that requantize (and clip) all of them to one scale.
+        return OutputQuantizeConfig()
     if isinstance(layer, legacy.MapAddition):  # as tfmot quantizes Add
         return OutputQuantizeConfig()
     return None
@@ -160,7 +224,7 @@ def quantize_model(tk_model: tf_keras.Model, float_layers: str | None = None) ->
     with quantize.quantize_scope(quantize_configs()):
         annotated = tf_keras.models.clone_model(tk_model, clone_function=annotate)
         annotated.set_weights(tk_model.get_weights())
-        return quantize.quantize_apply(annotated)
+        return quantize.quantize_apply(annotated, scheme=QuantizeScheme())
 
 
 def _activation_range_variables(qat_model) -> dict[str, list]:
@@ -220,7 +284,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
 
 def convert_qat(qat_model, input_size) -> bytes:
     """The fine-tuned model as an int8 `.tflite`: uint8 RGB in, float32 metres out, builtin ops only."""
-    from banet_tf.deploy.export import ExportError, check_deployable
+    from banet_tf.deploy.export import ExportError, check_deployable, dynamic_range_convolutions
 
     h, w = input_size
     function = tf.function(lambda images: qat_model(images, training=False))
@@ -234,7 +298,9 @@ def convert_qat(qat_model, input_size) -> bytes:
         content = converter.convert()
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
-    return check_deployable(content, "qat_int8")
+    # The convolutions whose output stays float (`WeightsOnlyQuantizeConfig`, the float layers) get
+    # int8 kernels, as in the post-training int8 model; a fake-quantized kernel is already on that grid.
+    return check_deployable(dynamic_range_convolutions(content), "qat_int8")
 
 
 def distillation_loss(depth, teacher_depth):

@@ -1,0 +1,107 @@
+"""QAT's fake-quantized graph is the graph the converter writes, so that fine-tuning corrects the deployed error.
+
+tfmot turns `tf.keras` into tf_keras for its whole process, so the check
+runs in a process of its own (`CHECK` below), on a small BANet-Full whose D2S
+map stacks are kept float, as the int8 export's float-layer selection keeps
+them on most trained models.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+CHECK = r"""
+import json, os, re, sys
+os.environ["TF_USE_LEGACY_KERAS"] = "1"
+import numpy as np, tensorflow as tf, tf_keras
+from ai_edge_litert.interpreter import Interpreter
+from banet_tf.deploy import legacy, qat
+from banet_tf.deploy.export import FLOAT_CANDIDATES
+from banet_tf.models.estimator import build_banet
+
+stacks = dict(FLOAT_CANDIDATES)["D2S map stacks"]
+model = build_banet("full", "mobilenet_v2", (64, 96), max_depth=80.0)
+tk_model = legacy.to_tf_keras(model, affine=True)
+rng = np.random.default_rng(0)
+images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(4)]
+qat_model = qat.quantize_model(tk_model, stacks)
+qat.initialise_ranges(tk_model, qat_model, images)
+qat_model(images[0], training=True)  # the weights' fake-quant ranges are set by a training step
+depthwise = {}
+for layer in qat_model.layers:
+    inner = getattr(layer, "layer", None)
+    if isinstance(inner, tf_keras.layers.DepthwiseConv2D):
+        ranges = [v for v in layer.weights if v.name.split("/")[-1].startswith("depthwise_kernel_min")]
+        if ranges:  # none for a layer kept float
+            depthwise[inner.name] = [int(ranges[0].shape[0]), int(np.prod(inner.depthwise_kernel.shape[2:]))]
+content = qat.convert_qat(qat_model, (64, 96))
+interpreter = Interpreter(model_content=content)
+interpreter.allocate_tensors()
+tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+ops = interpreter._get_ops_details()
+produced = {i for op in ops for i in op["outputs"]}
+attention_filters, stack_concatenations = [], []
+for op in ops:
+    out = tensors[op["outputs"][0]]
+    name = out["name"].split(";")[0]
+    if op["op_name"] == "CONV_2D" and re.search(r"/quant_(forward|backward)_attention/", out["name"]):
+        attention_filters.append(op["inputs"][1] not in produced)
+    if op["op_name"] == "CONCATENATION" and re.search(r"/quant_d2s_[a-z]+_local_planes/", name):
+        stack_concatenations.append(out["dtype"].__name__)
+inp = interpreter.get_input_details()[0]
+ratios = []
+for x in images:
+    interpreter.set_tensor(inp["index"], np.clip(np.round(x), 0, 255).astype(np.uint8))
+    interpreter.invoke()
+    deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).reshape(-1)
+    simulated = qat_model(x, training=False).numpy().reshape(-1)
+    ratios.append(np.log(deployed / simulated))
+ratios = np.concatenate(ratios)
+print(json.dumps({"depthwise": depthwise, "attention_filters_constant": attention_filters,
+                  "stack_concatenations": stack_concatenations,
+                  "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
+                  "bias": float(np.mean(ratios))}))
+"""
+
+
+@pytest.fixture(scope="module")
+def fidelity():
+    result = subprocess.run([sys.executable, "-c", CHECK], capture_output=True, text=True, timeout=900, cwd=ROOT,
+                            env={**os.environ, "PYTHONPATH": ROOT})
+    assert result.returncode == 0, result.stderr[-3000:]
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_depthwise_kernels_are_fake_quantized_per_output_channel(fidelity):
+    # tfmot's own depthwise quantizer has one range (the depth multiplier axis); the converter one per channel.
+    assert fidelity["depthwise"], "no depthwise convolution found"
+    for name, (ranges, channels) in fidelity["depthwise"].items():
+        assert ranges == channels > 1, name
+
+
+@pytest.mark.slow
+def test_attention_kernels_are_folded_constants_in_the_qat_model(fidelity):
+    # Fake-quantized one by one, the kernels were int8 tensors assembled at run time by requantizing
+    # concatenations, an error (and work) that the fake-quantized graph does not have.
+    assert fidelity["attention_filters_constant"] and all(fidelity["attention_filters_constant"])
+
+
+@pytest.mark.slow
+def test_float_map_stacks_stay_float_in_the_qat_model(fidelity):
+    # With the stage convolutions' outputs fake-quantized, the converter carried their scales through
+    # depth-to-space and quantized the concatenation at stage 1's scale, clipping the coarse stages.
+    assert fidelity["stack_concatenations"] == ["float32"] * 3
+
+
+@pytest.mark.slow
+def test_the_converted_qat_model_computes_its_fake_quantized_graph(fidelity):
+    # The two differ by the rounding of int8 kernels against fake quantization, never by a systematic
+    # scale: a clipped concatenation showed as a bias of about 1 % in the depth.
+    assert fidelity["median_relative_difference"] < 0.01, fidelity
+    assert abs(fidelity["bias"]) < 0.002, fidelity
