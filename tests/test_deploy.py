@@ -150,6 +150,10 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
                 float_island and float_island.search(source["name"])), source["name"]
     assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
+    # The fine-tune stays only if it brought the model closer to the float model on held-out images.
+    difference = qat["difference_from_float"]
+    assert 0 < difference["before"] < 0.5 and 0 < difference["after"] < 0.5
+    assert qat["fine_tune_kept"] == (difference["after"] <= difference["before"])
     # Distillation by default: the loss is the relative difference from the float model, which starts small.
     assert qat["target"] == "float" and 0 <= qat["losses"][0] < 0.5
     # The tf_keras rebuild computes the Keras 3 model's function (float32 rounding apart).

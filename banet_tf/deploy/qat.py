@@ -246,7 +246,7 @@ def _activation_range_variables(qat_model) -> dict[str, list]:
 
 
 def initialise_ranges(tk_model, qat_model, images) -> int:
-    """Sets each activation fake-quantizer's range to the float model's observed range on `images`.
+    """Sets each activation fake-quantizer's range to the float model's observed range on `images`, and the kernels'.
 
     tfmot starts every range at [-6, 6] and moves it by a 0.999 moving average,
     so a short fine-tune would keep ranges far from the real ones (the depth
@@ -275,10 +275,18 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
         raise ValueError("no calibration images to initialise the quantization ranges")
     bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0))))
     bounds["__input__"] = (0.0, 255.0)
-    for name, pair in variables.items():
-        lo, hi = bounds[name]
-        for variable in pair:
-            variable.assign(tf.fill(variable.shape, lo if variable.name.split(":")[0].endswith("_min") else hi))
+
+    def assign():
+        for name, pair in variables.items():
+            lo, hi = bounds[name]
+            for variable in pair:
+                variable.assign(tf.fill(variable.shape, lo if variable.name.split(":")[0].endswith("_min") else hi))
+
+    assign()
+    # The kernels' ranges (tfmot's last-value quantizers, [-6, 6] until then) are set by a training-mode
+    # call; it also moves the activation ranges by 0.1 % of a batch's range, which the second assign undoes.
+    qat_model(tf.constant(images[0]), training=True)
+    assign()
     return len(variables)
 
 
@@ -307,6 +315,14 @@ def distillation_loss(depth, teacher_depth):
     """Mean |ln depth - ln teacher depth| over every pixel: the relative difference from the float model."""
     floor = 1e-3  # metres; a sigmoid output is never exactly 0, but its float32 log may be far below this
     return tf.reduce_mean(tf.abs(tf.math.log(tf.maximum(depth, floor)) - tf.math.log(tf.maximum(teacher_depth, floor))))
+
+
+def difference_from_float(qat_model, teacher, images) -> float:
+    """Median relative difference of the fake-quantized model's depth from the float model's on `images`."""
+    from banet_tf.deploy.export import relative_difference
+
+    return relative_difference([qat_model(tf.constant(x), training=False).numpy() for x in images],
+                               [teacher(tf.constant(x), training=False).numpy() for x in images])
 
 
 def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
@@ -361,8 +377,11 @@ def parse_args(argv=None):
                              "post-training int8 export's float-layer selection did (default: the float tail only)")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
+    parser.add_argument("--held-out-samples", type=int, default=16,
+                        help="training images after the calibration ones on which the fine-tuned model is compared "
+                             "with the calibrated one, against the float model; the closer is converted (default 16)")
     args = parser.parse_args(argv)
-    for name in ("steps", "batch_size", "calibration_samples"):
+    for name in ("steps", "batch_size", "calibration_samples", "held_out_samples"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not args.learning_rate > 0:
@@ -403,6 +422,13 @@ def main(argv=None) -> int:
     count = initialise_ranges(tk_model, qat_model, calibration)
     print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
     dataset = build_dataset(index, data, "train", args.batch_size, repeat=None)
+    # The fine-tune stays only if it brings the model closer to the float model, on images it did not
+    # fit to (the calibration images come first in the training split, the held-out ones after them).
+    held_out = [np.asarray(b["image"], np.float32) for b in build_dataset(
+        index.head(args.calibration_samples + args.held_out_samples), data, "calibration", 1)][
+        args.calibration_samples:] or calibration
+    start_weights = qat_model.get_weights()
+    before = difference_from_float(qat_model, tk_model, held_out)
     start = time.perf_counter()
     try:
         losses = fine_tune(qat_model, dataset, get_loss(args.loss, args.variance_focus), args.steps,
@@ -411,6 +437,13 @@ def main(argv=None) -> int:
         print(f"error: {error}; nothing written", file=sys.stderr)
         return 3
     train_s = time.perf_counter() - start
+    after = difference_from_float(qat_model, tk_model, held_out)
+    kept = after <= before
+    if not kept:
+        qat_model.set_weights(start_weights)
+    print(f"median relative difference from the float model on {len(held_out)} held-out images: "
+          f"{100 * before:.2f} % before the fine-tune, {100 * after:.2f} % after; "
+          f"{'the fine-tuned' if kept else 'the calibrated (not fine-tuned)'} model is converted", flush=True)
     print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
     try:
         content = convert_qat(qat_model, input_size)
@@ -424,7 +457,10 @@ def main(argv=None) -> int:
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
                                         "target": args.target, "float_layers": args.float_layers,
                                         "keras3_tf_keras_max_diff_m": gap, "losses": losses,
-                                        "train_s": round(train_s, 1), "ranges_initialised": count})
+                                        "train_s": round(train_s, 1), "ranges_initialised": count,
+                                        "held_out_images": len(held_out),
+                                        "difference_from_float": {"before": before, "after": after},
+                                        "fine_tune_kept": kept})
     return 0
 
 
