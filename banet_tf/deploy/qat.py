@@ -422,8 +422,8 @@ def main(argv=None) -> int:
     count = initialise_ranges(tk_model, qat_model, calibration)
     print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
     dataset = build_dataset(index, data, "train", args.batch_size, repeat=None)
-    # The fine-tune stays only if it brings the model closer to the float model, on images it did not
-    # fit to (the calibration images come first in the training split, the held-out ones after them).
+    # The fine-tune stays only if it brings the model closer to the float model, on images other than
+    # those that set the ranges (the calibration images come first in the training split, these next).
     held_out = [np.asarray(b["image"], np.float32) for b in build_dataset(
         index.head(args.calibration_samples + args.held_out_samples), data, "calibration", 1)][
         args.calibration_samples:] or calibration
