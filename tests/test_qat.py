@@ -30,8 +30,7 @@ tk_model = legacy.to_tf_keras(model, affine=True)
 rng = np.random.default_rng(0)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(4)]
 qat_model = qat.quantize_model(tk_model, stacks)
-qat.initialise_ranges(tk_model, qat_model, images)
-qat_model(images[0], training=True)  # the weights' fake-quant ranges are set by a training step
+qat.initialise_ranges(tk_model, qat_model, images)  # the activations' ranges and the kernels'
 depthwise = {}
 for layer in qat_model.layers:
     inner = getattr(layer, "layer", None)

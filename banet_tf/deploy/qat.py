@@ -441,7 +441,8 @@ def main(argv=None) -> int:
     kept = after <= before
     if not kept:
         qat_model.set_weights(start_weights)
-    print(f"median relative difference from the float model on {len(held_out)} held-out images: "
+    which = "held-out" if held_out is not calibration else "calibration (the split has no others)"
+    print(f"median relative difference from the float model on {len(held_out)} {which} images: "
           f"{100 * before:.2f} % before the fine-tune, {100 * after:.2f} % after; "
           f"{'the fine-tuned' if kept else 'the calibrated (not fine-tuned)'} model is converted", flush=True)
     print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
