@@ -4,7 +4,12 @@ The public API is imported lazily, so that the TensorFlow-free parts of the
 package (the LiteRT runtime) can be used on a device without TensorFlow.
 """
 
+from banet_tf import quiet
+
 __version__ = "0.1.0"
+
+# TensorFlow's C++ start-up lines are kept off the terminal (BANET_VERBOSE=1 shows them).
+quiet.install()
 
 _EXPORTS = {
     "build_banet": "banet_tf.models.estimator",

@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+from banet_tf.errors import ConfigError
+
 VARIANTS = ("full", "vanilla", "forward", "backward", "markov", "local")
 BACKBONES = (
     "densenet161",
@@ -35,7 +37,7 @@ def parse_input_size(value: Any) -> tuple[int, int]:
         try:
             value = tuple(int(p) for p in parts)
         except ValueError:
-            raise ValueError(
+            raise ConfigError(
                 f"input_size must look like 'HxW', e.g. '192x608'. Received: input_size={value!r}"
             ) from None
     if (
@@ -43,7 +45,7 @@ def parse_input_size(value: Any) -> tuple[int, int]:
         or len(value) != 2
         or not all(isinstance(v, int) and not isinstance(v, bool) for v in value)
     ):
-        raise ValueError(
+        raise ConfigError(
             f"input_size must be two integers (height, width). Received: input_size={value!r}"
         )
     return (int(value[0]), int(value[1]))
@@ -56,7 +58,7 @@ def validate_input_size(input_size: Any) -> tuple[int, int]:
         bad = [
             f"{name} {v}" for name, v in (("height", h), ("width", w)) if v <= 0 or v % SIZE_MULTIPLE
         ]
-        raise ValueError(
+        raise ConfigError(
             f"input_size must be positive multiples of {SIZE_MULTIPLE}; "
             f"{' and '.join(bad)} {'is' if len(bad) == 1 else 'are'} not. "
             f"Received: input_size=({h}, {w}). Nearest valid size: "
@@ -86,11 +88,11 @@ class ModelConfig:
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown variant {self.variant!r}. Valid variants: {', '.join(VARIANTS)}."
             )
         if self.backbone not in BACKBONES:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown backbone {self.backbone!r}. Valid backbones: {', '.join(BACKBONES)}."
             )
         object.__setattr__(self, "input_size", validate_input_size(self.input_size))
@@ -100,12 +102,12 @@ class ModelConfig:
             or not self.max_depth_m > 0
             or self.max_depth_m == float("inf")
         ):
-            raise ValueError(
+            raise ConfigError(
                 f"max_depth must be a finite number > 0 (metres). Received: max_depth={self.max_depth_m!r}"
             )
         object.__setattr__(self, "max_depth_m", float(self.max_depth_m))
         if self.backbone_weights is not None and not isinstance(self.backbone_weights, str):
-            raise ValueError(
+            raise ConfigError(
                 "backbone_weights must be None, 'imagenet' or a path to a .weights.h5 file. "
                 f"Received: backbone_weights={self.backbone_weights!r}"
             )
@@ -116,11 +118,11 @@ class ModelConfig:
         return out
 
     @classmethod
-    def from_dict(cls, values: dict[str, Any]) -> "ModelConfig":
+    def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(values) - known)
         if unknown:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown model config field(s) {unknown}. Valid fields: {sorted(known)}."
             )
         values = dict(values)
@@ -186,24 +188,24 @@ class DataConfig:
 
     def __post_init__(self):
         if self.dataset not in DATASETS:
-            raise ValueError(f"Unknown dataset {self.dataset!r}. Valid datasets: {', '.join(DATASETS)}.")
+            raise ConfigError(f"Unknown dataset {self.dataset!r}. Valid datasets: {', '.join(DATASETS)}.")
         object.__setattr__(self, "input_size", validate_input_size(self.input_size))
         if self.crop_size is not None:
             crop = parse_input_size(self.crop_size)
             if min(crop) <= 0:
-                raise ValueError(f"crop_size must be positive. Received: crop_size={self.crop_size!r}")
+                raise ConfigError(f"crop_size must be positive. Received: crop_size={self.crop_size!r}")
             object.__setattr__(self, "crop_size", crop)
         if not isinstance(self.downsample, int) or self.downsample < 1:
-            raise ValueError(f"downsample must be an int >= 1. Received: downsample={self.downsample!r}")
+            raise ConfigError(f"downsample must be an int >= 1. Received: downsample={self.downsample!r}")
         if not self.max_depth_m > 0:
-            raise ValueError(f"max_depth_m must be > 0. Received: max_depth_m={self.max_depth_m!r}")
+            raise ConfigError(f"max_depth_m must be > 0. Received: max_depth_m={self.max_depth_m!r}")
         for name in ("brightness", "contrast", "saturation"):
             if not 0 <= getattr(self, name) < 1:
-                raise ValueError(f"{name} must be in [0, 1). Received: {name}={getattr(self, name)!r}")
+                raise ConfigError(f"{name} must be in [0, 1). Received: {name}={getattr(self, name)!r}")
         if not 0 <= self.hue <= 0.5:
-            raise ValueError(f"hue must be in [0, 0.5]. Received: hue={self.hue!r}")
+            raise ConfigError(f"hue must be in [0, 0.5]. Received: hue={self.hue!r}")
         if self.validation not in ("full", "headers"):
-            raise ValueError(f"validation must be 'full' or 'headers'. Received: validation={self.validation!r}")
+            raise ConfigError(f"validation must be 'full' or 'headers'. Received: validation={self.validation!r}")
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -279,32 +281,33 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.batchnorm_momentum is not None and not 0 <= self.batchnorm_momentum < 1:
-            raise ValueError(
-                f"batchnorm_momentum must be None or in [0, 1). Received: batchnorm_momentum={self.batchnorm_momentum!r}")
+            raise ConfigError(
+                "batchnorm_momentum must be None or in [0, 1). "
+                f"Received: batchnorm_momentum={self.batchnorm_momentum!r}")
         positive = ("epochs", "batch_size", "eval_batch_size", "plateau_patience", "keep_checkpoints")
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1. Received: {name}={value!r}")
+                raise ConfigError(f"{name} must be an int >= 1. Received: {name}={value!r}")
         for name in ("steps_per_epoch", "max_val_samples"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be None or an int >= 1. Received: {name}={value!r}")
+                raise ConfigError(f"{name} must be None or an int >= 1. Received: {name}={value!r}")
         if not self.learning_rate > 0 or not 0 < self.min_learning_rate <= self.learning_rate:
-            raise ValueError(
+            raise ConfigError(
                 "learning rates must satisfy 0 < min_learning_rate <= learning_rate. Received: "
                 f"learning_rate={self.learning_rate!r}, min_learning_rate={self.min_learning_rate!r}")
         if not 0 < self.plateau_factor < 1:
-            raise ValueError(f"plateau_factor must be in (0, 1). Received: plateau_factor={self.plateau_factor!r}")
+            raise ConfigError(f"plateau_factor must be in (0, 1). Received: plateau_factor={self.plateau_factor!r}")
         if self.loss not in ("silog", "l1"):
-            raise ValueError(f"Unknown loss {self.loss!r}. Valid losses: silog, l1.")
+            raise ConfigError(f"Unknown loss {self.loss!r}. Valid losses: silog, l1.")
         if self.mixed_precision not in MIXED_PRECISION:
-            raise ValueError(
+            raise ConfigError(
                 f"Unknown mixed_precision {self.mixed_precision!r}. Valid values: {', '.join(MIXED_PRECISION)}.")
         if self.strategy not in STRATEGIES:
-            raise ValueError(f"Unknown strategy {self.strategy!r}. Valid strategies: {', '.join(STRATEGIES)}.")
+            raise ConfigError(f"Unknown strategy {self.strategy!r}. Valid strategies: {', '.join(STRATEGIES)}.")
         if self.checkpoint_every_steps < 0:
-            raise ValueError(f"checkpoint_every_steps must be >= 0. Received: {self.checkpoint_every_steps!r}")
+            raise ConfigError(f"checkpoint_every_steps must be >= 0. Received: {self.checkpoint_every_steps!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -315,7 +318,7 @@ def from_dict(cls, values: dict[str, Any]):
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - known)
     if unknown:
-        raise ValueError(f"Unknown {cls.__name__} field(s) {unknown}. Valid fields: {sorted(known)}.")
+        raise ConfigError(f"Unknown {cls.__name__} field(s) {unknown}. Valid fields: {sorted(known)}.")
     values = dict(values)
     for key in ("input_size", "crop_size"):
         if values.get(key) is not None and key in known:

@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from banet_tf import fileio
+from banet_tf import errors, fileio
 from banet_tf.config import BACKBONES, VARIANTS, ModelConfig, parse_input_size
 from banet_tf.runtime import imaging
 
@@ -79,7 +79,7 @@ def run(args) -> dict:
     from banet_tf.summary import summarize
 
     if args.model and not os.path.isfile(args.model):
-        raise FileNotFoundError(f"Model file not found: {args.model}")
+        raise errors.MissingFileError(f"Model file not found: {args.model}")
     if args.image:
         rgb = imaging.read_rgb(args.image)
         image_name = args.image
@@ -149,4 +149,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(errors.run(main))

@@ -275,7 +275,7 @@ def assemble_attention_kernel(kernels, ranges, dtype="float32", maps=None):
     """
     m = len(ranges) if maps is None else maps
     columns = []
-    for kernel, (lo, hi) in zip(kernels, ranges):
+    for kernel, (lo, hi) in zip(kernels, ranges, strict=True):
         kernel = tf.cast(kernel, dtype)
         columns.append(tf.pad(kernel, [[0, 0], [0, 0], [lo, m - hi], [0, 0]]) if (lo, hi) != (0, m) else kernel)
     return tf.concat(columns, axis=3)
@@ -299,7 +299,7 @@ def _block_channel(row: int, column: int, rows: int) -> int:
     return (column // rows) * rows * rows + row * rows + column % rows
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def space_to_depth_kernel_index(k: int, n_in: int, n_out: int, block) -> np.ndarray:
     """Where each tap of a kernel on `to_blocks` blocks comes from in a flat `(k, k, n_in, n_out)` one.
 
@@ -538,7 +538,7 @@ def windowed_convolution(maps, kernels, bias, ranges, block=ATTENTION_BLOCK):
     width, starts = attention_windows(ranges, n)
     kernel = tf.concat([planes_block_kernel(tf.pad(kernel, [[0, 0], [0, 0], [lo - start, start + width - hi], [0, 0]]),
                                             block)
-                        for kernel, (lo, hi), start in zip(kernels, ranges, starts)], axis=3)
+                        for kernel, (lo, hi), start in zip(kernels, ranges, starts, strict=True)], axis=3)
     planes = to_planes(maps)
     windows = [start + j for start in starts for j in range(width)]
     if windows != list(range(n)):
@@ -548,7 +548,9 @@ def windowed_convolution(maps, kernels, bias, ranges, block=ATTENTION_BLOCK):
 
 
 def split_convolution(maps, kernels, bias, ranges, parts, block=ATTENTION_BLOCK):
-    """n convolutions on the n stacked maps (B, H, W, n) as one dense convolution per part of the outputs (`attention_parts`).
+    """n convolutions on the n stacked maps (B, H, W, n) as one dense convolution per part of the outputs.
+
+    The parts are `attention_parts`.
 
     Part `[t0, t1)` convolves the planes (`to_planes`) of the maps its
     outputs see, a contiguous slice, on blocks (`planes_to_blocks`); the

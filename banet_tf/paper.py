@@ -47,7 +47,7 @@ def _rows(text: str) -> dict[str, dict[str, float]]:
     for line in text.strip().splitlines():
         variant, *values = line.split()
         assert len(values) == len(_COLUMNS), line
-        rows[variant] = dict(zip(_COLUMNS, map(float, values)))
+        rows[variant] = dict(zip(_COLUMNS, map(float, values), strict=True))
     return rows
 
 
@@ -63,7 +63,8 @@ markov   35.64 31 18.62 21.78 32.58 1.44 1.61 173.58 48.99 72.28 82.29
 local    35.08 32 18.83 23.65 33.49 1.43 1.59 172.11 49.71 71.18 82.88
 full     35.64 33 18.43 26.49 34.99 1.45 1.61 177.22 48.48 70.66 82.26
 """)),
-        PaperTable("diode_outdoor", "Table II: DIODE Outdoor val", "diode", "outdoor", "val", (384, 512), 300.0, _rows("""
+        PaperTable("diode_outdoor", "Table II: DIODE Outdoor val", "diode", "outdoor", "val", (384, 512), 300.0,
+                   _rows("""
 vanilla  28.73 21 37.38 217.52 39.53 4.19 6.93 92.85 58.95 81.42 90.09
 forward  32.58 28 37.59 202.70 38.80 4.25 7.00 93.40 58.46 80.81 89.72
 backward 32.58 28 36.89 215.27 39.15 4.21 6.86 92.44 57.89 81.34 90.37

@@ -18,6 +18,7 @@ import sys
 import keras
 
 from banet_tf.config import BACKBONES, VARIANTS, ModelConfig, parse_input_size
+from banet_tf.errors import run
 from banet_tf.layers import DirectionalAttention
 from banet_tf.models.backbones import BACKBONE_NAME
 
@@ -148,4 +149,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

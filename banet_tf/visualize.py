@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
+from banet_tf.errors import run
 from banet_tf.runtime import imaging
 
 MIDDLEBURY = "middlebury"
@@ -175,4 +176,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

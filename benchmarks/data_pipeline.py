@@ -27,6 +27,7 @@ from banet_tf import fileio  # noqa: E402
 from banet_tf.config import DataConfig  # noqa: E402
 from banet_tf.data.registry import index_dataset  # noqa: E402
 from banet_tf.data.sample import write_kitti_sample  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
 
 
 def naive_loop(index, config: DataConfig, rng: np.random.Generator) -> int:
@@ -108,4 +109,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -10,8 +10,9 @@ other formats, int8 with its float-layer selection, the parity report) and
 runs the int8 model on the Middlebury photo, as the README's main command
 does after training. The table has, per seed: the Keras model's AbsRel on
 the val split, the int8 (and QAT int8) deltas against it, the median
-relative difference of the int8 depth from the float32 depth on the
-Middlebury photo, the latency cost of what stays float against the all-int8
+relative difference of the int8 (and QAT int8) depth from the float32
+depth, pixel by pixel, on the val split and on the Middlebury photo, the
+latency cost of what stays float against the all-int8
 model of the same network, what stays float, and the pipeline's exit
 status. It is printed with the goal line, and written to
 `<runs>/int8_parity.json` and `.md`. A benchmark, not a test: CI does not
@@ -30,6 +31,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from banet_tf import fileio  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
 
 GOALS = {"ptq_absrel": 0.5, "ptq_d25": 1.0, "ptq_silog": 0.5, "qat_absrel": 0.3, "middlebury_pct": 2.0,
          "latency_cost": 0.10}
@@ -65,6 +67,7 @@ def seed_row(seed: int, runs: str, qat: bool) -> dict:
             delta = rows[label]["delta"][split]
             row[label] = {"absrel": delta["absrel"], "d25": delta["d25"], "silog": delta["silog"],
                           "middlebury_vs_float32_pct": rows[label]["middlebury_vs_float32"],
+                          "split_vs_float32_pct": rows[label]["split_vs_float32"],
                           "latency_ms": rows[label]["latency_ms"]}
     selection = parity.get("int8_float_layers") or {}
     kept = [step for step in selection.get("selection", []) if step["kept"]]
@@ -82,26 +85,31 @@ def meets(row: dict) -> dict:
               "latency": row["latency_cost"] <= GOALS["latency_cost"], "pipeline": row["pipeline_exit"] == 0}
     if "qat_int8" in row:
         qat = row["qat_int8"]
-        result["qat"] = abs(qat["absrel"]) <= GOALS["qat_absrel"] and abs(qat["absrel"]) <= abs(int8["absrel"])
+        # "At least as close to float as PTQ": pixel by pixel on the val split, where a mean scale that happens
+        # to move AbsRel towards the ground truth does not count as closeness.
+        result["qat"] = abs(qat["absrel"]) <= GOALS["qat_absrel"] and \
+            qat["split_vs_float32_pct"] <= int8["split_vs_float32_pct"]
     return result
 
 
 def markdown(rows: list[dict]) -> str:
     qat = any("qat_int8" in row for row in rows)
-    header = ["seed", "val AbsRel (Keras)", "int8 delta AbsRel", "delta d25", "delta SILog",
+    header = ["seed", "val AbsRel (Keras)", "int8 delta AbsRel", "delta d25", "delta SILog", "val vs float32",
               "Middlebury vs float32", "float beyond the tail", "latency vs all-int8"]
     if qat:
-        header += ["QAT delta AbsRel", "QAT delta d25", "QAT delta SILog"]
+        header += ["QAT delta AbsRel", "QAT delta d25", "QAT delta SILog", "QAT val vs float32"]
     header += ["pipeline exit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
         int8 = row["int8"]
         cells = [str(row["seed"]), f"{row['keras_absrel']:.2f}", f"{int8['absrel']:+.2f}", f"{int8['d25']:+.2f}",
-                 f"{int8['silog']:+.2f}", f"{int8['middlebury_vs_float32_pct']:.2f} %",
+                 f"{int8['silog']:+.2f}", f"{int8['split_vs_float32_pct']:.2f} %",
+                 f"{int8['middlebury_vs_float32_pct']:.2f} %",
                  ", ".join(row["float_groups"]) or "-", f"{100 * row['latency_cost']:+.1f} %"]
         if qat:
             q = row.get("qat_int8")
-            cells += [f"{q['absrel']:+.2f}", f"{q['d25']:+.2f}", f"{q['silog']:+.2f}"] if q else ["-"] * 3
+            cells += [f"{q['absrel']:+.2f}", f"{q['d25']:+.2f}", f"{q['silog']:+.2f}",
+                      f"{q['split_vs_float32_pct']:.2f} %"] if q else ["-"] * 4
         cells.append(str(row["pipeline_exit"]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -127,7 +135,8 @@ def main(argv=None) -> int:
                      for goal, missed in verdict.items())
     print("\n" + table)
     print(f"goals (PTQ |dAbsRel| <= {GOALS['ptq_absrel']}, |d d25| <= {GOALS['ptq_d25']}, "
-          f"dSILog <= +{GOALS['ptq_silog']}; QAT |dAbsRel| <= {GOALS['qat_absrel']} and no worse than PTQ; "
+          f"dSILog <= +{GOALS['ptq_silog']}; QAT |dAbsRel| <= {GOALS['qat_absrel']} and no farther "
+          f"from float32 on val than PTQ; "
           f"Middlebury <= {GOALS['middlebury_pct']} %; float layers <= {100 * GOALS['latency_cost']:.0f} % latency; "
           f"pipeline exit 0): {line}")
     fileio.write_json(os.path.join(args.runs, "int8_parity.json"), {"goals": GOALS, "rows": rows, "verdict": verdict})
@@ -137,4 +146,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -16,7 +16,6 @@ A benchmark, not a test: nothing is asserted.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -29,6 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 
 from banet_tf import fileio  # noqa: E402
 from banet_tf.config import BACKBONES, VARIANTS, parse_input_size  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -183,4 +183,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

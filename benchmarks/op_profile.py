@@ -28,6 +28,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from banet_tf import fileio  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -138,4 +139,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -1,4 +1,7 @@
-"""Export a trained BANet run to SavedModel and TFLite, with a parity report: `python deploy/export_tflite.py --help`."""
+"""Export a trained BANet run to SavedModel and TFLite, with a parity report.
+
+    python deploy/export_tflite.py --help
+"""
 
 import os
 import sys
@@ -6,6 +9,7 @@ import sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from banet_tf.deploy.export_cli import main  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -38,7 +38,8 @@ def main():
     with open(out_json, "w") as f:
         json.dump({"losses": trainer.losses, "weights_checksum": digest,
                    "replicas": trainer.strategy.num_replicas_in_sync,
-                   "synchronized_bn": sum(bool(getattr(layer, "synchronized", False)) for layer in _layers(trainer.model))},
+                   "synchronized_bn": sum(bool(getattr(layer, "synchronized", False))
+                                          for layer in _layers(trainer.model))},
                   f)
 
 

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from banet_tf import BACKBONES, BackboneWeightsError, build_backbone, build_banet
-from banet_tf.models.backbones import STAGE_STRIDES, stage_channels
+from banet_tf.models.backbones import stage_channels
+from banet_tf.models.head import STAGE_STRIDES
 
 INPUT = (64, 96)
 EXPECTED_CHANNELS = {
@@ -79,7 +80,7 @@ def test_backbone_weights_file_round_trip(tmp_path, rng):
     model = build_banet("vanilla", backbone="mobilenet_v2", input_size=INPUT, backbone_weights=path)
     loaded = model.get_layer("backbone")
     images = rng.normal(size=(1, *INPUT, 3)).astype("float32")
-    for a, b in zip(source(images), loaded(images)):
+    for a, b in zip(source(images), loaded(images), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -93,6 +94,7 @@ def test_backbone_weights_file_errors_name_the_file(tmp_path):
         build_backbone("mobilenet_v2", INPUT, str(wrong_suffix))
     other = str(tmp_path / "resnet.weights.h5")
     build_backbone("resnet50", INPUT).save_weights(other)
-    with pytest.raises(BackboneWeightsError, match=r"Could not load backbone weights from .*resnet.weights.h5.* 'mobilenet_v2'"):
+    with pytest.raises(BackboneWeightsError,
+                       match=r"Could not load backbone weights from .*resnet.weights.h5.* 'mobilenet_v2'"):
         build_backbone("mobilenet_v2", INPUT, other)
     assert os.path.exists(other)

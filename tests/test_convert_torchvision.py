@@ -17,7 +17,7 @@ F = torch.nn.functional
 
 from banet_tf import build_banet  # noqa: E402
 from banet_tf.models.backbones import build_backbone  # noqa: E402
-from banet_tf.weights.convert_torchvision import CheckpointMismatchError, convert, main  # noqa: E402
+from banet_tf.weights.convert_torchvision import convert, main  # noqa: E402
 
 GROWTH, STEM, BLOCKS, BOTTLENECK = 48, 96, (6, 12, 36, 24), 4
 INPUT = (64, 96)
@@ -116,7 +116,7 @@ def test_converted_backbone_matches_torch_functional_stages(converted):
     model = build_banet("full", backbone="densenet161", input_size=INPUT, backbone_weights=out)
     stages = model.get_layer("backbone")(images)
     assert len(stages) == 5
-    for i, (got, want) in enumerate(zip(stages, expected), start=1):
+    for i, (got, want) in enumerate(zip(stages, expected, strict=True), start=1):
         got = np.asarray(got)
         assert got.shape == want.shape, f"s{i}"
         scale = max(1.0, float(np.abs(want).max()))
@@ -134,7 +134,7 @@ def test_both_key_spellings_convert_to_the_same_weights(tmp_path, converted):
     out = str(tmp_path / "current.weights.h5")
     assert main([checkpoint, "--out", out]) == 0
     a, b = build_backbone("densenet161", INPUT, published), build_backbone("densenet161", INPUT, out)
-    for x, y in zip(a.weights, b.weights):
+    for x, y in zip(a.weights, b.weights, strict=True):
         np.testing.assert_array_equal(x.numpy(), y.numpy())
 
 

@@ -4,13 +4,13 @@ import os
 import cv2
 import numpy as np
 import pytest
+from conftest import copy_tree
 
 from banet_tf.data import check
 from banet_tf.data.csv_dataset import index_csv
 from banet_tf.data.diode import index_diode
 from banet_tf.data.index import DatasetError, read_depth, read_mask
 from banet_tf.data.kitti import index_kitti
-from conftest import copy_tree
 
 
 def test_kitti_splits_match_what_was_written(kitti_root):
@@ -122,7 +122,8 @@ def test_missing_val_selection_ground_truth(kitti_root, tmp_path):
     root = copy_tree(kitti_root[0], tmp_path / "kitti")
     folder = root / "depth_selection/val_selection_cropped/groundtruth_depth"
     os.remove(folder / sorted(os.listdir(folder))[0])
-    with pytest.raises(DatasetError, match="no ground-truth counterpart: .*groundtruth_depth_0000000005_image_02.png is missing"):
+    with pytest.raises(DatasetError,
+                       match="no ground-truth counterpart: .*groundtruth_depth_0000000005_image_02.png is missing"):
         index_kitti(str(root), "val_selection")
 
 
@@ -211,7 +212,8 @@ def test_empty_or_wrong_roots(tmp_path):
 def test_csv_missing_columns_and_paths(tmp_path):
     row = _write_pair(tmp_path, "a")
     _write_csv(tmp_path / "train.csv", [row, ["a.png"]])
-    with pytest.raises(DatasetError, match=r"train.csv has rows without the columns image,depth\[,mask\]: row 3: 1 column"):
+    with pytest.raises(DatasetError,
+                       match=r"train.csv has rows without the columns image,depth\[,mask\]: row 3: 1 column"):
         index_csv(str(tmp_path), "train")
     _write_csv(tmp_path / "train.csv", [row, ["b.png", "b_depth.png"]], header=False)
     with pytest.raises(DatasetError, match=r"b.png: listed in .*train.csv row 2 but does not exist"):

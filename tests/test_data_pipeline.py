@@ -31,7 +31,8 @@ def test_kitti_train_batches(kitti_root):
     assert not batch["mask"][:, 176:].any() and not batch["image"][:, 176:].any() and not batch["depth"][:, 176:].any()
     assert batch["mask"][:, :176].mean() > 0.15
     valid = batch["mask"] > 0
-    assert np.all(batch["depth"][valid] > 0) and np.all(batch["depth"][valid] <= 80) and not batch["depth"][~valid].any()
+    assert np.all(batch["depth"][valid] > 0) and np.all(batch["depth"][valid] <= 80)
+    assert not batch["depth"][~valid].any()
 
 
 def test_half_sampling_never_averages_invalid_zeros(tmp_path):
@@ -127,10 +128,10 @@ def test_deterministic_by_seed(kitti_root):
     first = _batches(build_dataset(index, config, "train", batch_size=2))
     again = _batches(build_dataset(index, config, "train", batch_size=2))
     other = _batches(build_dataset(index, dataclasses.replace(config, seed=1), "train", batch_size=2))
-    for a, b in zip(first, again):
+    for a, b in zip(first, again, strict=True):
         assert list(a["name"]) == list(b["name"])
         np.testing.assert_array_equal(a["image"], b["image"])
-    assert any(not np.array_equal(a["image"], b["image"]) for a, b in zip(first, other))
+    assert any(not np.array_equal(a["image"], b["image"]) for a, b in zip(first, other, strict=True))
     # Each epoch is a new order and new augmentation.
     two = _batches(build_dataset(index, config, "train", batch_size=len(index), repeat=2))
     assert not np.array_equal(two[0]["image"], two[1]["image"])
@@ -200,7 +201,8 @@ def test_samples_too_large_for_the_input_fail_before_training(kitti_root, tmp_pa
     write_middlebury_sample(str(tmp_path))
     config = DataConfig(dataset="diode", data_root=str(tmp_path), split="val", input_size=(192, 352), crop_size=None)
     with pytest.raises(ValueError, match=r"00000_00000_indoors_000_000.png is 500x741: after half-sampling it is "
-                                         r"250x371, larger than input_size=\(192, 352\). Use input_size of at least \(256, 384\)"):
+                                         r"250x371, larger than input_size=\(192, 352\). "
+                                         r"Use input_size of at least \(256, 384\)"):
         build_dataset(index_dataset(config, progress=False), config, "eval")
     index, kitti = _kitti(kitti_root[0], "val_selection", crop_size=(360, 1216))
     with pytest.raises(ValueError, match=r"is 352x1216, smaller than crop_size=\(360, 1216\)"):

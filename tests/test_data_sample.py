@@ -25,12 +25,14 @@ def test_kitti_sample_layout(kitti_root):
     assert len(raw) == 12 and raw[0].endswith("0000000000.png") and raw[-1].endswith("0000000011.png")
     assert "2011_09_26/2011_09_26_drive_0001_sync/oxts/timestamps.txt" in files
     selection = [f for f in files if f.startswith("depth_selection/val_selection_cropped/")]
-    assert "depth_selection/val_selection_cropped/image/2011_09_26_drive_0002_sync_image_0000000005_image_02.png" in selection
+    assert ("depth_selection/val_selection_cropped/image/"
+            "2011_09_26_drive_0002_sync_image_0000000005_image_02.png") in selection
     assert ("depth_selection/val_selection_cropped/groundtruth_depth/"
             "2011_09_26_drive_0002_sync_groundtruth_depth_0000000005_image_02.png") in selection
     assert ("depth_selection/val_selection_cropped/velodyne_raw/"
             "2011_09_26_drive_0002_sync_velodyne_raw_0000000005_image_02.png") in selection
-    intrinsics = root / "depth_selection/val_selection_cropped/intrinsics/2011_09_26_drive_0002_sync_image_0000000005_image_02.txt"
+    intrinsics = (root / "depth_selection/val_selection_cropped/intrinsics"
+                  / "2011_09_26_drive_0002_sync_image_0000000005_image_02.txt")
     k = np.array(intrinsics.read_text().split(), float).reshape(3, 3)
     assert k[0, 0] == sample.KITTI_FX and k[2, 2] == 1
     assert "depth_selection/test_depth_prediction_anonymous/image/0000000000.png" in files

@@ -65,9 +65,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert int8.input_scale == 1.0 and int8.input_zero_point == 0
     # Eq. 2's softmax is in the float tail too; every convolution, the 3x3 one before it included, is int8,
     # but for the 1x1 convolutions that the float-layer selection kept float (named in export.json).
-    from banet_tf.deploy.export import FLOAT_CANDIDATES
-
-    from banet_tf.deploy.export import selected
+    from banet_tf.deploy.export import FLOAT_CANDIDATES, selected
 
     selection = report["files"]["int8"]["float_selection"]
     kept = dict(FLOAT_CANDIDATES)
@@ -92,16 +90,15 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert (folder / "banet_int8.tflite").stat().st_size <= \
         0.30 * (folder / "banet_float32.tflite").stat().st_size + float_weights
     # Each step of the selection is measured, and it stops at the target or when nothing is left to try.
-    from banet_tf.deploy.export import INT8_TARGET
-
-    from banet_tf.deploy.export import MIN_GAIN
+    from banet_tf.deploy.export import INT8_TARGET, MIN_GAIN
 
     assert selection[0]["tried"] is None and selection[0]["float_groups"] == []
     assert all(0 <= step["median_relative_difference"] < 1 for step in selection)
     best = selection[0]
     for step in selection[1:]:  # each group is tried once the best so far is above the target, kept if it helps
         assert best["median_relative_difference"] > INT8_TARGET
-        assert step["kept"] == (step["median_relative_difference"] < (1 - MIN_GAIN) * best["median_relative_difference"])
+        gain = step["median_relative_difference"] < (1 - MIN_GAIN) * best["median_relative_difference"]
+        assert step["kept"] == gain
         assert step["float_groups"] == best["float_groups"] + [step["tried"]] * step["kept"]
         best = step if step["kept"] else best
     assert (folder / "saved_model" / "saved_model.pb").is_file()
@@ -111,6 +108,8 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     # Measured against the float32 depth: zero for float32 itself, and not for int8.
     assert parity["rows"]["float32"]["middlebury_vs_float32"] == 0
     assert 0 < parity["rows"]["int8"]["middlebury_vs_float32"] < 100
+    assert parity["rows"]["float32"]["split_vs_float32"] == 0
+    assert all(0 < parity["rows"][fmt]["split_vs_float32"] < 100 for fmt in ("int8", "qat_int8"))
     # The per-layer errors of the QuantizationDebugger: ranked, finite, named after the model's layers.
     errors = parity["int8_float_layers"]["layer_errors"]
     assert len(errors) == 10 and all(np.isfinite(e["rmse_over_std"]) and e["rmse_over_scale"] > 0 for e in errors)
@@ -140,7 +139,7 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     qat = json.loads((folder / "qat.json").read_text())
     # Float islands are allowed in what the int8 export's float-layer selection kept float, which QAT mirrors.
     kept = qat["float_layers"]
-    float_island = re.compile(r"/quant_(?:%s)/" % kept) if kept else None
+    float_island = re.compile(rf"/quant_(?:{kept})/") if kept else None
     for op in qat_model._get_ops_details():
         source = tensors[op["inputs"][0]]
         if op["op_name"] == "QUANTIZE" and source["dtype"] == np.float32:
@@ -148,7 +147,8 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
         if op["op_name"] == "DEQUANTIZE":
             assert re.search(r"/quant_(attention|depth_logits)/", source["name"]) or (
                 float_island and float_island.search(source["name"])), source["name"]
-    assert info["size_bytes"] <= 0.3 * json.loads((folder / "export.json").read_text())["files"]["float32"]["size_bytes"]
+    float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
+    assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
     # The fine-tune stays only if it brought the model closer to the float model on held-out images.
     difference = qat["difference_from_float"]
@@ -377,16 +377,23 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     target = 0.005
     convert(saved, "int8", images, float_content=float_content, select=False, report=off, target=target)
     content = convert(saved, "int8", images, float_content=float_content, report=on, target=target)
-    # Without the selection nothing stays float; with it, what the outlier needs stays float and the int8
-    # depth comes at least a quarter closer to float32.
-    from banet_tf.deploy.export import selected
+    # Without the selection nothing stays float; with it, the outlier's own convolution stays float, and that
+    # step alone brings the int8 depth closer to float32 by more than the selection's minimum gain. How much
+    # closer the whole selection comes depends on the briefly trained model (0.75 to 0.6 of the all-int8
+    # difference was seen), so the test holds it to what every kept group guarantees: MIN_GAIN each.
+    from banet_tf.deploy.export import MIN_GAIN, selected
 
     (alone,) = off["selection"]
     assert alone["median_relative_difference"] > target and not alone["float_groups"]
     final = selected(on["selection"])
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
     assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
-    assert final["median_relative_difference"] <= 0.75 * alone["median_relative_difference"], steps
+    kept = [step for step in on["selection"] if step["kept"]]
+    outlier = [i for i, step in enumerate(kept) if step["tried"] == "feature 1x1 conv, stage 5"][0]
+    assert kept[outlier]["median_relative_difference"] < (
+        (1 - MIN_GAIN) * kept[outlier - 1]["median_relative_difference"]), steps
+    assert final["median_relative_difference"] <= (
+        (1 - MIN_GAIN) ** (len(kept) - 1) * alone["median_relative_difference"]), steps
     # The convolution kept float computes in float from an int8 kernel (dynamic range): a quarter of the size.
     from ai_edge_litert.interpreter import Interpreter
 

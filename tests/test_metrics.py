@@ -65,7 +65,8 @@ def test_tensorflow_matches_numpy_reference():
     rng = np.random.default_rng(1)
     gt = rng.uniform(0.5, 80, (3, 16, 20, 1)).astype(np.float32)
     gt[rng.random(gt.shape) < 0.6] = 0  # sparse, LiDAR-like
-    pred = np.clip(gt * rng.uniform(0.7, 1.4, gt.shape), 0, None).astype(np.float32) + rng.uniform(0, 3, gt.shape).astype(np.float32)
+    pred = (np.clip(gt * rng.uniform(0.7, 1.4, gt.shape), 0, None).astype(np.float32)
+            + rng.uniform(0, 3, gt.shape).astype(np.float32))
     mask = rng.random(gt.shape) < 0.9
     gt[2] = 0  # an image without ground truth
     values, has_pixels = depth_metrics_tf(pred, gt, mask)

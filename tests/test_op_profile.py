@@ -40,7 +40,7 @@ def test_every_operator_is_timed_alone_with_its_own_output(small_model):
     result = op_profile.profile(small_model, threads=1, runs=3)
     assert [r["op"] for r in result["rows"]] == [op["op_name"] for op in ops]
     assert [r["op"] for r in result["rows"]] == ["CONV_2D", "DEPTHWISE_CONV_2D", "CONV_2D", "ADD"]
-    for row, op in zip(result["rows"], ops):
+    for row, op in zip(result["rows"], ops, strict=True):
         assert row["ms"] > 0
         assert row["output_shape"] == list(tensors[op["outputs"][0]]["shape"])
         assert row["output"] == tensors[op["outputs"][0]]["name"]
@@ -51,10 +51,12 @@ def test_every_operator_is_timed_alone_with_its_own_output(small_model):
 
 def test_the_cli_writes_json_and_needs_no_tensorflow(small_model, tmp_path):
     out = tmp_path / "ops.json"
-    code = ("import runpy, sys; sys.argv = ['op_profile.py', %r, '--runs', '2', '--threads', '1', '--out', %r]\n"
-            "try:\n    runpy.run_path(%r, run_name='__main__')\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
-            "assert 'tensorflow' not in sys.modules, 'op_profile imported tensorflow'\n"
-            % (small_model, str(out), os.path.join(ROOT, "benchmarks", "op_profile.py")))
+    script = os.path.join(ROOT, "benchmarks", "op_profile.py")
+    code = (f"import runpy, sys; sys.argv = ['op_profile.py', {small_model!r}, '--runs', '2', '--threads', '1', "
+            f"'--out', {str(out)!r}]\n"
+            f"try:\n    runpy.run_path({script!r}, run_name='__main__')\n"
+            "except SystemExit as e:\n    assert not e.code, e.code\n"
+            "assert 'tensorflow' not in sys.modules, 'op_profile imported tensorflow'\n")
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
     assert run.returncode == 0, run.stderr
     result = json.loads(out.read_text())

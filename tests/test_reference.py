@@ -10,11 +10,11 @@ this function.
 
 import numpy as np
 import pytest
+from conftest import TINY_STAGE_SHAPES, random_stages
 
 from banet_tf import build_banet_head
 from banet_tf.config import VARIANTS
 from banet_tf.layers import attention_inputs
-from conftest import TINY_STAGE_SHAPES, random_stages
 
 STRIDES = (2, 4, 8, 16, 32)
 N = len(STRIDES)
@@ -100,7 +100,7 @@ def reference_head(head, stages, variant):
     out, parts = {}, []
     for direction in directions:
         maps = [d2s_module(head, s, b, direction, i, context, True)
-                for i, (s, b) in enumerate(zip(stages, STRIDES))]
+                for i, (s, b) in enumerate(zip(stages, STRIDES, strict=True))]
         layer = head.get_layer(f"{direction}_attention")
         kernels = [np.asarray(k) for k in layer.kernels]
         biases = [np.asarray(b) for b in layer.biases]
@@ -111,7 +111,7 @@ def reference_head(head, stages, variant):
         out[f"{direction}_attention"] = np.concatenate(attention, axis=-1)
         parts.append(out[f"{direction}_attention"])
     features = np.concatenate([d2s_module(head, s, b, "feature", i, context, False)
-                               for i, (s, b) in enumerate(zip(stages, STRIDES))], axis=-1)
+                               for i, (s, b) in enumerate(zip(stages, STRIDES, strict=True))], axis=-1)
     logits = conv_same(np.concatenate(parts, axis=-1), *head.get_layer("attention_logits").get_weights())
     weights = np.exp(logits - logits.max(-1, keepdims=True))
     weights /= weights.sum(-1, keepdims=True)  # Eq. 2's softmax over the N stages

@@ -4,11 +4,18 @@ import zipfile
 import keras
 import numpy as np
 import pytest
+from conftest import random_images
 
 from banet_tf import VARIANTS, build_banet, load_model
-from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, ImagePreprocessing,
-                             MapBatchNormalization, MapSoftmax, MapwiseConvolution)
-from conftest import random_images
+from banet_tf.layers import (
+    AttentionFusion,
+    DepthToSpace,
+    DirectionalAttention,
+    ImagePreprocessing,
+    MapBatchNormalization,
+    MapSoftmax,
+    MapwiseConvolution,
+)
 
 
 @pytest.mark.parametrize(

@@ -2,8 +2,6 @@ import json
 import subprocess
 import sys
 
-import pytest
-
 from banet_tf import build_banet
 from banet_tf.summary import PARTS, main, summarize
 
@@ -26,7 +24,7 @@ def test_parts_add_up_and_macs_match_hand_counts():
     assert macs["by_part"]["fusion"] == 9 * 10 * 5 * hw
     # Head parameters by hand: BN on each stage (x3), convs, FCs, output BNs, 9x9s, G.
     assert params["by_part"]["d2s_modules"]["trainable"] == 3 * (
-        2 * sum(channels) + sum(c * s * s for c, s in zip(channels, (2, 4, 8, 16, 32)))
+        2 * sum(channels) + sum(c * s * s for c, s in zip(channels, (2, 4, 8, 16, 32), strict=True))
     ) + 15 * (36 + 6) + 10 * 2
     assert params["by_part"]["attention"]["trainable"] == 2 * (81 * 15 + 5)
     assert params["by_part"]["fusion"]["trainable"] == 9 * 10 * 5 + 5

@@ -53,9 +53,11 @@ def test_real_kitti_defaults_are_the_paper_recipe():
 
 def test_diode_defaults_and_config_file_precedence(tmp_path):
     data, model, train, _ = options.resolve(["--dataset", "diode", "--data-root", "/d", "--scene-type", "indoors"])
-    assert train.loss == "l1" and model.input_size == (384, 512) and model.max_depth_m == 50.0 and data.crop_size is None
+    assert train.loss == "l1" and model.input_size == (384, 512) and model.max_depth_m == 50.0
+    assert data.crop_size is None
     config = tmp_path / "run.yaml"
-    config.write_text("data: {dataset: diode, data_root: /d}\nmodel: {variant: markov}\ntrain: {epochs: 7, batch_size: 4}\n")
+    config.write_text("data: {dataset: diode, data_root: /d}\nmodel: {variant: markov}\n"
+                      "train: {epochs: 7, batch_size: 4}\n")
     data, model, train, _ = options.resolve(["--config", str(config), "--epochs", "9"])
     assert (data.dataset, model.variant, train.epochs, train.batch_size) == ("diode", "markov", 9, 4)
 
@@ -131,7 +133,6 @@ def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, t
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"resumed from step {killed_at}" in resumed.stdout
     metrics = json.loads((tmp_path / "killed" / "metrics.json").read_text())
-    reference = json.loads((reference_run[0] / "metrics.json").read_text())
     assert metrics["train"]["steps"] == 6
     # The resumed steps carry on from the restored weights and optimizer: their losses follow the
     # uninterrupted run's (CPU float reductions are not bit-reproducible, so up to rounding drift).
@@ -299,7 +300,8 @@ def test_plateau_schedule(tmp_path):
     trainer = Trainer(data, ModelConfig(backbone="mobilenet_v2", input_size=(64, 64)), train, log=lambda *a: None)
     trainer.run_dir = str(tmp_path)
     state = {"step": tf.Variable(0, dtype=tf.int64), "learning_rate": tf.Variable(1e-3, dtype=tf.float64),
-             "best_monitor": tf.Variable(np.inf, dtype=tf.float64), "plateau_best": tf.Variable(np.inf, dtype=tf.float64),
+             "best_monitor": tf.Variable(np.inf, dtype=tf.float64),
+             "plateau_best": tf.Variable(np.inf, dtype=tf.float64),
              "plateau_wait": tf.Variable(0, dtype=tf.int64)}
     optimizer = keras.optimizers.Adam(1e-3)
     model = keras.Sequential([keras.Input((2,)), keras.layers.Dense(1)])

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
+from conftest import TINY_STAGE_SHAPES, random_images, random_stages
 
 from banet_tf import build_banet, build_banet_head, expose_intermediates
-from conftest import TINY_STAGE_SHAPES, random_images, random_stages
 
 N = len(TINY_STAGE_SHAPES)
 
@@ -202,12 +202,12 @@ def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(
 
     def separate():
         return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
-                          for kernel, bias, (lo, hi) in zip(kernels, biases, ranges)], axis=-1)
+                          for kernel, bias, (lo, hi) in zip(kernels, biases, ranges, strict=True)], axis=-1)
 
     np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges)),
                                np.asarray(separate()), rtol=1e-4, atol=1e-4)
     got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges))
-    for got, expected in zip(got_gradients, gradients(separate)):
+    for got, expected in zip(got_gradients, gradients(separate), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
 
 
@@ -264,7 +264,7 @@ def test_map_batch_normalization_is_batch_normalization(rng):
                                rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(ours(x, training=True)), np.asarray(stock(x, training=True)),
                                rtol=1e-5, atol=1e-5)
-    for a, b in zip(ours.get_weights(), stock.get_weights()):  # the moving statistics moved alike
+    for a, b in zip(ours.get_weights(), stock.get_weights(), strict=True):  # the moving statistics moved alike
         np.testing.assert_allclose(a, b, rtol=1e-6)
     assert not np.allclose(ours.get_weights()[2], weights[2])
     ours.trainable = False  # a frozen BN normalises with its moving statistics, as the stock one does

@@ -20,6 +20,7 @@ from banet_tf.config import DATASETS, DataConfig
 from banet_tf.data import diode, kitti
 from banet_tf.data.index import DatasetError, DatasetIndex
 from banet_tf.data.registry import index_dataset
+from banet_tf.errors import run
 
 
 def default_splits(dataset: str, data_root: str) -> list[str]:
@@ -137,4 +138,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

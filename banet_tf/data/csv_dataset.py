@@ -30,7 +30,8 @@ def csv_path(data_root: str, split: str | None) -> str:
     path = os.path.join(data_root, f"{split or 'train'}.csv")
     if not os.path.isfile(path):
         found = sorted(f for f in os.listdir(data_root) if f.endswith(".csv"))
-        raise DatasetError(f"csv: no {os.path.basename(path)} in {data_root} (found: {', '.join(found) or 'no .csv files'})")
+        raise DatasetError(f"csv: no {os.path.basename(path)} in {data_root} "
+                           f"(found: {', '.join(found) or 'no .csv files'})")
     return path
 
 

@@ -58,7 +58,8 @@ def index_diode(data_root: str, split: str = "train", scene_type: str = "all", v
                 candidates.append(Sample(name, image, depth, mask, max_depth_m=MAX_DEPTH_M[kind]))
             for depth in sorted(glob.glob(os.path.join(scan, "*_depth.npy"))):
                 if depth[: -len("_depth.npy")] not in images:
-                    missing.append(BadSample(depth, f"no image counterpart: {depth[:-len('_depth.npy')]}.png is missing"))
+                    image = f"{depth[:-len('_depth.npy')]}.png"
+                    missing.append(BadSample(depth, f"no image counterpart: {image} is missing"))
     if not candidates and not missing:
         raise DatasetError(f"diode {split}/{scene_type}: no samples found under {split_dir} (expected {_LAYOUT})")
     return validate("diode", f"{split}/{scene_type}", split_dir, candidates, missing, validation, skip_bad,

@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
+from banet_tf.errors import BanetError
 
 VALIDATION_LEVELS = ("full", "headers")
 
@@ -43,7 +44,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
 
 
-class DatasetError(ValueError):
+class DatasetError(BanetError, ValueError):
     """A dataset on disk is missing, empty or has bad samples."""
 
 
@@ -126,7 +127,7 @@ class DatasetIndex:
             text += f", {len(self.bad)} bad sample(s) skipped"
         return text
 
-    def head(self, n: int | None) -> "DatasetIndex":
+    def head(self, n: int | None) -> DatasetIndex:
         """The first `n` samples (all of them when `n` is None or covers the split)."""
         if n is None or n >= len(self.samples):
             return self
@@ -221,7 +222,8 @@ def _npy_header(path: str, start: int, length: int) -> ArrayFile:
         raise ValueError(f"unsupported dtype {dtype} (supported: {', '.join(sorted(set(_NPY_DTYPES.values())))})")
     expected = int(np.prod(shape)) * dtype.itemsize
     if start + length - offset < expected:
-        raise ValueError(f"truncated: the header promises {expected} bytes of data, the file has {start + length - offset}")
+        raise ValueError(f"truncated: the header promises {expected} bytes of data, "
+                         f"the file has {start + length - offset}")
     return ArrayFile(path=path, offset=offset, dtype=name, shape=tuple(int(s) for s in shape))
 
 
@@ -301,7 +303,8 @@ def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleSta
             raise ValueError("unsupported depth format; expected a 16-bit .png, .npy or .npz")
         if depth_size != image_size:
             raise ValueError(
-                f"depth is {depth_size[0]}x{depth_size[1]} but its image {sample.image} is {image_size[0]}x{image_size[1]}"
+                f"depth is {depth_size[0]}x{depth_size[1]} but its image {sample.image} is "
+                f"{image_size[0]}x{image_size[1]}"
             )
 
         mask_array = None
@@ -319,7 +322,8 @@ def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleSta
                 mask_size = _map_size(mask_array.shape, "mask")
             if mask_size != image_size:
                 raise ValueError(
-                    f"mask is {mask_size[0]}x{mask_size[1]} but its image {sample.image} is {image_size[0]}x{image_size[1]}"
+                    f"mask is {mask_size[0]}x{mask_size[1]} but its image {sample.image} is "
+                    f"{image_size[0]}x{image_size[1]}"
                 )
 
         sample = dataclasses.replace(sample, depth_array=depth_array, mask_array=mask_array)

@@ -68,7 +68,8 @@ def index_kitti(data_root: str, split: str = "train", raw_root: str | None = Non
     raw, annotated, selection = _roots(data_root, raw_root, annotated_root, selection_root)
     bad_cameras = sorted(set(cameras) - set(CAMERAS))
     if bad_cameras or not cameras:
-        raise ValueError(f"Unknown KITTI camera(s) {bad_cameras or list(cameras)}. Valid cameras: {', '.join(CAMERAS)}.")
+        raise ValueError(f"Unknown KITTI camera(s) {bad_cameras or list(cameras)}. "
+                         f"Valid cameras: {', '.join(CAMERAS)}.")
     if split in ("train", "val"):
         candidates, missing, root = _annotated(raw, annotated, split, cameras, max_depth_m)
     elif split == "val_selection":
@@ -92,7 +93,8 @@ def _annotated(raw, annotated, split, cameras, max_depth_m):
                 frame = os.path.basename(depth)
                 image = os.path.join(raw, date, drive, camera, "data", frame)
                 if not os.path.isfile(image):
-                    missing.append(BadSample(depth, f"no RGB counterpart: {image} is missing (KITTI raw {date}/{drive})"))
+                    missing.append(BadSample(depth,
+                                             f"no RGB counterpart: {image} is missing (KITTI raw {date}/{drive})"))
                     continue
                 candidates.append(Sample(f"{drive}/{camera}/{frame[:-4]}", image, depth, max_depth_m=max_depth_m))
     return candidates, missing, folder

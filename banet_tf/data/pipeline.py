@@ -38,7 +38,7 @@ import numpy as np
 import tensorflow as tf
 
 from banet_tf.config import DataConfig
-from banet_tf.data.index import DatasetIndex, Sample
+from banet_tf.data.index import DatasetError, DatasetIndex, Sample
 
 MODES = ("train", "eval", "calibration")
 _DEPTH_KIND = {"png": 0, "float32": 1, "float64": 2}
@@ -254,17 +254,17 @@ def parse(sample, config: DataConfig, training: bool, seed=None):
 def check_sizes(index: DatasetIndex, config: DataConfig) -> None:
     """Fails before any step when a sample cannot be cropped or does not fit `input_size`."""
     height, width = config.input_size
-    for sample, stats in zip(index.samples, index.stats):
+    for sample, stats in zip(index.samples, index.stats, strict=True):
         h, w = stats.image_size
         if config.crop_size is not None:
             if h < config.crop_size[0] or w < config.crop_size[1]:
-                raise ValueError(
+                raise DatasetError(
                     f"{sample.image} is {h}x{w}, smaller than crop_size={config.crop_size}; lower the crop size "
                     "or pass crop_size=None")
             h, w = config.crop_size
         small = (math.ceil(h / config.downsample), math.ceil(w / config.downsample))
         if small[0] > height or small[1] > width:
-            raise ValueError(
+            raise DatasetError(
                 f"{sample.image} is {stats.image_size[0]}x{stats.image_size[1]}: after "
                 f"{'cropping to ' + str(config.crop_size) + ' and ' if config.crop_size else ''}"
                 f"half-sampling it is {small[0]}x{small[1]}, larger than input_size={config.input_size}. "
@@ -296,7 +296,7 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
     if mode not in MODES:
         raise ValueError(f"Unknown mode {mode!r}. Valid modes: {', '.join(MODES)}.")
     if mode != "calibration" and any(s.depth is None for s in index.samples):
-        raise ValueError(f"{index.dataset} {index.split} has no ground truth: only mode='calibration' can read it")
+        raise DatasetError(f"{index.dataset} {index.split} has no ground truth: only mode='calibration' can read it")
     check_sizes(index, config)
     training = mode == "train"
     options = tf.data.Options()

@@ -31,7 +31,7 @@ class Camera:
     def matrix(self) -> np.ndarray:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], np.float64)
 
-    def moved(self, dx=0.0, dy=0.0, dz=0.0) -> "Camera":
+    def moved(self, dx=0.0, dy=0.0, dz=0.0) -> Camera:
         x, y, z = self.position
         return dataclasses.replace(self, position=(x + dx, y + dy, z + dz))
 
@@ -200,7 +200,8 @@ def render(scene: Scene, camera: Camera, rng: np.random.Generator | None = None)
     best_axis, best_sign = best_axis.reshape(-1), best_sign.reshape(-1)
     # Sky: a vertical gradient, darker towards the zenith.
     elevation = np.clip(-dirs[:, 1] / np.linalg.norm(dirs, axis=1), 0, 1)[:, None]
-    rgb = (1 - elevation) * np.asarray(scene.sky_horizon, np.float32) + elevation * np.asarray(scene.sky_top, np.float32)
+    horizon, top = np.asarray(scene.sky_horizon, np.float32), np.asarray(scene.sky_top, np.float32)
+    rgb = (1 - elevation) * horizon + elevation * top
     light = np.asarray(scene.light, np.float64)
     light = light / np.linalg.norm(light)
     materials = [(b.material, b.color) for b in scene.boxes] + [(scene.ground_material, (0.3, 0.3, 0.3))]
@@ -234,19 +235,23 @@ def street_scene(rng: np.random.Generator, length_m: float = 120.0, camera_heigh
             setback = rng.uniform(7.5, 12)
             x0, x1 = sorted((side * setback, side * (setback + 10)))
             color = tuple(rng.uniform(0.35, 0.85, 3))
-            boxes.append(Box((x0, camera_height_m - height_m, z), (x1, camera_height_m, z + depth_m), "building", color))
+            boxes.append(Box((x0, camera_height_m - height_m, z), (x1, camera_height_m, z + depth_m), "building",
+                             color))
             z += depth_m + rng.uniform(0, 6)
         z = rng.uniform(3, 10)
         while z < length_m:
             x = side * rng.uniform(2.6, 3.4)
-            w, l, hgt = rng.uniform(1.6, 1.9), rng.uniform(3.8, 4.8), rng.uniform(1.35, 1.6)
+            w, car_m, hgt = rng.uniform(1.6, 1.9), rng.uniform(3.8, 4.8), rng.uniform(1.35, 1.6)
             color = palette[rng.integers(len(palette))]
-            boxes.append(Box((x - w / 2, camera_height_m - hgt, z), (x + w / 2, camera_height_m, z + l), "car", color))
-            z += l + rng.uniform(2, 14)
+            boxes.append(Box((x - w / 2, camera_height_m - hgt, z), (x + w / 2, camera_height_m, z + car_m), "car",
+                             color))
+            z += car_m + rng.uniform(2, 14)
         for z in rng.uniform(5, length_m, size=rng.integers(2, 6)):
             x = side * rng.uniform(5.0, 6.5)
-            boxes.append(Box((x - 0.2, camera_height_m - 3.0, z - 0.2), (x + 0.2, camera_height_m, z + 0.2), "trunk", (0.35, 0.25, 0.15)))
-            boxes.append(Box((x - 1.5, camera_height_m - 6.0, z - 1.5), (x + 1.5, camera_height_m - 2.8, z + 1.5), "foliage", (0.15, 0.4, 0.12)))
+            boxes.append(Box((x - 0.2, camera_height_m - 3.0, z - 0.2), (x + 0.2, camera_height_m, z + 0.2),
+                             "trunk", (0.35, 0.25, 0.15)))
+            boxes.append(Box((x - 1.5, camera_height_m - 6.0, z - 1.5), (x + 1.5, camera_height_m - 2.8, z + 1.5),
+                             "foliage", (0.15, 0.4, 0.12)))
     return Scene(tuple(boxes), ground_y=camera_height_m, seed=int(rng.integers(1 << 30)))
 
 
@@ -255,12 +260,14 @@ def room_scene(rng: np.random.Generator, camera_height_m: float = 1.5) -> Scene:
     width, depth_m, height_m = rng.uniform(4, 9), rng.uniform(5, 14), rng.uniform(2.5, 3.3)
     x0 = -rng.uniform(0.3, 0.7) * width
     wall = tuple(rng.uniform(0.6, 0.95, 3))
-    room = Box((x0, camera_height_m - height_m, -0.5), (x0 + width, camera_height_m, depth_m), "room", wall, inside=True)
+    room = Box((x0, camera_height_m - height_m, -0.5), (x0 + width, camera_height_m, depth_m), "room", wall,
+               inside=True)
     boxes = [room]
     for _ in range(rng.integers(2, 7)):
-        w, l, hgt = rng.uniform(0.5, 2.2), rng.uniform(0.4, 1.2), rng.uniform(0.4, 2.0)
+        w, length, hgt = rng.uniform(0.5, 2.2), rng.uniform(0.4, 1.2), rng.uniform(0.4, 2.0)
         x = rng.uniform(x0 + 0.1, x0 + width - w - 0.1)
-        z = rng.uniform(1.5, depth_m - l - 0.1)
+        z = rng.uniform(1.5, depth_m - length - 0.1)
         material = "wood" if rng.random() < 0.6 else "paint"
-        boxes.append(Box((x, camera_height_m - hgt, z), (x + w, camera_height_m, z + l), material, tuple(rng.uniform(0.2, 0.8, 3))))
+        boxes.append(Box((x, camera_height_m - hgt, z), (x + w, camera_height_m, z + length), material,
+                         tuple(rng.uniform(0.2, 0.8, 3))))
     return Scene(tuple(boxes), ground_y=None, fog_m=1e6, light=(0.2, -1.0, 0.3), seed=int(rng.integers(1 << 30)))

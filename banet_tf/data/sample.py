@@ -32,6 +32,7 @@ import numpy as np
 
 from banet_tf import fileio
 from banet_tf.data import render
+from banet_tf.errors import run
 
 # KITTI raw, 2011_09_26: the rectified left colour camera (P_rect_02).
 KITTI_SIZE = (375, 1242)
@@ -118,7 +119,8 @@ def _drive_name(drive: int) -> str:
 def _render_kitti_frame(job: _FrameJob) -> list[float]:
     """Renders both cameras of one frame; returns the ground-truth density of each written depth map."""
     # The drive's scene depends on the drive seed only, so frames can render in any process.
-    scene = render.street_scene(np.random.default_rng(job.drive_seed), length_m=job.frames + 2 * KITTI_NO_GT_FRAMES + 80)
+    scene = render.street_scene(np.random.default_rng(job.drive_seed),
+                                length_m=job.frames + 2 * KITTI_NO_GT_FRAMES + 80)
     rng = np.random.default_rng([job.drive_seed, job.frame])
     name = _drive_name(job.drive)
     raw = os.path.join(job.root, KITTI_DATE, name)
@@ -167,13 +169,16 @@ def _render_kitti_test(args) -> None:
     folder = os.path.join(root, "depth_selection", "test_depth_prediction_anonymous")
     _write_png(os.path.join(folder, "image", f"{index:010d}.png"),
                rgb[top : top + KITTI_CROP[0], left : left + KITTI_CROP[1]][..., ::-1])
-    _write_intrinsics(os.path.join(folder, "intrinsics", f"{index:010d}.txt"), KITTI_FX, KITTI_CX - left, KITTI_CY - top)
+    _write_intrinsics(os.path.join(folder, "intrinsics", f"{index:010d}.txt"), KITTI_FX, KITTI_CX - left,
+                      KITTI_CY - top)
 
 
 def _write_kitti_calibration(root: str) -> None:
     folder = os.path.join(root, KITTI_DATE)
-    p2 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} 4.485728e+01 0.000000e+00 {KITTI_FX:.6e} {KITTI_CY:.6e} 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03"
-    p3 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} {-KITTI_FX * KITTI_BASELINE_M + 44.857:.6e} 0.000000e+00 {KITTI_FX:.6e} {KITTI_CY:.6e} 2.163791e-01 0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03"
+    rows = (f"0.000000e+00 {KITTI_FX:.6e} {KITTI_CY:.6e} 2.163791e-01 "
+            "0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03")
+    p2 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} 4.485728e+01 {rows}"
+    p3 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} {-KITTI_FX * KITTI_BASELINE_M + 44.857:.6e} {rows}"
     fileio.write_text(os.path.join(folder, "calib_cam_to_cam.txt"),
                       f"calib_time: 09-Jan-2012 13:57:47\nS_rect_02: {KITTI_SIZE[1]:.6e} {KITTI_SIZE[0]:.6e}\n"
                       f"P_rect_02: {p2}\nS_rect_03: {KITTI_SIZE[1]:.6e} {KITTI_SIZE[0]:.6e}\nP_rect_03: {p3}\n")
@@ -183,7 +188,8 @@ def _write_kitti_calibration(root: str) -> None:
                       "T: -4.069766e-03 -7.631618e-02 -2.717806e-01\n")
     fileio.write_text(os.path.join(folder, "calib_imu_to_velo.txt"),
                       "calib_time: 25-May-2012 16:47:16\nR: 9.999976e-01 7.553071e-04 -2.035826e-03 -7.854027e-04 "
-                      "9.998898e-01 -1.482298e-02 2.024406e-03 1.482454e-02 9.998881e-01\nT: -8.086759e-01 3.195559e-01 -7.997231e-01\n")
+                      "9.998898e-01 -1.482298e-02 2.024406e-03 1.482454e-02 9.998881e-01\n"
+                      "T: -8.086759e-01 3.195559e-01 -7.997231e-01\n")
 
 
 def _map(function, jobs, workers):
@@ -229,7 +235,7 @@ def write_kitti_sample(out: str, count: int = 200, seed: int = 0, workers: int |
     results = _map(_render_kitti_frame, jobs, workers)
     _map(_render_kitti_test, [(out, i, seed * 1000 + 500 + i) for i in range(tests)], workers)
     _write_kitti_calibration(out)
-    written = [(job, len(r)) for job, r in zip(jobs, results)]
+    written = [(job, len(r)) for job, r in zip(jobs, results, strict=True)]
     return {
         "train": sum(n for job, n in written if job.split == "train"),
         "val": sum(n for job, n in written if job.split == "val"),
@@ -311,7 +317,8 @@ def main(argv=None) -> int:
     parser.add_argument("--count", type=int, default=None,
                         help="annotated samples to write: kitti train+val (default 200), diode scans (default 40); "
                              "ignored for middlebury")
-    parser.add_argument("--seed", type=int, default=0, help="random seed; the same seed writes the same files (default 0)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="random seed; the same seed writes the same files (default 0)")
     parser.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, CPUs))")
     args = parser.parse_args(argv)
     start = time.perf_counter()
@@ -329,4 +336,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -36,13 +36,19 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import os
 import re
 import shutil
 import tempfile
+import warnings
 
 import numpy as np
 import tensorflow as tf
+
+from banet_tf.errors import BanetError, MissingFileError
+from banet_tf.quiet import deprecated_interpreter_warning, native_output
+from banet_tf.runtime.litert import interpreter_of, op_details
 
 FORMATS = ("float32", "float16", "dynamic", "int8")
 # Layers whose ops stay float in the int8 model: Eq. 2's softmax, Eq. 3's sum_i A_i * f_i
@@ -62,18 +68,18 @@ INT8_TARGET = 0.02
 MIN_GAIN = 0.05
 
 
-class ExportError(RuntimeError):
+class ExportError(BanetError, RuntimeError):
     """A model that cannot be exported for a device as asked (Flex ops, dynamic shapes, ...)."""
 
 
 def latest_run(runs_dir: str) -> str:
     """The run folder under `runs_dir` whose `best.keras` is newest."""
     if not os.path.isdir(runs_dir):
-        raise FileNotFoundError(f"no runs folder {runs_dir}: train first (python training/fit.py) or pass --model")
+        raise MissingFileError(f"no runs folder {runs_dir}: train first (python training/fit.py) or pass --model")
     candidates = [os.path.join(runs_dir, name) for name in os.listdir(runs_dir)
                   if os.path.isfile(os.path.join(runs_dir, name, "best.keras"))]
     if not candidates:
-        raise FileNotFoundError(f"no run under {runs_dir} has a best.keras: train first (python training/fit.py)")
+        raise MissingFileError(f"no run under {runs_dir} has a best.keras: train first (python training/fit.py)")
     return max(candidates, key=lambda run: os.path.getmtime(os.path.join(run, "best.keras")))
 
 
@@ -123,19 +129,17 @@ def _converter(saved_model_dir: str):
 
 def _op_outputs(float_content: bytes) -> list[str]:
     """Output tensor names of the float32 model's ops, in order, the model's outputs last."""
-    from ai_edge_litert.interpreter import Interpreter
-
-    interpreter = Interpreter(model_content=float_content)
+    interpreter = interpreter_of(model_content=float_content)
     names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
     outputs = [names[o["index"]] for o in interpreter.get_output_details()]
-    inner = [names[i] for op in interpreter._get_ops_details() for i in op["outputs"] if names[i] not in outputs]
+    inner = [names[i] for op in op_details(interpreter) for i in op["outputs"] if names[i] not in outputs]
     return inner + outputs
 
 
 def _of_layers(op_outputs: list[str], layer_pattern: str) -> list[str]:
     """The op outputs of the layers whose names match `layer_pattern`."""
     # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Exp`.
-    scope = re.compile(r"/(?:%s)(?:_\d+)?/" % layer_pattern)
+    scope = re.compile(rf"/(?:{layer_pattern})(?:_\d+)?/")
     return [name for name in op_outputs if scope.search(name)]
 
 
@@ -185,7 +189,8 @@ def _convert(converter, fmt) -> bytes:
         converter.target_spec.supported_types = [tf.float16]
     elif fmt == "dynamic":
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    return converter.convert()
+    with native_output():
+        return converter.convert()
 
 
 def _convert_int8(converter, representative_images, float_content, select, report, target) -> bytes:
@@ -195,9 +200,9 @@ def _convert_int8(converter, representative_images, float_content, select, repor
     converter.optimizations = [tf.lite.Optimize.DEFAULT]
     converter.representative_dataset = calibration
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
-    images = [np.asarray(image, np.float32) for _, image in zip(range(SELECTION_IMAGES), representative_images())]
+    images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
     # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.
-    with contextlib.redirect_stdout(io.StringIO()):
+    with contextlib.redirect_stdout(io.StringIO()), native_output(), deprecated_interpreter_warning():
         debugger = tf.lite.experimental.QuantizationDebugger(
             converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
             debug_options=tf.lite.experimental.QuantizationDebugOptions(
@@ -232,7 +237,10 @@ def full_input_range(calibrated_model: bytes, float_content: bytes) -> bytes:
     from ai_edge_litert.interpreter import Interpreter
     from tensorflow.lite.tools import flatbuffer_utils
 
-    interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
+    # Every tensor kept readable: the debugging option LiteRT warns about, used here on purpose.
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*experimental_preserve_all_tensors", category=UserWarning)
+        interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
     interpreter.allocate_tensors()
     source = interpreter.get_input_details()[0]
     ranges: dict[str, list[float]] = {}
@@ -260,8 +268,8 @@ def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:
     """
     from tensorflow.lite.python.util import modify_model_io_type
 
-    debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
-    with contextlib.redirect_stdout(io.StringIO()):
+    with contextlib.redirect_stdout(io.StringIO()), native_output():
+        debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
         content = debugger.get_nondebug_quantized_model()
     # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
     return dynamic_range_convolutions(bytes(modify_model_io_type(content, tf.uint8, tf.float32)))
@@ -319,7 +327,7 @@ def predictions(content: bytes, images) -> list[np.ndarray]:
 
 def relative_difference(depths, references) -> float:
     """The median over all pixels of |depth - reference| / reference."""
-    ratios = [np.abs(d - r) / np.maximum(r, 1e-6) for d, r in zip(depths, references)]
+    ratios = [np.abs(d - r) / np.maximum(r, 1e-6) for d, r in zip(depths, references, strict=True)]
     return float(np.median(np.concatenate([ratio.ravel() for ratio in ratios])))
 
 
@@ -398,10 +406,11 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
         return float(np.std(reference(float_values, quantized, scale, zero_point)))
 
     options = debugger.options
-    debugger.options = tf.lite.experimental.QuantizationDebugOptions(
-        denylisted_nodes=options.denylisted_nodes,
-        layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
-    debugger.run()
+    with native_output(), deprecated_interpreter_warning():
+        debugger.options = tf.lite.experimental.QuantizationDebugOptions(
+            denylisted_nodes=options.denylisted_nodes,
+            layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
+        debugger.run()
     rows = []
     for name, metrics in debugger.layer_statistics.items():
         rmse, std, scale = (float(metrics[key]) for key in ("rmse", "std", "scale"))
@@ -411,7 +420,8 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
         rows.append({"tensor": re.sub(r":\d+$", "", tensor), "rmse": float(rmse), "std": float(std),
                      "scale": float(scale), "rmse_over_scale": float(rmse / scale),
                      "rmse_over_std": float(rmse / std)})
-    debugger.options = options
+    with native_output():
+        debugger.options = options
     return sorted(rows, key=lambda row: -row["rmse_over_std"])[:top]
 
 
@@ -427,11 +437,9 @@ def check_deployable(content: bytes, fmt: str) -> bytes:
 
 def inspect_tflite(content: bytes) -> dict:
     """Ops by count, Flex ops, tensors with a dynamic dimension, and the input/output types."""
-    from ai_edge_litert.interpreter import Interpreter
-
-    interpreter = Interpreter(model_content=content)
+    interpreter = interpreter_of(model_content=content)
     ops: dict[str, int] = {}
-    for op in interpreter._get_ops_details():
+    for op in op_details(interpreter):
         ops[op["op_name"]] = ops.get(op["op_name"], 0) + 1
     dynamic = [t["name"] for t in interpreter.get_tensor_details()
                if -1 in tuple(t.get("shape_signature", t["shape"]))]

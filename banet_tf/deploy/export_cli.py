@@ -24,6 +24,7 @@ import os
 import sys
 
 from banet_tf import fileio
+from banet_tf.errors import run
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
@@ -138,10 +139,10 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
     `float_groups`: the names (`export.FLOAT_CANDIDATES`) of what the int8
     export kept float; the QAT model keeps them float too.
     """
-    from banet_tf.deploy.export import FLOAT_CANDIDATES
-
     import dataclasses
     import subprocess
+
+    from banet_tf.deploy.export import FLOAT_CANDIDATES
 
     command = [sys.executable, "-m", "banet_tf.deploy.qat", "--model", model_path,
                "--data", json.dumps(dataclasses.asdict(data)), "--split", train_split, "--out", out_path,
@@ -241,7 +242,7 @@ def int8_markdown(report: dict) -> str:
 
 def parity_rows(rows: dict, reference: str = "keras") -> dict:
     """Adds `delta` (metric - reference's) to each row's metrics, per evaluation set."""
-    for label, row in rows.items():
+    for row in rows.values():
         row["delta"] = {}
         for data_name, metrics in row["metrics"].items():
             base = rows[reference]["metrics"][data_name]
@@ -300,8 +301,15 @@ def main(argv=None) -> int:
     model_path, model, data, train_split, val_split, out, loss = _sources(parser, args)
 
     from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import (ExportError, convert, export_saved_model, gpu_compatibility, input_size_of,
-                                       inspect_tflite, selected)
+    from banet_tf.deploy.export import (
+        ExportError,
+        convert,
+        export_saved_model,
+        gpu_compatibility,
+        input_size_of,
+        inspect_tflite,
+        selected,
+    )
     from banet_tf.models.estimator import load_model
 
     model = model or load_model(model_path)
@@ -387,15 +395,25 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
                                   "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
     runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
     middlebury_depth = {fmt: middlebury_depth_of(runtime.predict, input_size) for fmt, runtime in runtimes.items()}
+    split_depth = {fmt: [] for fmt in runtimes}
+
+    def recorded(fmt):  # each model's depths of the split, to compare pixel by pixel with float32's
+        def predict(image):
+            split_depth[fmt].append(runtimes[fmt].predict(image))
+            return split_depth[fmt][-1]
+        return predict
+
     for fmt, runtime in runtimes.items():
         rows[fmt] = {"file": os.path.abspath(files[fmt]), "size_mb": os.path.getsize(files[fmt]) / 1e6,
                      "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
                      "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[fmt]],
                                                                           [middlebury_depth["float32"]]),
-                     "metrics": {data_name: evaluate_predictions(runtime.predict, dataset)["metrics"],
+                     "metrics": {data_name: evaluate_predictions(recorded(fmt), dataset)["metrics"],
                                  "middlebury": middlebury_metrics(middlebury_depth[fmt])}}
         print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
               f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
+    for fmt in runtimes:
+        rows[fmt]["split_vs_float32"] = 100.0 * relative_difference(split_depth[fmt], split_depth["float32"])
     rows = parity_rows(rows)
     limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
     gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
@@ -407,9 +425,12 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
                                                           "breaches": failed, "int8_float_layers": int8_float,
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
-    markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth on the Middlebury " \
-        "photo: " + ", ".join(f"{fmt} {row['middlebury_vs_float32']:.2f} %" for fmt, row in rows.items()
-                              if fmt in QUANTIZED) + ".\n\n"
+    def versus_float32(key):
+        return ", ".join(f"{fmt} {row[key]:.2f} %" for fmt, row in rows.items() if fmt in QUANTIZED)
+
+    markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth, pixel by pixel: " \
+        f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
+        f"{versus_float32('middlebury_vs_float32')}.\n\n"
     markdown += "" if int8_float is None else int8_markdown(int8_float)
     fileio.write_text(os.path.join(out, "parity.md"), markdown)
     print(markdown)
@@ -418,4 +439,4 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

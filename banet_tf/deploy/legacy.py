@@ -21,6 +21,7 @@ import tensorflow as tf
 import tf_keras
 
 from banet_tf import layers as banet_layers
+from banet_tf.errors import BanetError
 
 
 class ImagePreprocessing(tf_keras.layers.Layer):
@@ -132,7 +133,7 @@ CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace,
                                                 MapwiseConvolution)}
 
 
-class TranslationError(ValueError):
+class TranslationError(BanetError, ValueError):
     """A layer of the Keras 3 model that has no tf_keras counterpart here."""
 
 
@@ -241,7 +242,7 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
         raise TranslationError(f"{model.name}: layer names {duplicates} occur twice once the backbone is inlined")
     for source, target, weights in translated.values():
         if len(weights) != len(target.weights) or any(
-                tuple(w.shape) != tuple(v.shape) for w, v in zip(weights, target.weights)):
+                tuple(w.shape) != tuple(v.shape) for w, v in zip(weights, target.weights, strict=True)):
             raise TranslationError(
                 f"layer {source.name!r}: weights {[w.shape for w in weights]} do not match the tf_keras layer's "
                 f"{[tuple(v.shape) for v in target.weights]}")

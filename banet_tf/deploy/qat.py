@@ -52,6 +52,8 @@ import tf_keras  # noqa: E402
 
 from banet_tf import fileio  # noqa: E402
 from banet_tf.deploy import legacy  # noqa: E402
+from banet_tf.errors import run  # noqa: E402
+from banet_tf.quiet import native_output  # noqa: E402
 
 quantize = tfmot.quantization.keras
 MovingAverageQuantizer = quantize.quantizers.MovingAverageQuantizer
@@ -273,7 +275,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
         high = hi if high is None else np.maximum(high, hi)
     if low is None:
         raise ValueError("no calibration images to initialise the quantization ranges")
-    bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0))))
+    bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0), strict=True), strict=True))
     bounds["__input__"] = (0.0, 255.0)
 
     def assign():
@@ -303,7 +305,8 @@ def convert_qat(qat_model, input_size) -> bytes:
     # The fake-quant ranges of the QAT graph are the quantization; the input range is [0, 255] at scale 1.
     converter.inference_input_type = tf.uint8
     try:
-        content = converter.convert()
+        with native_output():
+            content = converter.convert()
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
     # The convolutions whose output stays float (`WeightsOnlyQuantizeConfig`, the float layers) get
@@ -344,7 +347,7 @@ def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log
             prediction = qat_model(images, training=True)
             loss = loss_fn(prediction, depth, mask) if teacher is None else distillation_loss(prediction, target)
         grads = tape.gradient(loss, qat_model.trainable_variables)
-        optimizer.apply_gradients(zip(grads, qat_model.trainable_variables))
+        optimizer.apply_gradients(zip(grads, qat_model.trainable_variables, strict=True))
         return loss
 
     losses, start = [], time.perf_counter()
@@ -466,4 +469,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -13,17 +13,18 @@ import dataclasses
 import os
 import re
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import keras
 
 from banet_tf.config import BACKBONES
+from banet_tf.errors import BanetError
 from banet_tf.models.densenet import DENSENET161, densenet_stages
-from banet_tf.models.head import STAGE_STRIDES
+
 BACKBONE_NAME = "backbone"
 
 
-class BackboneWeightsError(RuntimeError):
+class BackboneWeightsError(BanetError, RuntimeError):
     """Backbone weights could not be found, fetched or matched to the network."""
 
 

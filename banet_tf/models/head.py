@@ -39,8 +39,15 @@ from __future__ import annotations
 import keras
 
 from banet_tf.config import VARIANTS
-from banet_tf.layers import (AttentionFusion, DepthToSpace, DirectionalAttention, MapAddition, MapBatchNormalization,
-                             MapSoftmax, MapwiseConvolution)
+from banet_tf.layers import (
+    AttentionFusion,
+    DepthToSpace,
+    DirectionalAttention,
+    MapAddition,
+    MapBatchNormalization,
+    MapSoftmax,
+    MapwiseConvolution,
+)
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -163,7 +170,7 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
         (B, H, W, N) tensor.
     """
     local = []
-    for i, (stage, stride) in enumerate(zip(stages, strides), start=1):
+    for i, (stage, stride) in enumerate(zip(stages, strides, strict=True), start=1):
         x = keras.layers.BatchNormalization(name=f"{name}_{i}_bn")(stage)
         x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
         x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
@@ -184,7 +191,10 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
 
 
 def _planes(maps, name):
-    """(B, H, W, n) maps as (B, n, H*W) planes, in stock layers (the last named `name`): a transpose, none for one map."""
+    """(B, H, W, n) maps as (B, n, H*W) planes, in stock layers (the last named `name`).
+
+    A transpose; none for one map.
+    """
     _, h, w, n = maps.shape
     if n == 1:
         return keras.layers.Reshape((1, h * w), name=name)(maps)
@@ -253,7 +263,8 @@ def banet_head(stages, variant="full"):
         raise ValueError(f"Unknown variant {variant!r}. Valid variants: {', '.join(VARIANTS)}.")
     height, width = stages[0].shape[1] * 2, stages[0].shape[2] * 2
     if len(stages) != len(STAGE_STRIDES) or any(
-        (s.shape[1] * stride, s.shape[2] * stride) != (height, width) for s, stride in zip(stages, STAGE_STRIDES)
+        (s.shape[1] * stride, s.shape[2] * stride) != (height, width)
+        for s, stride in zip(stages, STAGE_STRIDES, strict=True)
     ):
         raise ValueError(
             f"banet_head needs five stages at strides {STAGE_STRIDES} of an input whose sides are "

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
+from banet_tf.errors import MissingFileError
 
 # KITTI's convention for depth PNGs: uint16, metres = value / 256, 0 = none.
 DEPTH_PNG_SCALE = 256.0
@@ -180,7 +181,7 @@ def write_depth_outputs(out_dir: str, stem: str, depth_m: np.ndarray, max_depth_
 def read_rgb(path: str) -> np.ndarray:
     """Reads an image file as (h, w, 3) uint8 RGB, naming the file if it cannot."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"Image not found: {path}")
+        raise MissingFileError(f"Image not found: {path}")
     image = cv2.imread(path, cv2.IMREAD_COLOR)
     if image is None:
         raise ValueError(f"Could not decode {path} as an image (unreadable, truncated or not an image file).")

@@ -18,11 +18,13 @@ import os
 import sys
 import time
 
+from banet_tf.errors import BanetError, run
+
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
 
 
-class InputError(ValueError):
+class InputError(BanetError, ValueError):
     """An input path that is missing, of an unknown kind, or a folder without images."""
 
 
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
     print(f"{args.model}: {h}x{w} {model.input_dtype.name} input, {args.threads} thread(s), "
           f"{len(inputs)} input(s)")
     try:
-        for (kind, path), stem in zip(inputs, _unique_stems(inputs)):
+        for (kind, path), stem in zip(inputs, _unique_stems(inputs), strict=True):
             start = time.perf_counter()
             if kind == "image":
                 depth = predict_image(model, read_rgb(path))
@@ -170,4 +172,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -17,6 +17,8 @@ import sys
 import time
 import zipfile
 
+from banet_tf.errors import run
+
 BENCHMARK_IMAGES = 500
 
 
@@ -71,4 +73,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

@@ -12,8 +12,28 @@ import time
 
 import numpy as np
 
+from banet_tf.errors import BanetError
+from banet_tf.quiet import native_output
 
-class ModelFileError(ValueError):
+
+def op_details(interpreter) -> list[dict]:
+    """Every node of a LiteRT interpreter's graph, in order: `op_name`, `inputs`, `outputs` (tensor indices).
+
+    LiteRT has no public op list; `_get_ops_details` is the interpreter's own,
+    and every caller in the project goes through here.
+    """
+    return interpreter._get_ops_details()
+
+
+def interpreter_of(threads: int | None = None, **model) -> object:
+    """A LiteRT interpreter of `model_path=` or `model_content=`, its XNNPACK start-up notice kept quiet."""
+    from ai_edge_litert.interpreter import Interpreter
+
+    with native_output():
+        return Interpreter(**model, num_threads=threads)
+
+
+class ModelFileError(BanetError, ValueError):
     """A `.tflite` file that is missing, unreadable, or not a depth model of this project."""
 
 
@@ -33,15 +53,14 @@ class DepthModel:
     """
 
     def __init__(self, path: str, threads: int = 2):
-        from ai_edge_litert.interpreter import Interpreter
-
         if not os.path.isfile(path):
             raise ModelFileError(f"model file not found: {path}")
         if not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an int >= 1. Received: threads={threads!r}")
         try:
-            self.interpreter = Interpreter(model_path=path, num_threads=threads)
-            self.interpreter.allocate_tensors()
+            self.interpreter = interpreter_of(threads, model_path=path)
+            with native_output():
+                self.interpreter.allocate_tensors()
         except (ValueError, RuntimeError) as error:
             raise ModelFileError(f"{path} is not a loadable .tflite model: {error}") from error
         self.path, self.threads = path, threads
@@ -104,4 +123,4 @@ class DepthModel:
 
     def op_names(self) -> list[str]:
         """The operator of every node, in order (builtin names, or the custom code of a custom op)."""
-        return [op["op_name"] for op in self.interpreter._get_ops_details()]
+        return [op["op_name"] for op in op_details(self.interpreter)]

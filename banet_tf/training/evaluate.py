@@ -16,7 +16,9 @@ import os
 import sys
 
 from banet_tf import fileio
+from banet_tf.errors import run
 from banet_tf.metrics import METRIC_NAMES
+
 
 def paper_row(dataset: str, scene_type: str, model_name: str) -> tuple[str, dict, str] | None:
     """The paper's row of the model's variant on `dataset`: `(label, row, table title)`, or None.
@@ -50,7 +52,8 @@ def main(argv=None) -> int:
     parser.add_argument("--model", help="a .keras model (with --dataset and --data-root)")
     parser.add_argument("--dataset", choices=("kitti", "diode", "csv"), help="dataset layout (with --model)")
     parser.add_argument("--data-root", help="dataset folder (with --model)")
-    parser.add_argument("--split", help="split to evaluate (default: the run's validation split, else val_selection/val)")
+    parser.add_argument("--split",
+                        help="split to evaluate (default: the run's validation split, else val_selection/val)")
     parser.add_argument("--scene-type", default="all", help="DIODE scene type (with --model)")
     parser.add_argument("--downsample", type=int,
                         help="input half-sampling factor (with --model; default: the smallest that fits the model's "
@@ -112,9 +115,10 @@ def main(argv=None) -> int:
                      "RTX 2080 Ti GPU.\n")
     fileio.write_text(os.path.join(out, "evaluation.md"), markdown)
     print(markdown, end="")
-    print(f"wrote {os.path.join(out, 'evaluation.json')} and evaluation.md ({result['images']} images of {index.split})")
+    print(f"wrote {os.path.join(out, 'evaluation.json')} and evaluation.md "
+          f"({result['images']} images of {index.split})")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))

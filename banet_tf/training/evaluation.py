@@ -171,7 +171,7 @@ def data_config_for_model(model, dataset: str, data_root: str, scene_type: str =
     size = tuple(int(d) for d in model.input.shape[1:3])
     if downsample is None:
         frame = EVALUATED_FRAME.get(dataset)
-        downsample = 2 if frame is None else max(1, *(-(-side // s) for side, s in zip(frame, size)))
+        downsample = 2 if frame is None else max(1, *(-(-side // s) for side, s in zip(frame, size, strict=True)))
     return DataConfig(dataset=dataset, data_root=data_root, scene_type=scene_type, input_size=size,
                       crop_size=EVALUATED_FRAME["kitti"] if dataset == "kitti" else None, downsample=downsample,
                       max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))

@@ -25,6 +25,7 @@ def main(argv=None) -> int:
     data, model, train, sample = resolve(argv)
     if sample:
         ensure_sample(data.data_root)
-    from banet_tf.training.trainer import main_guard, train as run_training
+    from banet_tf.training.trainer import main_guard
+    from banet_tf.training.trainer import train as run_training
 
     return main_guard(run_training, data, model, train)

@@ -11,8 +11,19 @@ import argparse
 import json
 import os
 
-from banet_tf.config import (BACKBONES, DATASETS, MIXED_PRECISION, STRATEGIES, VARIANTS, DataConfig, ModelConfig,
-                             TrainConfig, from_dict, parse_input_size)
+from banet_tf.config import (
+    BACKBONES,
+    DATASETS,
+    MIXED_PRECISION,
+    STRATEGIES,
+    VARIANTS,
+    DataConfig,
+    ModelConfig,
+    TrainConfig,
+    from_dict,
+    parse_input_size,
+)
+from banet_tf.errors import ConfigError, MissingFileError
 
 SAMPLE_ROOT = os.path.join("data", "sample_kitti")
 SAMPLE_COUNT = 200
@@ -40,8 +51,10 @@ FLAGS = (
     ("--backbone-weights", "model", "backbone_weights", str,
      "backbone weights: 'imagenet' (keras.applications download) or a .weights.h5 file, e.g. DenseNet161's from "
      "python -m banet_tf.weights.convert_torchvision (default: random)"),
-    ("--input-size", "model", "input_size", "size", "network input HxW, multiples of 32 (KITTI 192x608, DIODE 384x512)"),
-    ("--max-depth", "model", "max_depth_m", float, "metres of a sigmoid output of 1 (KITTI 80; DIODE 50 indoors, 300 else)"),
+    ("--input-size", "model", "input_size", "size",
+     "network input HxW, multiples of 32 (KITTI 192x608, DIODE 384x512)"),
+    ("--max-depth", "model", "max_depth_m", float,
+     "metres of a sigmoid output of 1 (KITTI 80; DIODE 50 indoors, 300 else)"),
     ("--epochs", "train", "epochs", int, "training epochs (paper: 50)"),
     ("--steps-per-epoch", "train", "steps_per_epoch", int, "steps per epoch (default: one pass over the split)"),
     ("--batch-size", "train", "batch_size", int, "global batch size over all replicas (paper: 32)"),
@@ -50,8 +63,10 @@ FLAGS = (
     ("--out", "train", "out_dir", str, "folder of run folders (default runs)"),
     ("--name", "train", "name", str, "run name, the run folder's name (default <dataset>_<variant>_<backbone>; "
      "a default name taken by an earlier run gets _2, _3, ...)"),
-    ("--resume", "train", "resume", "flag", "continue the run folder's last checkpoint (same settings; with the default name, the newest run of it)"),
-    ("--checkpoint-every-steps", "train", "checkpoint_every_steps", int, "also checkpoint every N steps (default: per epoch)"),
+    ("--resume", "train", "resume", "flag",
+     "continue the run folder's last checkpoint (same settings; with the default name, the newest run of it)"),
+    ("--checkpoint-every-steps", "train", "checkpoint_every_steps", int,
+     "also checkpoint every N steps (default: per epoch)"),
     ("--max-val-samples", "train", "max_val_samples", int, "evaluate on the first N validation samples only"),
     ("--seed", "train", "seed", int, "seed of weights, data order and augmentation (default 0)"),
     ("--mixed-precision", "train", "mixed_precision", str, f"{', '.join(MIXED_PRECISION)} (default float32)"),
@@ -60,7 +75,8 @@ FLAGS = (
     ("--no-sync-batchnorm", "train", "sync_batchnorm", "off",
      "with several replicas, normalise each replica's batch alone (default: global-batch BN statistics)"),
     ("--strategy", "train", "strategy", str,
-     f"{', '.join(STRATEGIES)}: auto = multi_worker under a TF_CONFIG cluster, mirrored with several GPUs, else default"),
+     f"{', '.join(STRATEGIES)}: auto = multi_worker under a TF_CONFIG cluster, mirrored with several GPUs, "
+     "else default"),
 )
 
 
@@ -122,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_config_file(path: str) -> dict:
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"config file not found: {path}")
+        raise MissingFileError(f"config file not found: {path}")
     with open(path) as f:
         text = f.read()
     if path.endswith((".yaml", ".yml")):
@@ -132,7 +148,7 @@ def read_config_file(path: str) -> dict:
     else:
         values = json.loads(text)
     if not isinstance(values, dict) or set(values) - {"data", "model", "train"}:
-        raise ValueError(f"{path}: expected a mapping with 'data', 'model' and 'train' sections; got keys "
+        raise ConfigError(f"{path}: expected a mapping with 'data', 'model' and 'train' sections; got keys "
                          f"{sorted(values) if isinstance(values, dict) else type(values).__name__}")
     return values
 

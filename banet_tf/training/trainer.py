@@ -40,6 +40,7 @@ from banet_tf import fileio
 from banet_tf.config import DataConfig, ModelConfig, TrainConfig
 from banet_tf.data.pipeline import build_dataset
 from banet_tf.data.registry import index_dataset
+from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import METRIC_NAMES
 from banet_tf.training.evaluation import evaluate, median_depth
@@ -151,7 +152,7 @@ def _check_resume_config(path: str, current: dict) -> None:
             if saved.get(section, {}).get(key) != value:
                 differences.append(f"{section}.{key}: {saved.get(section, {}).get(key)!r} -> {value!r}")
     if differences:
-        raise ValueError(
+        raise ConfigError(
             f"--resume with a configuration that differs from {path}: {'; '.join(differences)}. "
             "Resume with the same settings, or start a new run with another --name.")
 
@@ -212,8 +213,8 @@ class Trainer:
         self.strategy = make_strategy(train.strategy)
         self.chief = is_chief(self.strategy)
         # Several workers must agree on the folder without talking: no numbering under a cluster.
-        self.run_dir = resolve_run_dir(data, model, train,
-                                       numbered=not isinstance(self.strategy, tf.distribute.MultiWorkerMirroredStrategy))
+        multi_worker = isinstance(self.strategy, tf.distribute.MultiWorkerMirroredStrategy)
+        self.run_dir = resolve_run_dir(data, model, train, numbered=not multi_worker)
         self.monitor = "silog" if train.loss == "silog" else "mae"
         self._interrupted = False
         self.losses: list[float] = []  # this process's training losses, step by step
@@ -229,10 +230,10 @@ class Trainer:
         has_checkpoint = _holds_run(self.run_dir)
         if self.train_config.resume:
             if not has_checkpoint:
-                raise FileNotFoundError(f"--resume: no checkpoint in {os.path.join(self.run_dir, 'checkpoints')}")
+                raise MissingFileError(f"--resume: no checkpoint in {os.path.join(self.run_dir, 'checkpoints')}")
             _check_resume_config(config_path, current)
         elif has_checkpoint:
-            raise FileExistsError(
+            raise ConfigError(
                 f"{self.run_dir} already holds a run; pass --resume to continue it or --name for a new one")
         if self.chief:
             os.makedirs(self.run_dir, exist_ok=True)
@@ -356,10 +357,11 @@ class Trainer:
 
         steps = self.train_config.steps_per_epoch or len(train_index) // self.train_config.batch_size
         if steps < 1:
-            raise ValueError(
+            raise ConfigError(
                 f"{train_index.describe()}: fewer samples than batch_size={self.train_config.batch_size}")
         val_ds = build_dataset(val_index, self.data, "eval", self.train_config.eval_batch_size)
-        train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss, self.train_config.variance_focus))
+        loss_fn = get_loss(self.train_config.loss, self.train_config.variance_focus)
+        train_step = self._train_step(model, optimizer, loss_fn)
         writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
         # One JSON line per step, appended and flushed: what a killed run had done stays on disk.
         log_path = os.path.join(self.run_dir, "train_log.jsonl")
@@ -399,7 +401,8 @@ class Trainer:
                     if writer:
                         with writer.as_default(step=step):
                             tf.summary.scalar("train/loss", loss)
-                    if self.train_config.checkpoint_every_steps and step % self.train_config.checkpoint_every_steps == 0:
+                    every = self.train_config.checkpoint_every_steps
+                    if every and step % every == 0:
                         manager.save(checkpoint_number=step)
                     if self._interrupted:
                         manager.save(checkpoint_number=step)

@@ -33,15 +33,18 @@ import sys
 
 import numpy as np
 
+from banet_tf.errors import BanetError, MissingFileError, run
+
 # The published checkpoint spells `denselayer1.norm1` as `denselayer1.norm.1`.
-_OLD_DENSE_LAYER_KEY = re.compile(r"^(.*denselayer\d+\.(?:norm|relu|conv))\.([12])\.(weight|bias|running_mean|running_var)$")
+_OLD_DENSE_LAYER_KEY = re.compile(
+    r"^(.*denselayer\d+\.(?:norm|relu|conv))\.([12])\.(weight|bias|running_mean|running_var)$")
 _BN_FIELDS = (("gamma", "weight"), ("beta", "bias"), ("moving_mean", "running_mean"),
               ("moving_variance", "running_var"))
 # Tensors of the checkpoint that the backbone has no place for, by design.
 _DROPPED = re.compile(r"^(classifier\.(weight|bias)|.*\.num_batches_tracked)$")
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(BanetError, ValueError):
     """The checkpoint's tensors do not match torchvision's DenseNet161."""
 
 
@@ -123,7 +126,7 @@ def backbone_assignments(backbone, state_dict: dict) -> list[tuple[object, np.nd
 def read_state_dict(path: str) -> dict[str, np.ndarray]:
     """Reads a torch checkpoint (a `state_dict`, or a dict holding one under "state_dict") as numpy arrays."""
     if not os.path.isfile(path):
-        raise FileNotFoundError(f"checkpoint not found: {path!r}")
+        raise MissingFileError(f"checkpoint not found: {path!r}")
     try:
         import torch
     except ImportError as error:
@@ -194,4 +197,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run(main))
