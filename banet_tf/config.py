@@ -11,16 +11,10 @@ import dataclasses
 from typing import Any
 
 from banet_tf.errors import ConfigError
+from banet_tf.models.registry import BACKBONE_SPECS, VARIANT_DIRECTIONS
 
-VARIANTS = ("full", "vanilla", "forward", "backward", "markov", "local")
-BACKBONES = (
-    "densenet161",
-    "densenet121",
-    "densenet169",
-    "densenet201",
-    "resnet50",
-    "mobilenet_v2",
-)
+VARIANTS = tuple(VARIANT_DIRECTIONS)
+BACKBONES = tuple(BACKBONE_SPECS)
 # The backbone's coarsest stage has stride 32, so both sides must divide by it.
 SIZE_MULTIPLE = 32
 

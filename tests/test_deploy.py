@@ -56,7 +56,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     # The float tail: the int8 model's depth is not cut to the 256 levels of an int8 tensor.
     from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.runtime.imaging import fit_to_input
-    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.runtime.litert import DepthModel, op_details
 
     network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
     int8 = DepthModel(str(folder / "banet_int8.tflite"))
@@ -73,7 +73,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     tensors = {t["index"]: t for t in int8.interpreter.get_tensor_details()}
     dtypes: dict[str, set] = {}
     float_weights = 0
-    for op in int8.interpreter._get_ops_details():
+    for op in op_details(int8.interpreter):
         output = tensors[op["outputs"][0]]
         dtype = np.dtype(output["dtype"]).name
         if op["op_name"] in ("CONV_2D", "DEPTHWISE_CONV_2D") and dtype == "float32":
@@ -133,6 +133,8 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     assert info["ops"]["CONV_2D"] >= 50
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
+    from banet_tf.runtime.litert import op_details
+
     qat_model = Interpreter(model_path=str(folder / "banet_qat_int8.tflite"),
                             experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
     tensors = {t["index"]: t for t in qat_model.get_tensor_details()}
@@ -140,7 +142,7 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     # Float islands are allowed in what the int8 export's float-layer selection kept float, which QAT mirrors.
     kept = qat["float_layers"]
     float_island = re.compile(rf"/quant_(?:{kept})/") if kept else None
-    for op in qat_model._get_ops_details():
+    for op in op_details(qat_model):
         source = tensors[op["inputs"][0]]
         if op["op_name"] == "QUANTIZE" and source["dtype"] == np.float32:
             assert float_island and float_island.search(source["name"]), source["name"]
@@ -397,9 +399,11 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     # The convolution kept float computes in float from an int8 kernel (dynamic range): a quarter of the size.
     from ai_edge_litert.interpreter import Interpreter
 
+    from banet_tf.runtime.litert import op_details
+
     interpreter = Interpreter(model_content=content)
     tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
-    (conv_op,) = [op for op in interpreter._get_ops_details() if op["op_name"] == "CONV_2D"
+    (conv_op,) = [op for op in op_details(interpreter) if op["op_name"] == "CONV_2D"
                   and "/d2s_feature_5_conv" in tensors[op["outputs"][0]]["name"]]
     assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32 and tensors[conv_op["inputs"][1]]["dtype"] == np.int8
 

@@ -16,6 +16,7 @@ def _operators(variant):
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
     from banet_tf import build_banet
+    from banet_tf.runtime.litert import op_details
 
     model = build_banet(variant, "mobilenet_v2", (H, W))
     content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
@@ -24,7 +25,7 @@ def _operators(variant):
     tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
     return [(op["op_name"], tensors[op["outputs"][0]]["name"], tuple(tensors[op["outputs"][0]]["shape"]),
              [tuple(tensors[i]["shape"]) for i in op["inputs"] if i >= 0])
-            for op in interpreter._get_ops_details()]
+            for op in op_details(interpreter)]
 
 
 @pytest.fixture(scope="module")

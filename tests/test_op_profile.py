@@ -31,11 +31,13 @@ def test_every_operator_is_timed_alone_with_its_own_output(small_model):
     import op_profile
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
+    from banet_tf.runtime.litert import op_details
+
     # Without the default delegate, so that the operators are listed as they are in the file.
     interpreter = Interpreter(model_path=small_model,
                               experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
     interpreter.allocate_tensors()
-    ops = interpreter._get_ops_details()
+    ops = op_details(interpreter)
     tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
     result = op_profile.profile(small_model, threads=1, runs=3)
     assert [r["op"] for r in result["rows"]] == [op["op_name"] for op in ops]

@@ -22,6 +22,7 @@ import numpy as np, tensorflow as tf, tf_keras
 from ai_edge_litert.interpreter import Interpreter
 from banet_tf.deploy import legacy, qat
 from banet_tf.deploy.export import FLOAT_CANDIDATES
+from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
 
 stacks = dict(FLOAT_CANDIDATES)["D2S map stacks"]
@@ -42,7 +43,7 @@ content = qat.convert_qat(qat_model, (64, 96))
 interpreter = Interpreter(model_content=content)
 interpreter.allocate_tensors()
 tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
-ops = interpreter._get_ops_details()
+ops = op_details(interpreter)
 produced = {i for op in ops for i in op["outputs"]}
 attention_filters, stack_concatenations = [], []
 for op in ops:

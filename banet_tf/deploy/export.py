@@ -47,21 +47,16 @@ import numpy as np
 import tensorflow as tf
 
 from banet_tf.errors import BanetError, MissingFileError
+from banet_tf.models.estimator import INT8_FLOAT_LAYERS
+from banet_tf.models.head import INT8_FLOAT_CANDIDATES
 from banet_tf.quiet import deprecated_interpreter_warning, native_output
 from banet_tf.runtime.litert import interpreter_of, op_details
 
 FORMATS = ("float32", "float16", "dynamic", "int8")
-# Layers whose ops stay float in the int8 model: Eq. 2's softmax, Eq. 3's sum_i A_i * f_i
-# (from the int8 logits and features), the sigmoid and the scaling to metres. In int8 the
-# depth would have 256 levels; and the softmax stays where XNNPACK runs it (the int8
-# SOFTMAX op it does not take fell back to the reference kernels, 2 ms at 192x608).
-INT8_FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized")
-# What `select_float` may keep float besides, in the order it tries them: (name, regular
-# expression on the layer names of banet_tf.models.head).
-FLOAT_CANDIDATES = (
-    ("D2S map stacks", r"d2s_[a-z]+_\d_d2s|d2s_[a-z]+_(?:local|context|add|out_bn|maps)\w*|features"),
-    *((f"feature 1x1 conv, stage {i}", f"d2s_feature_{i}_conv") for i in (5, 4, 3, 2, 1)),
-)
+# The float tail of every int8 model, and what `select_float` may keep float besides, both named by
+# the model (the softmax also stays where XNNPACK runs it: the int8 SOFTMAX op it does not take fell
+# back to the reference kernels, 2 ms at 192x608).
+FLOAT_CANDIDATES = INT8_FLOAT_CANDIDATES
 # The median relative difference of int8 depth from float32 depth that `select_float` aims at, and
 # the least part of it that a group kept float must remove to stay float.
 INT8_TARGET = 0.02

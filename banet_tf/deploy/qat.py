@@ -53,16 +53,16 @@ import tf_keras  # noqa: E402
 from banet_tf import fileio  # noqa: E402
 from banet_tf.deploy import legacy  # noqa: E402
 from banet_tf.errors import run  # noqa: E402
+from banet_tf.models.estimator import INT8_FLOAT_LAYERS  # noqa: E402
 from banet_tf.quiet import native_output  # noqa: E402
 
 quantize = tfmot.quantization.keras
 MovingAverageQuantizer = quantize.quantizers.MovingAverageQuantizer
 LastValueQuantizer = quantize.quantizers.LastValueQuantizer
 
-# Layers left float (no fake-quantization): the converter keeps their ops in float32. The
-# same float tail as post-training int8 (`export.INT8_FLOAT_LAYERS`): the softmax, Eq. 3,
-# the sigmoid and the scaling to metres.
-FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized", "depth")
+# Layers left float (no fake-quantization), so that the converter keeps their ops in float32: the
+# same float tail as post-training int8.
+FLOAT_LAYERS = INT8_FLOAT_LAYERS
 
 
 class OutputQuantizeConfig(quantize.QuantizeConfig):

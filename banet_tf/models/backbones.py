@@ -9,17 +9,16 @@ network produced the stages.
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import re
 import warnings
-from collections.abc import Callable
 
 import keras
 
 from banet_tf.config import BACKBONES
 from banet_tf.errors import BanetError
 from banet_tf.models.densenet import DENSENET161, densenet_stages
+from banet_tf.models.registry import BACKBONE_SPECS, BackboneSpec
 
 BACKBONE_NAME = "backbone"
 
@@ -28,57 +27,10 @@ class BackboneWeightsError(BanetError, RuntimeError):
     """Backbone weights could not be found, fetched or matched to the network."""
 
 
-@dataclasses.dataclass(frozen=True)
-class BackboneSpec:
-    """How to build one backbone and where its five stages are.
-
-    Args:
-        preprocessing: `ImagePreprocessing` mode its ImageNet weights expect.
-        application: `keras.applications` constructor, or None when built here.
-        stage_layers: Names of the layers whose outputs are `s1..s5`.
-    """
-
-    preprocessing: str
-    application: Callable | None = None
-    stage_layers: tuple[str, ...] = ()
-
-
-
-
-def _keras_densenet_stages(blocks):
-    b1, b2, b3, _ = blocks
-    return ("conv1_relu", f"conv2_block{b1}_concat", f"conv3_block{b2}_concat", f"conv4_block{b3}_concat", "relu")
-
-
-BACKBONE_SPECS = {
-    "densenet161": BackboneSpec(preprocessing="torch"),
-    "densenet121": BackboneSpec(
-        "torch", keras.applications.DenseNet121, _keras_densenet_stages((6, 12, 24, 16))
-    ),
-    "densenet169": BackboneSpec(
-        "torch", keras.applications.DenseNet169, _keras_densenet_stages((6, 12, 32, 32))
-    ),
-    "densenet201": BackboneSpec(
-        "torch", keras.applications.DenseNet201, _keras_densenet_stages((6, 12, 48, 32))
-    ),
-    "resnet50": BackboneSpec(
-        "caffe",
-        keras.applications.ResNet50,
-        ("conv1_relu", "conv2_block3_out", "conv3_block4_out", "conv4_block6_out", "conv5_block3_out"),
-    ),
-    # s5 is the final 1x1 expansion (1280 channels), the network's last feature map.
-    "mobilenet_v2": BackboneSpec(
-        "tf",
-        keras.applications.MobileNetV2,
-        ("block_1_expand_relu", "block_3_expand_relu", "block_6_expand_relu", "block_13_expand_relu", "out_relu"),
-    ),
-}
-assert tuple(BACKBONE_SPECS) == BACKBONES
-
-
 def _imagenet_application(spec: BackboneSpec, name: str, input_shape):
     try:
-        return spec.application(include_top=False, weights="imagenet", input_shape=input_shape)
+        return getattr(keras.applications, spec.application)(include_top=False, weights="imagenet",
+                                                             input_shape=input_shape)
     except Exception as error:  # keras.utils.get_file raises a bare Exception on a failed fetch
         message = str(error)
         if "URL fetch failure" not in message:
@@ -128,7 +80,8 @@ def build_backbone(name: str, input_size: tuple[int, int], weights: str | None =
         if weights == "imagenet":
             application = _imagenet_application(spec, name, input_shape)
         else:
-            application = spec.application(include_top=False, weights=None, input_shape=input_shape)
+            application = getattr(keras.applications, spec.application)(include_top=False, weights=None,
+                                                                        input_shape=input_shape)
         images = application.input
         stages = [application.get_layer(layer).output for layer in spec.stage_layers]
     backbone = keras.Model(images, stages, name=BACKBONE_NAME)

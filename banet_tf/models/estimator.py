@@ -11,11 +11,16 @@ import keras
 
 from banet_tf.config import ModelConfig
 from banet_tf.layers import ImagePreprocessing
-from banet_tf.models.backbones import BACKBONE_NAME, BACKBONE_SPECS, build_backbone
+from banet_tf.models.backbones import BACKBONE_NAME, build_backbone
 from banet_tf.models.head import INTERMEDIATE_NAMES, banet_head
+from banet_tf.models.registry import BACKBONE_SPECS
 
 INPUT_NAME = "images"
 OUTPUT_NAME = "depth"
+# Layers whose ops stay float in an int8 model (post-training and QAT alike): Eq. 2's softmax,
+# Eq. 3's sum_i A_i * f_i (from int8 logits and features), the sigmoid and the scaling to metres.
+# In int8 the depth would have 256 levels. `head.INT8_FLOAT_CANDIDATES` lists what may stay float too.
+INT8_FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized", OUTPUT_NAME)
 
 
 def build_banet(

@@ -48,6 +48,7 @@ from banet_tf.layers import (
     MapSoftmax,
     MapwiseConvolution,
 )
+from banet_tf.models.registry import VARIANT_DIRECTIONS
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
 
@@ -67,16 +68,14 @@ INTERMEDIATE_NAMES = (
     "depth_logits",
 )
 
-
-def _directions(variant):
-    return {
-        "full": ("forward", "backward"),
-        "forward": ("forward",),
-        "backward": ("backward",),
-        "markov": ("forward", "backward"),
-        "local": ("forward", "backward"),
-        "vanilla": (),
-    }[variant]
+# What an int8 export may keep float beyond the float tail (`estimator.INT8_FLOAT_LAYERS`), in the
+# order `banet_tf.deploy.export.select_float` tries them: (name, regular expression on these layer
+# names). First the D2S modules' map stacks after each stage's 1x1 conv and depth-to-space (one int8
+# scale for five stages' maps), then each feature module's stage 1x1 conv, the coarsest first.
+INT8_FLOAT_CANDIDATES = (
+    ("D2S map stacks", r"d2s_[a-z]+_\d_d2s|d2s_[a-z]+_(?:local|context|add|out_bn|maps)\w*|features"),
+    *((f"feature 1x1 conv, stage {i}", f"d2s_feature_{i}_conv") for i in (5, 4, 3, 2, 1)),
+)
 
 
 def global_context(local_maps, name):
@@ -281,7 +280,7 @@ def banet_head(stages, variant="full"):
     markov = variant == "markov"
     outputs = {}
     attention_parts = []
-    for direction in _directions(variant):
+    for direction in VARIANT_DIRECTIONS[variant]:
         maps = d2s_maps(stages, strides, name=f"d2s_{direction}", context=context)
         outputs[f"{direction}_attention"] = attention_maps(maps, direction, markov=markov)
         attention_parts.append(outputs[f"{direction}_attention"])
