@@ -270,75 +270,60 @@ def read_mask(sample: Sample) -> np.ndarray | None:
     return (mask if mask.ndim == 2 else mask[..., 0]) != 0
 
 
+def _map_file(path: str, role: str, image: str,
+              image_size: tuple[int, int]) -> tuple[tuple[int, int], ArrayFile | None]:
+    """The size of a depth or mask file, checked against its image's, and its array's location if `.npy`/`.npz`.
+
+    `role` is `"depth"` (a PNG must be 16-bit grayscale, metres x 256) or
+    `"mask"` (any PNG; nonzero is valid).
+    """
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{role} file missing: {path}")
+    array = None
+    if path.lower().endswith(".png"):
+        height, width, bit_depth, colour_type = png_header(path)
+        if role == "depth" and bit_depth != 16:
+            raise ValueError(f"{bit_depth}-bit depth PNG; depth PNGs must be 16-bit (uint16, metres x 256)")
+        if role == "depth" and colour_type != 0:
+            raise ValueError(f"depth PNG has colour type {colour_type}; expected single-channel grayscale (0)")
+        size = (height, width)
+    elif path.lower().endswith((".npy", ".npz")):
+        array = array_file(path)
+        dtypes = _DEPTH_DTYPES if role == "depth" else _MASK_DTYPES
+        if array.dtype not in dtypes:
+            raise ValueError(f"{role} dtype {array.dtype}; expected one of {', '.join(dtypes)}")
+        size = _map_size(array.shape, role)
+    else:
+        raise ValueError(f"unsupported {role} format; expected a {'16-bit ' * (role == 'depth')}.png, .npy or .npz")
+    if size != image_size:
+        raise ValueError(f"{role} is {size[0]}x{size[1]} but its image {image} is {image_size[0]}x{image_size[1]}")
+    return size, array
+
+
 def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleStats | None, BadSample | None]:
-    """Validates one sample's files; returns it completed with array locations, or why it is bad."""
+    """Validates one sample's files; returns it completed with array locations, or why it is bad.
+
+    Always: the files exist and their headers agree (format, dtype, size).
+    With `full`, the depth (and mask) are also decoded: no NaN, inf or
+    negative depth, and the density and range of the valid pixels.
+    """
     current = sample.image
     try:
         if not os.path.isfile(sample.image):
             raise FileNotFoundError(f"image file missing: {sample.image}")
-        image_size = _image_size(sample.image, full)
-        stats = SampleStats(image_size=image_size)
+        stats = SampleStats(image_size=_image_size(sample.image, full))
         if sample.depth is None:
             return sample, stats, None
-
         current = sample.depth
-        if not os.path.isfile(sample.depth):
-            raise FileNotFoundError(f"depth file missing: {sample.depth}")
-        depth_array = None
-        if sample.depth.lower().endswith(".png"):
-            height, width, bit_depth, colour_type = png_header(sample.depth)
-            if bit_depth != 16:
-                raise ValueError(
-                    f"{bit_depth}-bit depth PNG; depth PNGs must be 16-bit (uint16, metres x 256)"
-                )
-            if colour_type != 0:
-                raise ValueError(f"depth PNG has colour type {colour_type}; expected single-channel grayscale (0)")
-            depth_size = (height, width)
-        elif sample.depth.lower().endswith((".npy", ".npz")):
-            depth_array = array_file(sample.depth)
-            if depth_array.dtype not in _DEPTH_DTYPES:
-                raise ValueError(f"depth dtype {depth_array.dtype}; expected one of {', '.join(_DEPTH_DTYPES)}")
-            depth_size = _map_size(depth_array.shape, "depth")
-        else:
-            raise ValueError("unsupported depth format; expected a 16-bit .png, .npy or .npz")
-        if depth_size != image_size:
-            raise ValueError(
-                f"depth is {depth_size[0]}x{depth_size[1]} but its image {sample.image} is "
-                f"{image_size[0]}x{image_size[1]}"
-            )
-
+        stats.depth_size, depth_array = _map_file(sample.depth, "depth", sample.image, stats.image_size)
         mask_array = None
         if sample.mask is not None:
             current = sample.mask
-            if not os.path.isfile(sample.mask):
-                raise FileNotFoundError(f"mask file missing: {sample.mask}")
-            if sample.mask.lower().endswith(".png"):
-                height, width, _, _ = png_header(sample.mask)
-                mask_size = (height, width)
-            else:
-                mask_array = array_file(sample.mask)
-                if mask_array.dtype not in _MASK_DTYPES:
-                    raise ValueError(f"mask dtype {mask_array.dtype}; expected one of {', '.join(_MASK_DTYPES)}")
-                mask_size = _map_size(mask_array.shape, "mask")
-            if mask_size != image_size:
-                raise ValueError(
-                    f"mask is {mask_size[0]}x{mask_size[1]} but its image {sample.image} is "
-                    f"{image_size[0]}x{image_size[1]}"
-                )
-
+            _, mask_array = _map_file(sample.mask, "mask", sample.image, stats.image_size)
         sample = dataclasses.replace(sample, depth_array=depth_array, mask_array=mask_array)
-        stats.depth_size = depth_size
         if full:
             current = sample.depth
-            depth = read_depth(sample)
-            if depth.shape != depth_size:
-                raise ValueError("depth PNG cannot be decoded (corrupt data)")
-            finite = np.isfinite(depth)
-            if not finite.all():
-                raise ValueError(f"depth has {int((~finite).sum())} NaN/inf value(s)")
-            if (depth < 0).any():
-                raise ValueError(f"depth has {int((depth < 0).sum())} negative value(s) (min {depth.min():.3f} m)")
-            valid = (depth > 0) & (depth <= sample.max_depth_m)
+            valid, depth = _valid_depth(sample, stats.depth_size)
             if sample.mask is not None:
                 current = sample.mask
                 valid &= read_mask(sample)
@@ -348,6 +333,19 @@ def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleSta
         return sample, stats, None
     except (OSError, ValueError, zipfile.BadZipFile) as error:
         return sample, None, BadSample(file=current, reason=str(error))
+
+
+def _valid_depth(sample: Sample, depth_size: tuple[int, int]):
+    """The decoded depth and its pixels with ground truth in (0, max depth]; ValueError for a corrupt map."""
+    depth = read_depth(sample)
+    if depth.shape != depth_size:
+        raise ValueError("depth PNG cannot be decoded (corrupt data)")
+    finite = np.isfinite(depth)
+    if not finite.all():
+        raise ValueError(f"depth has {int((~finite).sum())} NaN/inf value(s)")
+    if (depth < 0).any():
+        raise ValueError(f"depth has {int((depth < 0).sum())} negative value(s) (min {depth.min():.3f} m)")
+    return (depth > 0) & (depth <= sample.max_depth_m), depth
 
 
 class Progress:

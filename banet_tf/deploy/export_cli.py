@@ -297,65 +297,77 @@ def parity_markdown(rows: dict) -> str:
 
 
 def main(argv=None) -> int:
+    """Export, then the parity report, then the gate: 0, 1 for a parity breach; a bad model raises ExportError."""
     parser, args = parse_args(argv)
     model_path, model, data, train_split, val_split, out, loss = _sources(parser, args)
 
-    from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import (
-        ExportError,
-        convert,
-        export_saved_model,
-        gpu_compatibility,
-        input_size_of,
-        inspect_tflite,
-        selected,
-    )
+    from banet_tf.deploy.export import input_size_of
     from banet_tf.models.estimator import load_model
 
     model = model or load_model(model_path)
     input_size = input_size_of(model)
     print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
+    files, int8_report, all_int8 = export_all(args, model, model_path, data, train_split, loss, out)
+    if args.no_parity:
+        return 0
+    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out)
+    for line in failed:
+        print(f"parity breach: {line}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _file_info(content: bytes) -> dict:
+    from banet_tf.deploy.export import gpu_compatibility, inspect_tflite
+
+    return {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content), "size_bytes": len(content)}
+
+
+def export_all(args, model, model_path, data, train_split, loss, out):
+    """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
+
+    Returns:
+        `(files, int8_report, all_int8)`: the `.tflite` path of each format,
+        the int8 selection's report (empty without int8), and the all-int8
+        model's content when the selection kept something float (else None).
+
+    Raises:
+        ExportError: a format that cannot be exported for a device, or QAT failed.
+    """
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, selected
+
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
     print("  saved_model/ written")
     calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
         if "int8" in args.formats else None
-    files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size), "files": {}}
+    files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
+                         "files": {}}
     int8_report: dict = {}
-    try:
-        float_content = None
-        for fmt in args.formats:
-            content = convert(saved_model, fmt, calibration, float_content=float_content,
-                              select=not args.all_int8, report=int8_report if fmt == "int8" else None,
-                              target=args.int8_target / 100.0)
-            if fmt == "float32":
-                float_content = content
-            if fmt == "int8":
-                print_selection(int8_report)
-            path = os.path.join(out, f"banet_{fmt}.tflite")
-            fileio.write_bytes(path, content)
-            files[fmt] = path
-            info = {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content),
-                    "size_bytes": len(content)}
-            report["files"][fmt] = info
-            gpu = "GPU-delegate compatible" if info["gpu_delegate"]["compatible"] else \
-                f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
-            print(f"  {os.path.basename(path)}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
-                  f"{sum(info['ops'].values())} builtin ops, {gpu}")
-        if args.qat:
-            path = os.path.join(out, "banet_qat_int8.tflite")
-            kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
-            code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"), kept)
-            if code:
-                print(f"error: QAT failed (exit {code}); see its output above", file=sys.stderr)
-                return 2
-            with open(path, "rb") as f:
-                content = f.read()
-            files["qat_int8"] = path
-            report["files"]["qat_int8"] = {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content),
-                                           "size_bytes": len(content)}
-    except ExportError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    float_content = None
+    for fmt in args.formats:
+        content = convert(saved_model, fmt, calibration, float_content=float_content,
+                          select=not args.all_int8, report=int8_report if fmt == "int8" else None,
+                          target=args.int8_target / 100.0)
+        if fmt == "float32":
+            float_content = content
+        if fmt == "int8":
+            print_selection(int8_report)
+        files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
+        fileio.write_bytes(files[fmt], content)
+        info = report["files"][fmt] = _file_info(content)
+        gpu = "GPU-delegate compatible" if info["gpu_delegate"]["compatible"] else \
+            f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
+        print(f"  {os.path.basename(files[fmt])}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
+              f"{sum(info['ops'].values())} builtin ops, {gpu}")
+    if args.qat:
+        path = os.path.join(out, "banet_qat_int8.tflite")
+        kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
+        code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"), kept)
+        if code:
+            raise ExportError(f"QAT failed (exit {code}); see its output above")
+        with open(path, "rb") as f:
+            report["files"]["qat_int8"] = _file_info(f.read())
+        files["qat_int8"] = path
     all_int8 = None
     if int8_report:
         # The all-int8 model, timed beside the result when the selection kept something float.
@@ -363,12 +375,7 @@ def main(argv=None) -> int:
         all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
         report["files"]["int8"]["float_selection"] = int8_report["selection"]
     fileio.write_json(os.path.join(out, "export.json"), report)
-    if args.no_parity:
-        return 0
-    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out)
-    for line in failed:
-        print(f"parity breach: {line}", file=sys.stderr)
-    return 1 if failed else 0
+    return files, int8_report, all_int8
 
 
 def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
