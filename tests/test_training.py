@@ -62,6 +62,28 @@ def test_diode_defaults_and_config_file_precedence(tmp_path):
     assert (data.dataset, model.variant, train.epochs, train.batch_size) == ("diode", "markov", 9, 4)
 
 
+def test_a_config_file_overrides_its_base_key_by_key(tmp_path):
+    from banet_tf.errors import ConfigError, MissingFileError
+
+    (tmp_path / "base").mkdir()
+    (tmp_path / "base" / "recipe.yaml").write_text(
+        "data: {dataset: diode, data_root: /d, scene_type: outdoor}\nmodel: {variant: markov}\n"
+        "train: {epochs: 7, batch_size: 4}\n")
+    child = tmp_path / "child.yaml"
+    child.write_text("base: base/recipe.yaml\ndata: {scene_type: indoors}\ntrain: {epochs: 3}\n")
+    data, model, train, _ = options.resolve(["--config", str(child), "--batch-size", "2"])
+    assert (data.dataset, data.data_root, data.scene_type) == ("diode", "/d", "indoors")
+    assert (model.variant, train.epochs, train.batch_size) == ("markov", 3, 2)
+    # A base that is missing is named with the file that wants it; bases that loop are refused.
+    (tmp_path / "orphan.yaml").write_text("base: nowhere.yaml\n")
+    with pytest.raises(MissingFileError, match=r"nowhere.yaml \(the base of .*orphan.yaml\)"):
+        options.read_config_file(str(tmp_path / "orphan.yaml"))
+    (tmp_path / "a.yaml").write_text("base: b.yaml\n")
+    (tmp_path / "b.yaml").write_text("base: a.yaml\n")
+    with pytest.raises(ConfigError, match=r"cycle: .*a.yaml -> .*b.yaml -> .*a.yaml"):
+        options.read_config_file(str(tmp_path / "a.yaml"))
+
+
 def test_bad_options_fail_with_the_value(tmp_path, capsys):
     with pytest.raises(SystemExit):
         options.resolve(["--data-root", "/d", "--variant", "bi"])

@@ -136,9 +136,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def read_config_file(path: str) -> dict:
+def read_config_file(path: str, _seen: tuple[str, ...] = ()) -> dict:
+    """The `data`, `model` and `train` sections of a JSON or YAML config file.
+
+    A file may name another as its `base` (a path relative to the file): the
+    base's sections come first and the file's own values override them, key
+    by key, so a table's recipes share one file per dataset (`configs/base/`).
+    """
     if not os.path.isfile(path):
-        raise MissingFileError(f"config file not found: {path}")
+        raise MissingFileError(f"config file not found: {path}" + (f" (the base of {_seen[-1]})" if _seen else ""))
+    if os.path.realpath(path) in map(os.path.realpath, _seen):
+        raise ConfigError(f"{path}: its bases form a cycle: {' -> '.join([*_seen, path])}")
     with open(path) as f:
         text = f.read()
     if path.endswith((".yaml", ".yml")):
@@ -147,10 +155,20 @@ def read_config_file(path: str) -> dict:
         values = yaml.safe_load(text) or {}
     else:
         values = json.loads(text)
-    if not isinstance(values, dict) or set(values) - {"data", "model", "train"}:
-        raise ConfigError(f"{path}: expected a mapping with 'data', 'model' and 'train' sections; got keys "
-                         f"{sorted(values) if isinstance(values, dict) else type(values).__name__}")
-    return values
+    if not isinstance(values, dict) or set(values) - {"base", "data", "model", "train"}:
+        raise ConfigError(f"{path}: expected a mapping with 'data', 'model' and 'train' sections (and an optional "
+                          f"'base'); got keys {sorted(values) if isinstance(values, dict) else type(values).__name__}")
+    for section in ("data", "model", "train"):
+        if not isinstance(values.get(section, {}), dict):
+            raise ConfigError(f"{path}: section {section!r} must be a mapping, got {values[section]!r}")
+    base = values.pop("base", None)
+    if base is None:
+        return values
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: 'base' must be a path to another config file, got {base!r}")
+    inherited = read_config_file(os.path.join(os.path.dirname(path), base), (*_seen, path))
+    return {section: {**inherited.get(section, {}), **values.get(section, {})}
+            for section in ("data", "model", "train") if section in inherited or section in values}
 
 
 def resolve(argv=None) -> tuple[DataConfig, ModelConfig, TrainConfig, bool]:
