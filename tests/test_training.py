@@ -312,25 +312,21 @@ def test_evaluate_a_model_file_on_its_own_range(reference_run, kitti_root, tmp_p
 
 def test_plateau_schedule(tmp_path):
     import keras
-    import tensorflow as tf
 
-    from banet_tf.training.trainer import Trainer
+    from banet_tf.training.trainer import Trainer, TrainingState
 
     data = DataConfig(dataset="kitti", data_root=str(tmp_path))
     train = TrainConfig(out_dir=str(tmp_path), learning_rate=1e-3, min_learning_rate=2e-5, plateau_patience=2,
                         plateau_factor=0.1)
     trainer = Trainer(data, ModelConfig(backbone="mobilenet_v2", input_size=(64, 64)), train, log=lambda *a: None)
     trainer.run_dir = str(tmp_path)
-    state = {"step": tf.Variable(0, dtype=tf.int64), "learning_rate": tf.Variable(1e-3, dtype=tf.float64),
-             "best_monitor": tf.Variable(np.inf, dtype=tf.float64),
-             "plateau_best": tf.Variable(np.inf, dtype=tf.float64),
-             "plateau_wait": tf.Variable(0, dtype=tf.int64)}
+    state = TrainingState.start(1e-3)
     optimizer = keras.optimizers.Adam(1e-3)
     model = keras.Sequential([keras.Input((2,)), keras.layers.Dense(1)])
     rates = []
     for epoch, silog in enumerate([5.0, 6.0, 6.0, 4.0, 7.0, 7.0, 7.0, 7.0, 7.0, 7.0]):
         trainer._end_epoch(epoch, {"metrics": {"silog": silog}, "images": 1}, state, optimizer, model, None)
-        rates.append(float(state["learning_rate"].numpy()))
+        rates.append(state.value("learning_rate"))
     # Two epochs without improvement: x0.1 (1e-4); after 4.0, two more: 1e-5 is below the floor, so 2e-5.
     assert rates == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4, 1e-4, 2e-5, 2e-5, 2e-5, 2e-5, 2e-5])
     assert float(optimizer.learning_rate.numpy()) == pytest.approx(2e-5)

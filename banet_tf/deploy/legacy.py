@@ -22,6 +22,7 @@ import tf_keras
 
 from banet_tf import layers as banet_layers
 from banet_tf.errors import BanetError
+from banet_tf.fast import blocks, planes
 
 
 class ImagePreprocessing(tf_keras.layers.Layer):
@@ -56,7 +57,7 @@ class MapSoftmax(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.MapSoftmax`."""
 
     def call(self, logits):
-        return banet_layers.softmax_over_maps(logits)
+        return planes.softmax_over_maps(logits)
 
 
 class MapBatchNormalization(tf_keras.layers.BatchNormalization):
@@ -66,21 +67,21 @@ class MapBatchNormalization(tf_keras.layers.BatchNormalization):
         # tf_keras' own reading of `training` (the learning phase; False for a frozen layer).
         if self._get_training_value(training) is not False:
             return super().call(inputs, training=training)
-        return tf.cast(banet_layers.batchnorm_on_planes(self, inputs), self.compute_dtype)
+        return tf.cast(planes.batchnorm_on_planes(self, inputs), self.compute_dtype)
 
 
 class MapAddition(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.MapAddition`."""
 
     def call(self, inputs):
-        return banet_layers.add_maps(inputs)
+        return planes.add_maps(inputs)
 
 
 class AttentionFusion(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.AttentionFusion`."""
 
     def call(self, inputs):
-        return banet_layers.fuse_attention(*inputs)
+        return planes.fuse_attention(*inputs)
 
 
 class DirectionalAttention(tf_keras.layers.Layer):
@@ -117,7 +118,7 @@ class DirectionalAttention(tf_keras.layers.Layer):
         return self.convolve(inputs, kernels, biases)
 
     def convolve(self, inputs, kernels, biases):
-        return banet_layers.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
+        return blocks.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
@@ -169,7 +170,7 @@ def _affine_weights(layer) -> tuple[np.ndarray, np.ndarray] | None:
     if isinstance(layer, keras.layers.BatchNormalization):
         weights = {w.path.split("/")[-1]: np.asarray(w.numpy(), np.float64) for w in layer.weights}
         channels = weights["moving_mean"].shape[0]
-        scale, bias = banet_layers.batchnorm_affine(weights.get("gamma", np.ones(channels)),
+        scale, bias = planes.batchnorm_affine(weights.get("gamma", np.ones(channels)),
                                                     weights.get("beta", np.zeros(channels)),
                                                     weights["moving_mean"], weights["moving_variance"],
                                                     layer.epsilon)

@@ -211,7 +211,7 @@ def concatenate_maps(maps, name):
     few bytes at a time: 1.4 ms for five one-channel maps at 192x608 and
     0.5 ms for two stacks of five, against 0.4 ms for this form. The
     converter cancels a stack's transpose to planes against a transpose
-    from planes that produced it (`banet_tf.layers.from_planes`). Stock
+    from planes that produced it (`banet_tf.fast.planes.from_planes`). Stock
     layers only; the last is named `name`.
     """
     if len(maps) == 1:

@@ -24,6 +24,7 @@ batches its epoch had already consumed, so `resume` continues the same stream.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -204,6 +205,44 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
+@dataclasses.dataclass
+class TrainingState:
+    """Where a run is and its schedule: what a checkpoint holds besides the weights and the optimizer.
+
+    Each field is a scalar `tf.Variable`, checkpointed under its field name
+    (the names of runs saved before, which `--resume` restores).
+    """
+
+    step: tf.Variable
+    epoch: tf.Variable
+    step_in_epoch: tf.Variable
+    learning_rate: tf.Variable
+    best_monitor: tf.Variable
+    plateau_best: tf.Variable
+    plateau_wait: tf.Variable
+
+    @classmethod
+    def start(cls, learning_rate: float) -> TrainingState:
+        """Step 0 of epoch 0 at `learning_rate`, nothing seen yet."""
+        def counter():
+            return tf.Variable(0, dtype=tf.int64, trainable=False)
+
+        def unseen():
+            return tf.Variable(math.inf, dtype=tf.float64, trainable=False)
+
+        return cls(step=counter(), epoch=counter(), step_in_epoch=counter(),
+                   learning_rate=tf.Variable(learning_rate, dtype=tf.float64, trainable=False),
+                   best_monitor=unseen(), plateau_best=unseen(), plateau_wait=counter())
+
+    def variables(self) -> dict[str, tf.Variable]:
+        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+
+    def value(self, name: str):
+        """A field's value as a Python int or float."""
+        number = getattr(self, name).numpy()
+        return int(number) if getattr(self, name).dtype.is_integer else float(number)
+
+
 class Trainer:
     """Trains one BANet model as the three configs say; `run()` returns the metrics.json content."""
 
@@ -284,15 +323,7 @@ class Trainer:
             if self.train_config.mixed_precision == "mixed_float16":
                 optimizer = keras.optimizers.LossScaleOptimizer(optimizer)
             optimizer.build(model.trainable_variables)
-            state = {
-                "step": tf.Variable(0, dtype=tf.int64, trainable=False),
-                "epoch": tf.Variable(0, dtype=tf.int64, trainable=False),
-                "step_in_epoch": tf.Variable(0, dtype=tf.int64, trainable=False),
-                "learning_rate": tf.Variable(self.train_config.learning_rate, dtype=tf.float64, trainable=False),
-                "best_monitor": tf.Variable(math.inf, dtype=tf.float64, trainable=False),
-                "plateau_best": tf.Variable(math.inf, dtype=tf.float64, trainable=False),
-                "plateau_wait": tf.Variable(0, dtype=tf.int64, trainable=False),
-            }
+            state = TrainingState.start(self.train_config.learning_rate)
         return model, optimizer, state
 
     def _checkpoint_dir(self) -> str:
@@ -340,120 +371,134 @@ class Trainer:
     # --- the loop ---------------------------------------------------------------------------------
 
     def run(self) -> dict:
+        """Trains for the configured epochs (from the last checkpoint with `resume`); returns metrics.json's content."""
         self._prepare_run_dir()
         train_index, val_index = self._indexes()
         baseline_m = median_depth(train_index, seed=self.train_config.seed)
         self.log(f"constant baseline: the training median, {baseline_m:.2f} m")
         model, optimizer, state = self._build()
         self.model, self.optimizer = model, optimizer
-        checkpoint = tf.train.Checkpoint(
-            model=_variables_by_name(model.weights), optimizer=_variables_by_name(optimizer.variables), **state)
-        manager = tf.train.CheckpointManager(checkpoint, self._checkpoint_dir(), self.train_config.keep_checkpoints)
-        if self.train_config.resume:
-            checkpoint.restore(tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))).assert_consumed()
-            self.log(f"resumed from step {int(state['step'].numpy())} (epoch {int(state['epoch'].numpy()) + 1}, "
-                     f"{int(state['step_in_epoch'].numpy())} step(s) into it)")
-        optimizer.learning_rate = float(state["learning_rate"].numpy())
-
+        manager = self._restore(model, optimizer, state)
         steps = self.train_config.steps_per_epoch or len(train_index) // self.train_config.batch_size
         if steps < 1:
             raise ConfigError(
                 f"{train_index.describe()}: fewer samples than batch_size={self.train_config.batch_size}")
         val_ds = build_dataset(val_index, self.data, "eval", self.train_config.eval_batch_size)
-        loss_fn = get_loss(self.train_config.loss, self.train_config.variance_focus)
-        train_step = self._train_step(model, optimizer, loss_fn)
+        train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss,
+                                                                 self.train_config.variance_focus))
         writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
         # One JSON line per step, appended and flushed: what a killed run had done stays on disk.
         log_path = os.path.join(self.run_dir, "train_log.jsonl")
         if self.chief and self.train_config.resume:
-            _truncate_log(log_path, int(state["step"].numpy()))
+            _truncate_log(log_path, state.value("step"))
         log_file = open(log_path, "a") if self.chief else None
         previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
         images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
         try:
-            while int(state["epoch"].numpy()) < self.train_config.epochs:
-                epoch = int(state["epoch"].numpy())
-                skip = int(state["step_in_epoch"].numpy())
-                progbar = keras.utils.Progbar(steps, stateful_metrics=["lr"], verbose=1 if self.chief else 0)
-                self.log(f"epoch {epoch + 1}/{self.train_config.epochs}")
-                if skip:
-                    progbar.update(skip)
+            while state.value("epoch") < self.train_config.epochs:
                 epoch_start = time.perf_counter()
-                for batch in self._epoch_dataset(train_index, epoch, steps, skip):
-                    loss = float(train_step(batch).numpy())
-                    if not math.isfinite(loss):
-                        raise TrainingDiverged(
-                            f"loss became {loss} at step {int(state['step'].numpy()) + 1} (epoch {epoch + 1}); "
-                            f"stopped without saving: the last good checkpoint in {manager.directory} is kept")
-                    self.losses.append(loss)
-                    self.batch_names.append([n.decode() for part in self.strategy.experimental_local_results(
-                        batch["name"]) for n in part.numpy()])
-                    state["step"].assign_add(1)
-                    state["step_in_epoch"].assign_add(1)
-                    images += self.train_config.batch_size
-                    step = int(state["step"].numpy())
-                    if log_file:
-                        log_file.write(json.dumps({"step": step, "epoch": epoch + 1, "loss": loss,
-                                                   "learning_rate": float(state["learning_rate"].numpy())}) + "\n")
-                        log_file.flush()
-                    progbar.update(int(state["step_in_epoch"].numpy()),
-                                   [("loss", loss), ("lr", float(state["learning_rate"].numpy()))])
-                    if writer:
-                        with writer.as_default(step=step):
-                            tf.summary.scalar("train/loss", loss)
-                    every = self.train_config.checkpoint_every_steps
-                    if every and step % every == 0:
-                        manager.save(checkpoint_number=step)
-                    if self._interrupted:
-                        manager.save(checkpoint_number=step)
-                        raise TrainingInterrupted(
-                            f"interrupted at step {step}; checkpoint saved in {manager.directory}. "
-                            "Continue with the same command and --resume.")
+                images += self._train_epoch(train_index, steps, train_step, state, manager, log_file, writer)
                 train_seconds += time.perf_counter() - epoch_start
                 result = evaluate(model, val_ds)  # the baseline is the same every epoch: scored once, at the end
-                self._end_epoch(epoch, result, state, optimizer, model, writer)
-                state["epoch"].assign_add(1)
-                state["step_in_epoch"].assign(0)
-                manager.save(checkpoint_number=int(state["step"].numpy()))
+                self._end_epoch(state.value("epoch"), result, state, optimizer, model, writer)
+                state.epoch.assign_add(1)
+                state.step_in_epoch.assign(0)
+                manager.save(checkpoint_number=state.value("step"))
         finally:
             signal.signal(signal.SIGINT, previous_handler)
             if log_file:
                 log_file.close()
             if not self.chief:
                 shutil.rmtree(self._checkpoint_dir(), ignore_errors=True)
+        return self._finish(val_ds, baseline_m, images, train_seconds, time.perf_counter() - start_wall, state)
 
-        return self._finish(val_ds, baseline_m, images, train_seconds, time.perf_counter() - start_wall,
-                            state)
+    def _restore(self, model, optimizer, state: TrainingState) -> tf.train.CheckpointManager:
+        """The run's checkpoint manager, after restoring the last checkpoint into all three with `resume`."""
+        checkpoint = tf.train.Checkpoint(model=_variables_by_name(model.weights),
+                                         optimizer=_variables_by_name(optimizer.variables), **state.variables())
+        manager = tf.train.CheckpointManager(checkpoint, self._checkpoint_dir(), self.train_config.keep_checkpoints)
+        if self.train_config.resume:
+            checkpoint.restore(tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))).assert_consumed()
+            self.log(f"resumed from step {state.value('step')} (epoch {state.value('epoch') + 1}, "
+                     f"{state.value('step_in_epoch')} step(s) into it)")
+        optimizer.learning_rate = state.value("learning_rate")
+        return manager
 
-    def _end_epoch(self, epoch, result, state, optimizer, model, writer) -> None:
+    def _train_epoch(self, train_index, steps, train_step, state: TrainingState, manager, log_file, writer) -> int:
+        """The rest of the current epoch's steps (all of them unless resumed inside it); returns its images."""
+        epoch, skip = state.value("epoch"), state.value("step_in_epoch")
+        progbar = keras.utils.Progbar(steps, stateful_metrics=["lr"], verbose=1 if self.chief else 0)
+        self.log(f"epoch {epoch + 1}/{self.train_config.epochs}")
+        if skip:
+            progbar.update(skip)
+        images = 0
+        for batch in self._epoch_dataset(train_index, epoch, steps, skip):
+            loss = float(train_step(batch).numpy())
+            if not math.isfinite(loss):
+                raise TrainingDiverged(
+                    f"loss became {loss} at step {state.value('step') + 1} (epoch {epoch + 1}); "
+                    f"stopped without saving: the last good checkpoint in {manager.directory} is kept")
+            self.losses.append(loss)
+            self.batch_names.append([n.decode() for part in self.strategy.experimental_local_results(
+                batch["name"]) for n in part.numpy()])
+            state.step.assign_add(1)
+            state.step_in_epoch.assign_add(1)
+            images += self.train_config.batch_size
+            self._log_step(state, loss, progbar, log_file, writer)
+            self._checkpoint_step(state, manager)
+        return images
+
+    def _log_step(self, state: TrainingState, loss: float, progbar, log_file, writer) -> None:
+        """The step's loss and learning rate: a train_log.jsonl line, the progress bar, TensorBoard."""
+        step, learning_rate = state.value("step"), state.value("learning_rate")
+        if log_file:
+            log_file.write(json.dumps({"step": step, "epoch": state.value("epoch") + 1, "loss": loss,
+                                       "learning_rate": learning_rate}) + "\n")
+            log_file.flush()
+        progbar.update(state.value("step_in_epoch"), [("loss", loss), ("lr", learning_rate)])
+        if writer:
+            with writer.as_default(step=step):
+                tf.summary.scalar("train/loss", loss)
+
+    def _checkpoint_step(self, state: TrainingState, manager) -> None:
+        """Saves every `checkpoint_every_steps` steps, and on SIGINT, which then ends the run."""
+        step, every = state.value("step"), self.train_config.checkpoint_every_steps
+        if every and step % every == 0:
+            manager.save(checkpoint_number=step)
+        if self._interrupted:
+            manager.save(checkpoint_number=step)
+            raise TrainingInterrupted(f"interrupted at step {step}; checkpoint saved in {manager.directory}. "
+                                      "Continue with the same command and --resume.")
+
+    def _end_epoch(self, epoch, result, state: TrainingState, optimizer, model, writer) -> None:
         metrics = result["metrics"]
         value = metrics[self.monitor]
         self.log(f"val ({result['images']} images): " + ", ".join(f"{k} {v:.3f}" for k, v in metrics.items()))
         if writer:
-            with writer.as_default(step=int(state["step"].numpy())):
+            with writer.as_default(step=state.value("step")):
                 for name, v in metrics.items():
                     tf.summary.scalar(f"val/{name}", v)
-                tf.summary.scalar("train/learning_rate", float(state["learning_rate"].numpy()))
+                tf.summary.scalar("train/learning_rate", state.value("learning_rate"))
         # Plateau: x factor after `patience` epochs without a better validation score, down to the minimum.
-        if value < float(state["plateau_best"].numpy()):
-            state["plateau_best"].assign(value)
-            state["plateau_wait"].assign(0)
+        if value < state.value("plateau_best"):
+            state.plateau_best.assign(value)
+            state.plateau_wait.assign(0)
         else:
-            state["plateau_wait"].assign_add(1)
-            if int(state["plateau_wait"].numpy()) >= self.train_config.plateau_patience:
-                lr = max(float(state["learning_rate"].numpy()) * self.train_config.plateau_factor,
+            state.plateau_wait.assign_add(1)
+            if state.value("plateau_wait") >= self.train_config.plateau_patience:
+                lr = max(state.value("learning_rate") * self.train_config.plateau_factor,
                          self.train_config.min_learning_rate)
-                state["learning_rate"].assign(lr)
+                state.learning_rate.assign(lr)
                 optimizer.learning_rate = lr
-                state["plateau_wait"].assign(0)
+                state.plateau_wait.assign(0)
                 self.log(f"validation {self.monitor} has not improved for {self.train_config.plateau_patience} "
                          f"epoch(s): learning rate {lr:g}")
-        if value < float(state["best_monitor"].numpy()):
-            state["best_monitor"].assign(value)
+        if value < state.value("best_monitor"):
+            state.best_monitor.assign(value)
             if self.chief:
                 _save_keras(model, os.path.join(self.run_dir, "best.keras"))
                 fileio.write_json(os.path.join(self.run_dir, "best_epoch.json"),
-                                  {"epoch": epoch + 1, "step": int(state["step"].numpy()), "val": metrics})
+                                  {"epoch": epoch + 1, "step": state.value("step"), "val": metrics})
 
     def _finish(self, val_ds, baseline_m, images, train_seconds, wall_seconds, state) -> dict:
         from banet_tf.models.estimator import load_model
@@ -462,8 +507,8 @@ class Trainer:
             "images_per_s": images / train_seconds if train_seconds else None,
             "peak_memory_mb": _peak_memory_mb(),
             "images": images,
-            "steps": int(state["step"].numpy()),
-            "epochs": int(state["epoch"].numpy()),
+            "steps": state.value("step"),
+            "epochs": state.value("epoch"),
             "train_seconds": train_seconds,
             "wall_seconds": wall_seconds,
             "replicas": self.strategy.num_replicas_in_sync,

@@ -1,0 +1,85 @@
+"""Per-pixel operations over a few stacked maps, computed between their planes.
+
+A stack of N maps is (B, H, W, N); with N = 5 every pixel is a five-value
+row, and a softmax, sum or affine map over that last axis costs LiteRT far
+more than its arithmetic, row by row. As (B, N, H*W) planes (`to_planes`, a
+transpose) the same operation is element-wise between N long vectors, and
+the converter cancels a transpose to planes against the transpose from
+planes before it, so consecutive map operations share one. Each function is
+the plain operation (`tests/test_planes.py`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import tensorflow as tf
+
+
+def to_planes(maps):
+    """(B, H, W, N) to (B, N, H*W): one plane per map (a transpose)."""
+    _, h, w, n = maps.shape
+    return tf.transpose(tf.reshape(maps, [-1, h * w, n]), [0, 2, 1])
+
+
+def from_planes(planes, h: int, w: int):
+    """The inverse of `to_planes`."""
+    n = planes.shape[1]
+    return tf.reshape(tf.transpose(planes, [0, 2, 1]), [-1, h, w, n])
+
+
+def softmax_over_maps(logits):
+    """Eq. 2: the softmax over the N maps (last axis) of (B, H, W, N) logits, computed on planes.
+
+    `exp(l - max l) / sum exp(l - max l)`, the same function as
+    `tf.nn.softmax(logits, -1)`, but as element-wise operations between N
+    planes. A softmax over five channels is a five-element row per pixel:
+    under LiteRT it takes 3.4 ms at 192x608, against about 1 ms for the
+    planes and their transpose.
+    """
+    _, h, w, _ = logits.shape
+    planes = to_planes(logits)
+    planes = tf.exp(planes - tf.reduce_max(planes, axis=1, keepdims=True))
+    return from_planes(planes / tf.reduce_sum(planes, axis=1, keepdims=True), h, w)
+
+
+def fuse_attention(attention, features):
+    """Eq. 3 before the sigmoid: `sum_i A_i * f_i` over the last axis, kept as a channel.
+
+    Summed over planes (`to_planes`): a sum over five channels is as slow as
+    the softmax under LiteRT, and the transpose of `attention` cancels the one
+    that `softmax_over_maps` ends with.
+    """
+    _, h, w, _ = attention.shape
+    total = tf.reduce_sum(to_planes(attention) * to_planes(features), axis=1, keepdims=True)
+    return tf.reshape(total, [-1, h, w, 1])
+
+
+def add_maps(stacks):
+    """The sum of (B, H, W, N) map stacks, computed on their planes (`to_planes`)."""
+    _, h, w, _ = stacks[0].shape
+    return from_planes(functools.reduce(tf.add, [to_planes(x) for x in stacks]), h, w)
+
+
+def batchnorm_on_planes(layer, inputs):
+    """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, N) `inputs`, computed on planes.
+
+    Computed in float32 at least, as Keras' BN does; returns that dtype.
+    """
+    x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
+    _, h, w, channels = inputs.shape
+    gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
+    beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
+    scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
+                                     tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
+    return from_planes(to_planes(x) * scale[:, None] + offset[:, None], h, w)
+
+
+def batchnorm_affine(gamma, beta, mean, variance, epsilon):
+    """`(scale, offset)` of inference-mode BatchNormalization: `x * scale + offset`.
+
+    Works on numpy arrays and TensorFlow tensors alike.
+    """
+    scale = gamma * (variance + epsilon) ** -0.5
+    return scale, beta - mean * scale
+

@@ -1,0 +1,120 @@
+"""`banet_tf.fast.blocks`: the attention's convolutions on blocks are Eq. 1's separate convolutions.
+
+Values and gradients, for every input pattern the variants use (forward,
+backward, Markov, the local context's one map each), on blocks and in the
+plain fallback.
+"""
+
+import numpy as np
+import pytest
+from conftest import TINY_STAGE_SHAPES
+
+N = len(TINY_STAGE_SHAPES)
+
+
+@pytest.mark.parametrize("direction,markov", [("forward", False), ("backward", False), ("forward", True),
+                                              ("backward", True)])
+def test_directional_attention_is_the_papers_separate_convolutions(direction, markov, rng):
+    """One assembled n -> n convolution equals the n separate 9x9 convolutions of Eq. 1."""
+    import tensorflow as tf
+
+    from banet_tf.layers import DirectionalAttention, attention_inputs
+
+    layer = DirectionalAttention(direction, markov=markov)
+    maps = rng.normal(size=(2, 24, 40, N)).astype("float32")
+    layer.build(maps.shape)
+    for bias in layer.biases:  # non-zero biases, so a mix-up shows
+        bias.assign(rng.normal(size=(1,)).astype("float32"))
+    out = np.asarray(layer(maps))
+    for i in range(N):
+        lo, hi = attention_inputs(N, i, direction, markov)
+        expected = tf.nn.conv2d(maps[..., lo:hi], layer.kernels[i], 1, "SAME") + layer.biases[i]
+        np.testing.assert_allclose(out[..., i], np.asarray(expected)[..., 0], rtol=1e-5, atol=1e-5)
+    # The paper's parameters, no more: 81 weights per visible map and one bias per a_i.
+    visible = sum(hi - lo for lo, hi in (attention_inputs(N, i, direction, markov) for i in range(N)))
+    assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == 81 * visible + N
+
+
+@pytest.mark.parametrize("size,kernel,channels,block", [
+    ((24, 40), 9, (5, 5), 2),   # the attention's shape
+    ((16, 24), 3, (10, 5), 2),  # a kernel smaller than two blocks
+    ((16, 24), 9, (2, 3), 4),
+    ((8, 12), 5, (1, 1), 2),
+    ((7, 9), 9, (5, 5), 2),     # odd sides: the plain convolution
+    ((16, 24), 9, (5, 5), (2, 4)),  # rectangular blocks, as the model runs them
+    ((8, 24), 9, (3, 2), (1, 4)),
+    ((16, 32), 5, (2, 2), (4, 8)),
+    ((6, 20), 9, (5, 5), (2, 8)),   # columns that do not divide: the plain convolution
+])
+def test_convolution_on_space_to_depth_blocks_is_the_plain_convolution(size, kernel, channels, block, rng):
+    import tensorflow as tf
+
+    from banet_tf.fast.blocks import conv_same_on_blocks
+
+    x = rng.normal(size=(2, *size, channels[0])).astype("float32")
+    weights = rng.normal(size=(kernel, kernel, *channels)).astype("float32")
+    bias = rng.normal(size=(channels[1],)).astype("float32")
+    expected = np.asarray(tf.nn.conv2d(x, weights, 1, "SAME") + bias)
+    got = np.asarray(conv_same_on_blocks(tf.constant(x), tf.constant(weights), tf.constant(bias), block))
+    # Float32 sums of up to 405 products of unit normals, in another order.
+    np.testing.assert_allclose(got, expected, atol=5e-5, rtol=1e-5)
+
+
+def test_mapwise_convolution_is_one_convolution_per_map(rng):
+    import tensorflow as tf
+
+    from banet_tf.layers import MapwiseConvolution
+
+    layer = MapwiseConvolution(9)
+    maps = rng.normal(size=(2, 24, 40, N)).astype("float32")
+    layer.build(maps.shape)
+    for bias in layer.biases:
+        bias.assign(rng.normal(size=(1,)).astype("float32"))
+    out = np.asarray(layer(maps))
+    for i in range(N):
+        expected = tf.nn.conv2d(maps[..., i:i + 1], layer.kernels[i], 1, "SAME") + layer.biases[i]
+        np.testing.assert_allclose(out[..., i], np.asarray(expected)[..., 0], rtol=1e-5, atol=1e-5)
+    assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
+
+
+@pytest.mark.parametrize("size", [(24, 40), (10, 14)])  # blocks, and the dense fallback
+@pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward", "forward", "backward"])
+def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, inputs, rng):
+    """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
+    import tensorflow as tf
+
+    from banet_tf.fast.blocks import directional_attention
+    from banet_tf.layers import attention_inputs
+
+    if inputs == "mapwise":
+        ranges = [(i, i + 1) for i in range(N)]
+    else:
+        ranges = [attention_inputs(N, i, inputs.split("-")[-1], markov="markov" in inputs) for i in range(N)]
+    maps = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))
+    kernels = [tf.constant(rng.normal(size=(9, 9, hi - lo, 1)).astype("float32")) for lo, hi in ranges]
+    biases = [tf.constant(rng.normal(size=(1,)).astype("float32")) for _ in range(N)]
+    weights = tf.constant(rng.normal(size=(2, *size, N)).astype("float32"))  # a loss that weighs every output
+
+    def gradients(fn):
+        with tf.GradientTape() as tape:
+            tape.watch([maps, *kernels, *biases])
+            loss = tf.reduce_sum(fn() * weights)
+        return tape.gradient(loss, [maps, *kernels, *biases])
+
+    def separate():
+        return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
+                          for kernel, bias, (lo, hi) in zip(kernels, biases, ranges, strict=True)], axis=-1)
+
+    np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges)),
+                               np.asarray(separate()), rtol=1e-4, atol=1e-4)
+    got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges))
+    for got, expected in zip(got_gradients, gradients(separate), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("block", [(4, 2), (2, 3), (0, 4)])
+def test_a_block_whose_columns_are_no_multiple_of_its_rows_is_refused(block):
+    from banet_tf.fast.blocks import block_shape
+
+    with pytest.raises(ValueError, match=r"columns must be a positive multiple of its rows.*block="):
+        block_shape(block)

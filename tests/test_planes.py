@@ -1,0 +1,62 @@
+"""`banet_tf.fast.planes`: Eq. 2's softmax, Eq. 3's fusion, the map sums and BNs on planes are the plain ops."""
+
+import numpy as np
+import pytest
+from conftest import TINY_STAGE_SHAPES
+
+N = len(TINY_STAGE_SHAPES)
+
+
+def test_the_softmax_and_fusion_on_planes_are_the_plain_ones(rng):
+    """Eq. 2 and Eq. 3 as element-wise ops between planes: the same values, stable for large logits."""
+    import tensorflow as tf
+
+    from banet_tf.fast.planes import fuse_attention
+    from banet_tf.layers import MapSoftmax
+
+    logits = rng.normal(scale=300.0, size=(2, 8, 12, N)).astype("float32")  # exp would overflow unshifted
+    attention = np.asarray(MapSoftmax()(logits))
+    assert np.isfinite(attention).all()
+    np.testing.assert_allclose(attention, np.asarray(tf.nn.softmax(logits, axis=-1)), atol=1e-6)
+    features = rng.normal(size=logits.shape).astype("float32")
+    np.testing.assert_allclose(np.asarray(fuse_attention(tf.constant(attention), tf.constant(features))),
+                               (attention * features).sum(-1, keepdims=True), rtol=1e-5, atol=1e-6)
+
+
+def test_map_addition_is_addition(rng):
+    import keras
+
+    from banet_tf.layers import MapAddition
+
+    stacks = [rng.normal(size=(2, 8, 12, N)).astype("float32") for _ in range(3)]
+    np.testing.assert_allclose(np.asarray(MapAddition()(stacks)), np.asarray(keras.layers.Add()(stacks)),
+                               rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="stacks of one shape"):
+        MapAddition().compute_output_shape([(2, 8, 12, N), (2, 8, 12, N - 1)])
+
+
+def test_map_batch_normalization_is_batch_normalization(rng):
+    """Its inference runs on planes; in training and inference it is the stock BN."""
+    import keras
+
+    from banet_tf.layers import MapBatchNormalization
+
+    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, 12, N)).astype("float32")
+    ours, stock = MapBatchNormalization(), keras.layers.BatchNormalization()
+    ours.build(x.shape)
+    stock.build(x.shape)
+    weights = [rng.uniform(0.5, 1.5, N), rng.uniform(-0.2, 0.2, N), rng.uniform(-0.2, 0.2, N),
+               rng.uniform(0.5, 1.5, N)]  # gamma, beta, moving mean, moving variance
+    for layer in (ours, stock):
+        layer.set_weights([w.astype("float32") for w in weights])
+    np.testing.assert_allclose(np.asarray(ours(x, training=False)), np.asarray(stock(x, training=False)),
+                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ours(x, training=True)), np.asarray(stock(x, training=True)),
+                               rtol=1e-5, atol=1e-5)
+    for a, b in zip(ours.get_weights(), stock.get_weights(), strict=True):  # the moving statistics moved alike
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert not np.allclose(ours.get_weights()[2], weights[2])
+    ours.trainable = False  # a frozen BN normalises with its moving statistics, as the stock one does
+    stock.trainable = False
+    np.testing.assert_allclose(np.asarray(ours(x, training=True)), np.asarray(stock(x, training=True)),
+                               rtol=1e-5, atol=1e-5)
