@@ -57,6 +57,7 @@ class ImagePreprocessing(keras.layers.Layer):
         self.mode = mode
 
     def call(self, images):
+        """`(x / 255 - mean) / std` (torch), BGR `x - mean` (caffe) or `x / 127.5 - 1` (tf)."""
         return preprocess_images(images, self.mode, self.compute_dtype)
 
     def compute_output_shape(self, input_shape):
@@ -84,6 +85,7 @@ class DepthToSpace(keras.layers.Layer):
         self.block_size = block_size
 
     def call(self, inputs):
+        """The D2S step of Section III-A: `stride^2` channels to one map at full resolution."""
         if self.block_size == 1:
             return inputs
         return tf.nn.depth_to_space(inputs, self.block_size)
@@ -111,6 +113,7 @@ class MapSoftmax(keras.layers.Layer):
     """Eq. 2's softmax over the N maps of (B, H, W, N) logits (`softmax_over_maps`)."""
 
     def call(self, logits):
+        """Eq. 2: `A_i = exp(l_i) / sum_j exp(l_j)` per pixel; on planes (tests/test_planes.py)."""
         return softmax_over_maps(logits)
 
     def compute_output_shape(self, input_shape):
@@ -126,6 +129,7 @@ class AttentionFusion(keras.layers.Layer):
     """
 
     def call(self, inputs):
+        """Eq. 3 before the sigmoid: `sum_i A_i * f_i` per pixel; on planes (tests/test_planes.py)."""
         return fuse_attention(*inputs)
 
     def compute_output_shape(self, input_shape):
@@ -156,11 +160,11 @@ class MapAddition(keras.layers.Layer):
     produced the stack (`banet_tf.models.head.concatenate_maps`, BANet-Local's
     context), so the D2S modules' last steps run on the planes that the
     stacking made and that the attention takes: in int8 the only transpose
-    left between them is the global context's (0.3 ms for five maps at
-    192x608).
+    left between them is the global context's.
     """
 
     def call(self, inputs):
+        """`sum_k x_k`, stack by stack; on planes (tests/test_planes.py)."""
         return add_maps(inputs)
 
     def compute_output_shape(self, input_shape):
@@ -179,12 +183,12 @@ class MapBatchNormalization(keras.layers.BatchNormalization):
     applied to the N planes (`to_planes`; `batchnorm_on_planes`): a scale
     and an offset per plane. Under LiteRT the transpose to planes cancels the
     one that `MapAddition` ends with, as the attention's cancels the one this
-    ends with; the MUL and the ADD (with the ReLU after it fused) take
-    0.22 ms in int8 for five maps at 192x608. The stage BNs, on many
-    channels, stay stock.
+    ends with; the MUL and the ADD fuse the ReLU after them. The stage BNs,
+    on many channels, stay stock.
     """
 
     def call(self, inputs, training=None, mask=None):
+        """BatchNormalization; in inference `x * s + (beta - mean * s)` per map on planes (tests/test_planes.py)."""
         if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
                 or self.axis not in (-1, 3):
             return super().call(inputs, training=training, mask=mask)
@@ -262,6 +266,7 @@ class DirectionalAttention(keras.layers.Layer):
         return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
 
     def call(self, inputs):
+        """Eq. 1: `a_i = conv_9x9(s_lo..s_hi) + b_i`, each over its own maps; on blocks (tests/test_blocks.py)."""
         return self.convolve(inputs, self.kernels, self.biases)
 
     def macs_per_pixel(self) -> int:

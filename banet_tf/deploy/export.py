@@ -54,8 +54,8 @@ from banet_tf.runtime.litert import interpreter_of, op_details
 
 FORMATS = ("float32", "float16", "dynamic", "int8")
 # The float tail of every int8 model, and what `select_float` may keep float besides, both named by
-# the model (the softmax also stays where XNNPACK runs it: the int8 SOFTMAX op it does not take fell
-# back to the reference kernels, 2 ms at 192x608).
+# the model (the softmax also stays where XNNPACK runs it: XNNPACK does not take the int8 SOFTMAX op,
+# which falls back to LiteRT's reference kernels).
 FLOAT_CANDIDATES = INT8_FLOAT_CANDIDATES
 # The median relative difference of int8 depth from float32 depth that `select_float` aims at, and
 # the least part of it that a group kept float must remove to stay float.

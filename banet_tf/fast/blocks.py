@@ -129,10 +129,8 @@ def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
 
     The same function (`space_to_depth_kernel_index`); for maps with few
     channels it is much cheaper, as a convolution with p*q times the channels
-    on 1/(p*q) of the pixels suits the CPU's GEMM kernels. Under LiteRT (2
-    threads) a 9x9 5->5 int8 convolution at 192x608 takes 18.7 ms; on 4x4
-    blocks (a 3x3 80->80 convolution), with the space-to-depth and back,
-    11.0 ms; on 2x4 blocks (5x3, 40->40) 9.6 ms.
+    on 1/(p*q) of the pixels suits the CPU's GEMM kernels (2x4 blocks were
+    the fastest shape measured).
     Falls back to the plain convolution when a side of `x` is unknown or does
     not divide by the block's.
     """
@@ -165,8 +163,8 @@ def attention_parts(ranges) -> list[tuple[int, int]]:
     sees. For the forward attention of five maps, `a_1..a_3` from
     `s_1..s_3` and `a_4, a_5` from all five execute 19 of the 25 map pairs
     of one 5 -> 5 convolution (the paper's Eq. 1 has 15); so do `a_1, a_2`
-    from `s_1, s_2` and `a_3..a_5` from all five, but that takes 0.3 ms
-    longer under LiteRT, in int8 at 192x608.
+    from `s_1, s_2` and `a_3..a_5` from all five, which measured slower (a
+    tie goes to the smaller largest part).
     """
     def cost(part):
         lo, hi = _span(ranges[part[0]:part[1]])
@@ -240,10 +238,9 @@ def grouped_conv_same(x, kernel, groups: int):
 def planes_to_blocks(planes, h: int, w: int, block=ATTENTION_BLOCK):
     """(B, m, H*W) planes to (B, H/p, W/q, m*p*q) blocks, map by map; sub-pixel `(a, c)` is `a * q + c` of its map's.
 
-    One transpose, of (m, H/p, p, W/q, q) to (H/p, W/q, m, p, q): under
-    LiteRT (int8, five planes at 192x608) 0.16 ms, against 0.47 ms for a
-    `space_to_depth` of each plane and a transpose that puts the maps side by
-    side.
+    One transpose, of (m, H/p, p, W/q, q) to (H/p, W/q, m, p, q), rather
+    than a `space_to_depth` of each plane and a transpose that puts the maps
+    side by side.
     """
     rows, columns = block_shape(block)
     m = planes.shape[1]
@@ -282,12 +279,8 @@ def windowed_convolution(maps, kernels, bias, ranges, block=ATTENTION_BLOCK):
     planes (`to_planes`), the windows' planes are gathered (none when
     window i is map i), and one transpose makes the blocks; the way back is
     the same. H and W must divide by the block's sides; `bias` holds the n
-    biases.
-
-    Under LiteRT (2 threads, int8, five maps at 192x608), the local context
-    (one map per window) takes 3.9 ms, against 9.5 ms for the dense 5-map
-    convolution with a diagonal kernel on the same blocks; BANet-Markov's
-    attention (two maps per window) takes 6.2 ms.
+    biases. It executes none of the zeros of the dense kernel with a
+    diagonal (the local context) or banded (BANet-Markov) structure.
     """
     rows, columns = block_shape(block)
     _, h, w, n = maps.shape
@@ -311,9 +304,7 @@ def split_convolution(maps, kernels, bias, ranges, parts, block=ATTENTION_BLOCK)
     Part `[t0, t1)` convolves the planes (`to_planes`) of the maps its
     outputs see, a contiguous slice, on blocks (`planes_to_blocks`); the
     parts' output planes are concatenated. H and W must divide by the
-    block's sides; `bias` holds the n biases. Under LiteRT (2 threads, int8,
-    five maps at 192x608) the forward attention takes 8.6 ms this way,
-    against 9.5 ms as one 5 -> 5 convolution.
+    block's sides; `bias` holds the n biases.
     """
     rows, columns = block_shape(block)
     _, h, w, _ = maps.shape

@@ -33,9 +33,8 @@ def softmax_over_maps(logits):
 
     `exp(l - max l) / sum exp(l - max l)`, the same function as
     `tf.nn.softmax(logits, -1)`, but as element-wise operations between N
-    planes. A softmax over five channels is a five-element row per pixel:
-    under LiteRT it takes 3.4 ms at 192x608, against about 1 ms for the
-    planes and their transpose.
+    planes: LiteRT's softmax over five channels runs a five-element row per
+    pixel.
     """
     _, h, w, _ = logits.shape
     planes = to_planes(logits)

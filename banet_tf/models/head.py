@@ -123,10 +123,9 @@ def average_pool_in_two_steps(maps, pool, name):
     that stacked them, `concatenate_maps`) are viewed as
     (B, N*H, W / pool, pool) (a reshape, no data moves), pooled over `pool`
     rows, viewed as (B, N * cells, pool, 1) and pooled over the `pool`
-    columns: the mean of equal-sized means is the mean. Under LiteRT (int8,
-    five maps at 192x608) the first step runs on 32 channels, which fill
-    the SIMD vectors: 0.34 ms in all, against 0.5 ms for one 32x32 pooling of
-    five channels. Stock layers only; the last, named `name`, returns the
+    columns: the mean of equal-sized means is the mean. The first step runs
+    on 32 channels, which fill the SIMD vectors that five do not. Stock
+    layers only; the last, named `name`, returns the
     cells as (B, H / pool, W / pool, N).
     """
     _, h, w, n = maps.shape
@@ -208,8 +207,7 @@ def concatenate_maps(maps, name):
     single map), the planes are concatenated one after another, and one
     transpose of (sum n_i, H*W) to (H*W, sum n_i) makes the channels.
     Under LiteRT a channel concatenation of few-channel int8 maps copies a
-    few bytes at a time: 1.4 ms for five one-channel maps at 192x608 and
-    0.5 ms for two stacks of five, against 0.4 ms for this form. The
+    few bytes at a time; this form copies whole planes. The
     converter cancels a stack's transpose to planes against a transpose
     from planes that produced it (`banet_tf.fast.planes.from_planes`). Stock
     layers only; the last is named `name`.
