@@ -1,0 +1,62 @@
+"""Quantization-aware fine-tuning with tensorflow-model-optimization, then an int8 `.tflite`.
+
+    python deploy/export_tflite.py --qat --qat-steps 100     # the usual way: the export runs this package
+
+    python -m banet_tf.deploy.qat --model runs/r/best.keras --data "$(jq -c .data runs/r/config.json)" \\
+        --split train --steps 100 --out banet_qat_int8.tflite
+
+`deploy/export_tflite.py --qat` runs this module in its own process: tfmot
+works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
+for the whole process. The run's Keras 3 model is rebuilt in tf_keras
+(`banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
+default 8-bit scheme (depthwise kernels per output channel, as the converter
+quantizes them: `QuantizeScheme`), and the model is fine-tuned for K steps on the run's
+own training pipeline, towards the float model's own depth (distillation; or,
+with `--target ground-truth`, on the ground truth with the run's loss). It
+is then converted with builtin int8 ops only, taking uint8 RGB as the PTQ
+model does.
+
+The per-pixel affine layers (the input normalisation and the BNs that no
+convolution precedes) become 1x1 convolutions of the same function, so that
+they are quantized like any convolution rather than left float; BN
+statistics are frozen during the fine-tune. What is quantized mirrors the
+PTQ export: the backbone, the D2S modules and the
+attention convolutions are int8; Eq. 2's softmax, Eq. 3's product and sum,
+the sigmoid and the scaling to metres are left without fake-quantization, so
+the converter keeps them float and the depth is float32 metres, not 256
+levels.
+
+The fake-quantized graph is made to be the graph that the converter writes,
+so that the fine-tune corrects the deployed model's error and no other:
+depthwise kernels per channel; the stage convolutions whose maps stay float
+with weights fake-quantized only (`WeightsOnlyQuantizeConfig`); the attention
+kernels left to the converter (see `_config_for`).
+"""
+
+import os
+
+# tfmot imports tf_keras through tf.keras; make that explicit before TensorFlow loads.
+os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
+
+from banet_tf.deploy.qat.cli import main  # noqa: E402
+from banet_tf.deploy.qat.convert import convert_qat  # noqa: E402
+from banet_tf.deploy.qat.schemes import (  # noqa: E402
+    FLOAT_LAYERS,
+    DepthwiseWeightsQuantizer,
+    NoQuantizeConfig,
+    OutputQuantizeConfig,
+    QuantizeScheme,
+    WeightsOnlyQuantizeConfig,
+    quantize_configs,
+    quantize_model,
+)
+from banet_tf.deploy.qat.tuning import (  # noqa: E402
+    difference_from_float,
+    distillation_loss,
+    fine_tune,
+    initialise_ranges,
+)
+
+__all__ = ["FLOAT_LAYERS", "DepthwiseWeightsQuantizer", "NoQuantizeConfig", "OutputQuantizeConfig", "QuantizeScheme",
+           "WeightsOnlyQuantizeConfig", "convert_qat", "difference_from_float", "distillation_loss", "fine_tune",
+           "initialise_ranges", "main", "quantize_configs", "quantize_model"]

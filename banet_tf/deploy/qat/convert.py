@@ -1,0 +1,29 @@
+"""The fine-tuned fake-quantized model as an int8 `.tflite`."""
+
+from __future__ import annotations
+
+import tensorflow as tf
+
+from banet_tf.quiet import native_output
+
+
+def convert_qat(qat_model, input_size) -> bytes:
+    """The fine-tuned model as an int8 `.tflite`: uint8 RGB in, float32 metres out, builtin ops only."""
+    from banet_tf.deploy.export import ExportError, check_deployable, dynamic_range_convolutions
+
+    h, w = input_size
+    function = tf.function(lambda images: qat_model(images, training=False))
+    concrete = function.get_concrete_function(tf.TensorSpec((1, h, w, 3), tf.float32, name="images"))
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete], qat_model)
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
+    # The fake-quant ranges of the QAT graph are the quantization; the input range is [0, 255] at scale 1.
+    converter.inference_input_type = tf.uint8
+    try:
+        with native_output():
+            content = converter.convert()
+    except Exception as error:  # the converter raises ConverterError and plain exceptions alike
+        raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
+    # The convolutions whose output stays float (`WeightsOnlyQuantizeConfig`, the float layers) get
+    # int8 kernels, as in the post-training int8 model; a fake-quantized kernel is already on that grid.
+    return check_deployable(dynamic_range_convolutions(content), "qat_int8")

@@ -1,0 +1,119 @@
+"""The fake-quantized model's starting ranges and its fine-tune towards the float model."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import tensorflow as tf
+import tf_keras
+
+
+def _activation_range_variables(qat_model) -> dict[str, list]:
+    """`{float layer name: [min, max variables]}` of every output/activation fake-quantizer, and the input's."""
+    found: dict[str, list] = {}
+    for layer in qat_model.layers:
+        inner = getattr(layer, "layer", None)
+        for variable in layer.weights:
+            short = variable.name.split("/")[-1].split(":")[0]
+            if type(layer).__name__ == "QuantizeLayer":  # the model input's fake-quantizer
+                key = "__input__"
+            elif inner is not None and short.startswith(("output_", "post_activation_", "pre_activation_")):
+                key = inner.name
+            else:
+                continue
+            if short.endswith(("_min", "_max")):
+                found.setdefault(key, []).append(variable)
+    return found
+
+
+def initialise_ranges(tk_model, qat_model, images) -> int:
+    """Sets each activation fake-quantizer's range to the float model's observed range on `images`, and the kernels'.
+
+    tfmot starts every range at [-6, 6] and moves it by a 0.999 moving average,
+    so a short fine-tune would keep ranges far from the real ones (the depth
+    head's maps span other scales). Starting from the calibrated float ranges,
+    as post-training quantization does, fine-tuning only refines them.
+
+    Returns:
+        How many ranges were set.
+    """
+    variables = _activation_range_variables(qat_model)
+    names = [name for name in variables if name != "__input__"]
+    probe = tf_keras.Model(tk_model.input, [tk_model.get_layer(name).output for name in names])
+
+    @tf.function
+    def ranges(x):
+        outputs = probe(x, training=False)
+        outputs = outputs if isinstance(outputs, (list, tuple)) else [outputs]
+        return tf.stack([tf.reduce_min(o) for o in outputs]), tf.stack([tf.reduce_max(o) for o in outputs])
+
+    low, high = None, None
+    for image in images:
+        lo, hi = (t.numpy() for t in ranges(tf.constant(image)))
+        low = lo if low is None else np.minimum(low, lo)
+        high = hi if high is None else np.maximum(high, hi)
+    if low is None:
+        raise ValueError("no calibration images to initialise the quantization ranges")
+    bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0), strict=True), strict=True))
+    bounds["__input__"] = (0.0, 255.0)
+
+    def assign():
+        for name, pair in variables.items():
+            lo, hi = bounds[name]
+            for variable in pair:
+                variable.assign(tf.fill(variable.shape, lo if variable.name.split(":")[0].endswith("_min") else hi))
+
+    assign()
+    # The kernels' ranges (tfmot's last-value quantizers, [-6, 6] until then) are set by a training-mode
+    # call; it also moves the activation ranges by 0.1 % of a batch's range, which the second assign undoes.
+    qat_model(tf.constant(images[0]), training=True)
+    assign()
+    return len(variables)
+
+
+def distillation_loss(depth, teacher_depth):
+    """Mean |ln depth - ln teacher depth| over every pixel: the relative difference from the float model."""
+    floor = 1e-3  # metres; a sigmoid output is never exactly 0, but its float32 log may be far below this
+    return tf.reduce_mean(tf.abs(tf.math.log(tf.maximum(depth, floor)) - tf.math.log(tf.maximum(teacher_depth, floor))))
+
+
+def difference_from_float(qat_model, teacher, images) -> float:
+    """Median relative difference of the fake-quantized model's depth from the float model's on `images`."""
+    from banet_tf.deploy.export import relative_difference
+
+    return relative_difference([qat_model(tf.constant(x), training=False).numpy() for x in images],
+                               [teacher(tf.constant(x), training=False).numpy() for x in images])
+
+
+def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
+              teacher=None) -> list[float]:
+    """K steps of Adam on the fake-quantized model; returns the loss of each step. Stops on a NaN loss.
+
+    With a `teacher` (the float model), the loss is `distillation_loss` towards
+    the teacher's depth on the same batch and `loss_fn` is not used: the
+    fine-tune then corrects what quantization changed, rather than going on
+    training on the ground truth, which moves a briefly trained model away
+    from the float model it should reproduce.
+    """
+    optimizer = tf_keras.optimizers.Adam(learning_rate)
+
+    @tf.function
+    def step(images, depth, mask):
+        target = None if teacher is None else tf.stop_gradient(teacher(images, training=False))
+        with tf.GradientTape() as tape:
+            prediction = qat_model(images, training=True)
+            loss = loss_fn(prediction, depth, mask) if teacher is None else distillation_loss(prediction, target)
+        grads = tape.gradient(loss, qat_model.trainable_variables)
+        optimizer.apply_gradients(zip(grads, qat_model.trainable_variables, strict=True))
+        return loss
+
+    losses, start = [], time.perf_counter()
+    for n, batch in enumerate(dataset.take(steps), start=1):
+        losses.append(float(step(batch["image"], batch["depth"], batch["mask"])))
+        if not np.isfinite(losses[-1]):
+            raise FloatingPointError(f"QAT step {n}: the loss is {losses[-1]}")
+        if n % log_every == 0 or n == steps:
+            rate = n / (time.perf_counter() - start)
+            print(f"  qat step {n}/{steps}: loss {np.mean(losses[-log_every:]):.4f} ({rate:.2f} steps/s)", flush=True)
+    return losses
