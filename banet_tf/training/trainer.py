@@ -44,7 +44,9 @@ from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import METRIC_NAMES
+from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, median_depth
+from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
 
 # Exit codes of `training/fit.py`.
 EXIT_INTERRUPTED = 130
@@ -57,62 +59,6 @@ class TrainingDiverged(RuntimeError):
 
 class TrainingInterrupted(RuntimeError):
     """SIGINT: a checkpoint was saved and the run can be resumed."""
-
-
-def make_strategy(name: str = "auto") -> tf.distribute.Strategy:
-    """The distribution strategy for `name` (see `TrainConfig.strategy`). Create it before any other TF op."""
-    cluster = json.loads(os.environ.get("TF_CONFIG", "{}")).get("cluster", {})
-    workers = len(cluster.get("worker", [])) + len(cluster.get("chief", []))
-    if name == "auto":
-        gpus = tf.config.list_physical_devices("GPU")
-        name = "multi_worker" if workers > 1 else ("mirrored" if len(gpus) > 1 else "default")
-    if name == "multi_worker":
-        return tf.distribute.MultiWorkerMirroredStrategy()
-    if name == "mirrored":
-        return tf.distribute.MirroredStrategy()
-    return tf.distribute.get_strategy()
-
-
-def _task() -> tuple[str, int]:
-    task = json.loads(os.environ.get("TF_CONFIG", "{}")).get("task", {})
-    return task.get("type", "worker"), int(task.get("index", 0))
-
-
-def is_chief(strategy: tf.distribute.Strategy) -> bool:
-    if not isinstance(strategy, tf.distribute.MultiWorkerMirroredStrategy):
-        return True
-    task_type, task_index = _task()
-    return task_type == "chief" or (task_type == "worker" and task_index == 0)
-
-
-def run_name(data: DataConfig, model: ModelConfig, train: TrainConfig) -> str:
-    return train.name or f"{data.dataset}_{model.variant}_{model.backbone}"
-
-
-def _holds_run(folder: str) -> bool:
-    return tf.train.latest_checkpoint(os.path.join(folder, "checkpoints")) is not None
-
-
-def resolve_run_dir(data: DataConfig, model: ModelConfig, train: TrainConfig, numbered: bool) -> str:
-    """The run folder: `<out_dir>/<name>`.
-
-    A name given by the user is used as it is (a folder that holds a run is
-    then refused unless resuming). With the default name and `numbered`, a
-    new run takes the first free folder of `<name>`, `<name>_2`, `<name>_3`,
-    ... so that running the same command twice never collides, and `resume`
-    takes the newest of them that holds a run.
-    """
-    base = os.path.join(train.out_dir, run_name(data, model, train))
-    if train.name or not numbered:
-        return base
-    folders = [base]
-    while os.path.isdir(f"{base}_{len(folders) + 1}"):
-        folders.append(f"{base}_{len(folders) + 1}")
-    if train.resume:
-        holding = [folder for folder in folders if _holds_run(folder)]
-        return holding[-1] if holding else base
-    free = [folder for folder in folders if not _holds_run(folder)]
-    return free[0] if free else f"{base}_{len(folders) + 1}"
 
 
 def _all_layers(model):
@@ -136,43 +82,6 @@ def _variables_by_name(variables) -> dict:
             raise ValueError(f"two variables share the path {variable.path!r}; cannot checkpoint them apart")
         named[key] = variable
     return named
-
-
-def _config_dict(data, model, train):
-    return {"data": data.to_dict(), "model": model.to_dict(), "train": train.to_dict()}
-
-
-def _check_resume_config(path: str, current: dict) -> None:
-    with open(path) as f:
-        saved = json.load(f)
-    differences = []
-    for section in ("data", "model", "train"):
-        for key, value in current[section].items():
-            if key == "resume":
-                continue
-            if saved.get(section, {}).get(key) != value:
-                differences.append(f"{section}.{key}: {saved.get(section, {}).get(key)!r} -> {value!r}")
-    if differences:
-        raise ConfigError(
-            f"--resume with a configuration that differs from {path}: {'; '.join(differences)}. "
-            "Resume with the same settings, or start a new run with another --name.")
-
-
-def _truncate_log(path: str, last_step: int) -> None:
-    """Drops the log lines of steps after the checkpoint a run resumes from: they are redone."""
-    if not os.path.isfile(path):
-        return
-    with open(path) as f:
-        lines = f.read().splitlines()
-    kept = []
-    for line in lines:
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue  # the torn last line of a killed run
-        if entry["step"] <= last_step:
-            kept.append(line)
-    fileio.write_text(path, "".join(line + "\n" for line in kept))
 
 
 def _batchnorm_layers(model):
@@ -265,12 +174,12 @@ class Trainer:
 
     def _prepare_run_dir(self) -> None:
         config_path = os.path.join(self.run_dir, "config.json")
-        current = _config_dict(self.data, self.model_config, self.train_config)
-        has_checkpoint = _holds_run(self.run_dir)
+        current = config_dict(self.data, self.model_config, self.train_config)
+        has_checkpoint = holds_run(self.run_dir)
         if self.train_config.resume:
             if not has_checkpoint:
                 raise MissingFileError(f"--resume: no checkpoint in {os.path.join(self.run_dir, 'checkpoints')}")
-            _check_resume_config(config_path, current)
+            check_resume_config(config_path, current)
         elif has_checkpoint:
             raise ConfigError(
                 f"{self.run_dir} already holds a run; pass --resume to continue it or --name for a new one")
@@ -329,7 +238,7 @@ class Trainer:
     def _checkpoint_dir(self) -> str:
         if self.chief:
             return os.path.join(self.run_dir, "checkpoints")
-        _, index = _task()
+        _, index = task()
         # Other workers must write too (collectives), but to a private folder.
         return os.path.join(self.run_dir, "checkpoints", f".worker_{index}")
 
@@ -390,7 +299,7 @@ class Trainer:
         # One JSON line per step, appended and flushed: what a killed run had done stays on disk.
         log_path = os.path.join(self.run_dir, "train_log.jsonl")
         if self.chief and self.train_config.resume:
-            _truncate_log(log_path, state.value("step"))
+            truncate_log(log_path, state.value("step"))
         log_file = open(log_path, "a") if self.chief else None
         previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
         images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
