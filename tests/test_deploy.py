@@ -65,7 +65,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert int8.input_scale == 1.0 and int8.input_zero_point == 0
     # Eq. 2's softmax is in the float tail too; every convolution, the 3x3 one before it included, is int8,
     # but for the 1x1 convolutions that the float-layer selection kept float (named in export.json).
-    from banet_tf.deploy.export import FLOAT_CANDIDATES, selected
+    from banet_tf.deploy.int8 import FLOAT_CANDIDATES, selected
 
     selection = report["files"]["int8"]["float_selection"]
     kept = dict(FLOAT_CANDIDATES)
@@ -90,7 +90,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert (folder / "banet_int8.tflite").stat().st_size <= \
         0.30 * (folder / "banet_float32.tflite").stat().st_size + float_weights
     # Each step of the selection is measured, and it stops at the target or when nothing is left to try.
-    from banet_tf.deploy.export import INT8_TARGET, MIN_GAIN
+    from banet_tf.deploy.int8 import INT8_TARGET, MIN_GAIN
 
     assert selection[0]["tried"] is None and selection[0]["float_groups"] == []
     assert all(0 <= step["median_relative_difference"] < 1 for step in selection)
@@ -333,7 +333,7 @@ def test_kitti_submission_zip_without_tensorflow(exported, trained_run, tmp_path
 
 
 def test_breaches_are_two_sided_and_say_which_way():
-    from banet_tf.deploy.export_cli import breaches
+    from banet_tf.deploy.parity import breaches
 
     def row(absrel, d25, silog):
         return {"delta": {"val": {"absrel": absrel, "d25": d25, "silog": silog}}}
@@ -383,7 +383,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     # step alone brings the int8 depth closer to float32 by more than the selection's minimum gain. How much
     # closer the whole selection comes depends on the briefly trained model (0.75 to 0.6 of the all-int8
     # difference was seen), so the test holds it to what every kept group guarantees: MIN_GAIN each.
-    from banet_tf.deploy.export import MIN_GAIN, selected
+    from banet_tf.deploy.int8 import MIN_GAIN, selected
 
     (alone,) = off["selection"]
     assert alone["median_relative_difference"] > target and not alone["float_groups"]
@@ -409,7 +409,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
 
 
 def test_the_relative_difference_is_the_median_over_every_pixel_of_every_image():
-    from banet_tf.deploy.export import relative_difference
+    from banet_tf.deploy.int8 import relative_difference
 
     reference = [np.full((2, 2), 10.0), np.full((1, 3), 4.0)]
     # 4 pixels 10 % off, 3 pixels 50 % off: the median of the seven is 10 %, the mean would be 27 %.
@@ -419,7 +419,7 @@ def test_the_relative_difference_is_the_median_over_every_pixel_of_every_image()
 
 
 def test_the_float_tail_and_the_candidates_are_found_by_layer_name():
-    from banet_tf.deploy.export import FLOAT_CANDIDATES, _float_tail, _of_layers
+    from banet_tf.deploy.int8 import FLOAT_CANDIDATES, _float_tail, _of_layers
 
     outputs = ["m/backbone_1/conv", "m/d2s_feature_5_conv_1/convolution", "m/d2s_feature_5_d2s_1/DepthToSpace",
                "m/d2s_forward_local_planes_5_1/Reshape", "m/d2s_forward_maps_1/Relu;m/d2s_forward_out_bn_1/mul",

@@ -21,7 +21,7 @@ os.environ["TF_USE_LEGACY_KERAS"] = "1"
 import numpy as np, tensorflow as tf, tf_keras
 from ai_edge_litert.interpreter import Interpreter
 from banet_tf.deploy import legacy, qat
-from banet_tf.deploy.export import FLOAT_CANDIDATES
+from banet_tf.deploy.int8 import FLOAT_CANDIDATES
 from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
 

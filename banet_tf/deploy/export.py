@@ -18,49 +18,26 @@ Formats:
   float32, so the depth is not limited to the 256 levels of an int8 tensor
   (0.31 m steps over 80 m).
 
-int8 and the float model's accuracy: the depth is `sigmoid(sum_i A_i f_i)`
-(Eq. 3), so a logit error of 0.05 is a 5 % depth error near the camera, and
-the feature maps `f_i` span tens of logits: 256 levels over such a range
-are too coarse for some trained models and fine for others. `select_float`
-therefore measures the int8 model against the float32 one on calibration
-images and, while their median relative depth difference is above
-`INT8_TARGET`, keeps float the next of `FLOAT_CANDIDATES`: the D2S map
-stacks first (one int8 scale shared by five stages' maps), then the feature
-modules' 1x1 convolutions from the coarsest stage, whose outputs have the
-widest ranges (their kernels stay int8: `dynamic_range_convolutions`).
-`layer_errors` gives the QuantizationDebugger's per-layer error of the
-result, for the parity report.
+int8 and the float model's accuracy: `banet_tf.deploy.int8`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
-import itertools
 import os
-import re
 import shutil
 import tempfile
-import warnings
 
 import numpy as np
 import tensorflow as tf
 
+from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
 from banet_tf.errors import BanetError, MissingFileError
-from banet_tf.models.estimator import INT8_FLOAT_LAYERS
-from banet_tf.models.head import INT8_FLOAT_CANDIDATES
-from banet_tf.quiet import deprecated_interpreter_warning, native_output
+from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interpreter_of, op_details
 
 FORMATS = ("float32", "float16", "dynamic", "int8")
-# The float tail of every int8 model, and what `select_float` may keep float besides, both named by
-# the model (the softmax also stays where XNNPACK runs it: XNNPACK does not take the int8 SOFTMAX op,
-# which falls back to LiteRT's reference kernels).
-FLOAT_CANDIDATES = INT8_FLOAT_CANDIDATES
-# The median relative difference of int8 depth from float32 depth that `select_float` aims at, and
-# the least part of it that a group kept float must remove to stay float.
-INT8_TARGET = 0.02
-MIN_GAIN = 0.05
 
 
 class ExportError(BanetError, RuntimeError):
@@ -122,28 +99,6 @@ def _converter(saved_model_dir: str):
     return converter
 
 
-def _op_outputs(float_content: bytes) -> list[str]:
-    """Output tensor names of the float32 model's ops, in order, the model's outputs last."""
-    interpreter = interpreter_of(model_content=float_content)
-    names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
-    outputs = [names[o["index"]] for o in interpreter.get_output_details()]
-    inner = [names[i] for op in op_details(interpreter) for i in op["outputs"] if names[i] not in outputs]
-    return inner + outputs
-
-
-def _of_layers(op_outputs: list[str], layer_pattern: str) -> list[str]:
-    """The op outputs of the layers whose names match `layer_pattern`."""
-    # An op's output is named after its layer's scope, e.g. `<model>/attention_1/Exp`.
-    scope = re.compile(rf"/(?:{layer_pattern})(?:_\d+)?/")
-    return [name for name in op_outputs if scope.search(name)]
-
-
-def _float_tail(op_outputs: list[str]) -> list[str]:
-    """The op outputs kept float in int8: those of `INT8_FLOAT_LAYERS`, and the model's output (the last)."""
-    tail = _of_layers(op_outputs[:-1], "|".join(map(re.escape, INT8_FLOAT_LAYERS)))
-    return tail + op_outputs[-1:]
-
-
 def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None,
             select: bool = True, report: dict | None = None, target: float = INT8_TARGET) -> bytes:
     """One `.tflite` of the SavedModel, builtin ops only.
@@ -169,7 +124,7 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
         raise ValueError("int8 needs representative_images for calibration and the float32 model")
     try:
         if fmt == "int8":
-            content = _convert_int8(_converter(saved_model_dir), representative_images, float_content, select,
+            content = convert_int8(_converter(saved_model_dir), representative_images, float_content, select,
                                     report, target)
         else:
             content = _convert(_converter(saved_model_dir), fmt)
@@ -186,238 +141,6 @@ def _convert(converter, fmt) -> bytes:
         converter.optimizations = [tf.lite.Optimize.DEFAULT]
     with native_output():
         return converter.convert()
-
-
-def _convert_int8(converter, representative_images, float_content, select, report, target) -> bytes:
-    def calibration():
-        return ([image] for image in representative_images())
-
-    converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    converter.representative_dataset = calibration
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
-    images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
-    # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.
-    with contextlib.redirect_stdout(io.StringIO()), native_output(), deprecated_interpreter_warning():
-        debugger = tf.lite.experimental.QuantizationDebugger(
-            converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
-            debug_options=tf.lite.experimental.QuantizationDebugOptions(
-                denylisted_nodes=_float_tail(_op_outputs(float_content))),
-        )
-    debugger.calibrated_model = full_input_range(debugger.calibrated_model, float_content)
-    steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
-                         target=target)
-    content = selected(steps)["content"]
-    if report is not None:
-        # The all-int8 model (the first step) stays, for a side-by-side latency; the others go.
-        for step in steps[1:]:
-            step.pop("content")
-        report["selection"] = steps
-        report["layer_errors"] = layer_errors(debugger)
-    return content
-
-
-# Calibration images that `select_float` compares int8 with float32 on, and that `layer_errors` runs.
-SELECTION_IMAGES = 16
-LAYER_ERROR_IMAGES = 4
-
-
-def full_input_range(calibrated_model: bytes, float_content: bytes) -> bytes:
-    """The calibrated model with the input's range, and its preprocessing's, widened to all of [0, 255].
-
-    Calibration records the range the images span (a sample without a
-    saturated pixel gives e.g. [0, 232]), and the int8 input would then clip
-    every brighter pixel of a real frame. The preprocessing is a per-channel
-    affine map, so its exact range is that of two constant images, 0 and 255.
-    """
-    from ai_edge_litert.interpreter import Interpreter
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    # Every tensor kept readable: the debugging option LiteRT warns about, used here on purpose.
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r".*experimental_preserve_all_tensors", category=UserWarning)
-        interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
-    interpreter.allocate_tensors()
-    source = interpreter.get_input_details()[0]
-    ranges: dict[str, list[float]] = {}
-    for value in (0.0, 255.0):
-        interpreter.set_tensor(source["index"], np.full(source["shape"], value, np.float32))
-        interpreter.invoke()
-        for detail in interpreter.get_tensor_details():
-            if detail["index"] == source["index"] or "/preprocessing" in detail["name"]:
-                tensor = interpreter.get_tensor(detail["index"])
-                ranges.setdefault(detail["name"], []).extend([float(tensor.min()), float(tensor.max())])
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
-    for tensor in model.subgraphs[0].tensors:
-        name = tensor.name.decode() if isinstance(tensor.name, bytes) else tensor.name
-        quantization = tensor.quantization
-        if name in ranges and quantization is not None and quantization.min is not None and len(quantization.min):
-            quantization.min = [min(min(ranges[name]), float(quantization.min[0]))]
-            quantization.max = [max(max(ranges[name]), float(quantization.max[0]))]
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
-
-
-def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:
-    """The calibrated model quantized with these nodes kept float: uint8 RGB in, float32 metres out.
-
-    A convolution kept float gets int8 weights all the same (`dynamic_range_convolutions`).
-    """
-    from tensorflow.lite.python.util import modify_model_io_type
-
-    with contextlib.redirect_stdout(io.StringIO()), native_output():
-        debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
-        content = debugger.get_nondebug_quantized_model()
-    # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
-    return dynamic_range_convolutions(bytes(modify_model_io_type(content, tf.uint8, tf.float32)))
-
-
-def dynamic_range_convolutions(content: bytes) -> bytes:
-    """`content` with each float CONV_2D's kernel in int8, per output channel (symmetric, 127 levels a side).
-
-    A CONV_2D with float input and an int8 kernel is LiteRT's dynamic-range
-    ("hybrid") convolution: the input is quantized on the fly and the output
-    is float. What the float-layer selection keeps float is a convolution's
-    output, whose 256 levels were too coarse; its kernel need not be, and in
-    int8 it is a quarter of the size and runs on int8 kernels. Measured on
-    the sample recipe's seed 1, with the feature modules' stage-5 1x1 conv:
-    the same deltas to 0.02 point, 7.4 MB against 11.3 MB, and faster.
-    """
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
-    codes = [max(code.builtinCode, code.deprecatedBuiltinCode) for code in model.operatorCodes]
-    for graph in model.subgraphs:
-        for op in graph.operators:
-            if codes[op.opcodeIndex] != schema.BuiltinOperator.CONV_2D:
-                continue
-            inputs, kernel = graph.tensors[op.inputs[0]], graph.tensors[op.inputs[1]]
-            buffer = model.buffers[kernel.buffer]
-            if inputs.type != schema.TensorType.FLOAT32 or kernel.type != schema.TensorType.FLOAT32 \
-                    or buffer.data is None:
-                continue
-            weights = np.frombuffer(bytes(bytearray(buffer.data)), np.float32).reshape(kernel.shape)  # OHWI
-            scale = np.maximum(np.abs(weights).reshape(weights.shape[0], -1).max(axis=1), 1e-30) / 127.0
-            values = np.clip(np.round(weights / scale[:, None, None, None]), -127, 127).astype(np.int8)
-            buffer.data = np.frombuffer(values.tobytes(), np.uint8)
-            kernel.type = schema.TensorType.INT8
-            quantization = schema.QuantizationParametersT()
-            quantization.scale = scale.astype(np.float32).tolist()
-            quantization.zeroPoint = [0] * weights.shape[0]
-            quantization.quantizedDimension = 0
-            kernel.quantization = quantization
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
-
-
-def predictions(content: bytes, images) -> list[np.ndarray]:
-    """The depth of a `.tflite` under LiteRT for each of `images` ((1, H, W, 3) float32 in [0, 255])."""
-    from banet_tf.runtime.litert import DepthModel
-
-    with tempfile.TemporaryDirectory() as folder:
-        path = os.path.join(folder, "model.tflite")
-        with open(path, "wb") as f:
-            f.write(content)
-        model = DepthModel(path)
-        return [model.predict(image[0]) for image in images]
-
-
-def relative_difference(depths, references) -> float:
-    """The median over all pixels of |depth - reference| / reference."""
-    ratios = [np.abs(d - r) / np.maximum(r, 1e-6) for d, r in zip(depths, references, strict=True)]
-    return float(np.median(np.concatenate([ratio.ravel() for ratio in ratios])))
-
-
-def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
-                 target: float = INT8_TARGET) -> list[dict]:
-    """Keeps float, one candidate group at a time, what the int8 model needs to match the float32 one.
-
-    Starts from everything int8 but the float tail. While the median relative
-    difference of the int8 depth from the float32 depth on `images` is above
-    `target`, tries the next candidate group (a name and a regular expression
-    on layer names) that the model has, and keeps it float if that brings the
-    difference down by at least `MIN_GAIN` of its value: a group that does not
-    help is not worth its latency.
-
-    Returns:
-        One dict per step: `"tried"` (the group, None for the first),
-        `"kept"`, `"float_groups"` (the groups kept float after the step),
-        `"nodes"` (ops kept float, the tail included),
-        `"median_relative_difference"` (of the step's model) and `"content"`
-        (that model). The result is the last step whose group was kept
-        (`selected`).
-    """
-    op_outputs, references = _op_outputs(float_content), predictions(float_content, images)
-    denylist = _float_tail(op_outputs)
-    content = _quantize(debugger, denylist)
-    difference = relative_difference(predictions(content, images), references)
-    steps = [{"tried": None, "kept": True, "float_groups": [], "nodes": len(denylist),
-              "median_relative_difference": difference, "content": content}]
-    best = steps[0]
-    for name, pattern in candidates:
-        if best["median_relative_difference"] <= target:
-            break
-        nodes = [n for n in _of_layers(op_outputs, pattern) if n not in denylist]
-        if not nodes:
-            continue
-        content = _quantize(debugger, denylist + nodes)
-        difference = relative_difference(predictions(content, images), references)
-        kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
-        step = {"tried": name, "kept": kept, "float_groups": best["float_groups"] + [name] if kept
-                else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),
-                "median_relative_difference": difference, "content": content}
-        steps.append(step)
-        if kept:
-            denylist, best = denylist + nodes, step
-    if best is not steps[-1]:  # the debugger's options follow the result, for `layer_errors`
-        _quantize(debugger, denylist)
-    return steps
-
-
-def selected(steps: list[dict]) -> dict:
-    """The step of `select_float` that is its result: the last whose group was kept."""
-    return [step for step in steps if step["kept"]][-1]
-
-
-def layer_errors(debugger, top: int = 10) -> list[dict]:
-    """The quantized tensors with the largest error against float, from the QuantizationDebugger.
-
-    Each op is run on the int8 model's own inputs and compared with the same
-    op in float on those inputs dequantized, so an error is the op's own, not
-    accumulated. `rmse_over_std` (the error against the float tensor's spread)
-    ranks them: rounding costs about 0.29 scale steps of RMSE, so a tensor whose
-    spread is few steps (a small map in a wide stack, a range stretched by
-    outliers) stands out. The float reference of an op with a fused ReLU or
-    ReLU6 is taken clipped to the quantized range, as its activation would.
-    """
-    def reference(float_values, quantized, scale, zero_point):
-        info = np.iinfo(quantized.dtype)
-        return np.clip(float_values, (info.min - zero_point) * scale, (info.max - zero_point) * scale)
-
-    def rmse(float_values, quantized, scale, zero_point):
-        error = (quantized.astype(np.float64) - zero_point) * scale - reference(float_values, quantized, scale,
-                                                                                zero_point)
-        return float(np.sqrt(np.mean(error**2)))
-
-    def spread(float_values, quantized, scale, zero_point):
-        return float(np.std(reference(float_values, quantized, scale, zero_point)))
-
-    options = debugger.options
-    with native_output(), deprecated_interpreter_warning():
-        debugger.options = tf.lite.experimental.QuantizationDebugOptions(
-            denylisted_nodes=options.denylisted_nodes,
-            layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
-        debugger.run()
-    rows = []
-    for name, metrics in debugger.layer_statistics.items():
-        rmse, std, scale = (float(metrics[key]) for key in ("rmse", "std", "scale"))
-        if not (np.isfinite(rmse) and np.isfinite(std) and std > 0 and scale > 0):
-            continue
-        tensor = re.sub(r"^NumericVerify/", "", name).split(";")[0]
-        rows.append({"tensor": re.sub(r":\d+$", "", tensor), "rmse": float(rmse), "std": float(std),
-                     "scale": float(scale), "rmse_over_scale": float(rmse / scale),
-                     "rmse_over_std": float(rmse / std)})
-    with native_output():
-        debugger.options = options
-    return sorted(rows, key=lambda row: -row["rmse_over_std"])[:top]
 
 
 def check_deployable(content: bytes, fmt: str) -> bytes:

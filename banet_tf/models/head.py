@@ -69,7 +69,7 @@ INTERMEDIATE_NAMES = (
 )
 
 # What an int8 export may keep float beyond the float tail (`estimator.INT8_FLOAT_LAYERS`), in the
-# order `banet_tf.deploy.export.select_float` tries them: (name, regular expression on these layer
+# order `banet_tf.deploy.int8.select_float` tries them: (name, regular expression on these layer
 # names). First the D2S modules' map stacks after each stage's 1x1 conv and depth-to-space (one int8
 # scale for five stages' maps), then each feature module's stage 1x1 conv, the coarsest first.
 INT8_FLOAT_CANDIDATES = (

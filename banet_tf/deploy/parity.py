@@ -1,0 +1,197 @@
+"""The parity report: every exported model scored like the Keras model, on the split and the Middlebury photo.
+
+`parity.json` and `parity.md` in the export folder: per model its size,
+LiteRT latency, the nine metrics and their deltas against the Keras model,
+its pixel-wise difference from the float32 depth, and for int8 the
+float-layer selection step by step with its latency cost and the layers with
+the largest quantization error. `breaches` is the export's gate.
+"""
+
+from __future__ import annotations
+
+import os
+
+from banet_tf import fileio
+from banet_tf.metrics import METRIC_NAMES
+
+QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
+
+
+def middlebury_metrics(depth) -> dict:
+    """The nine metrics of a depth of the real Middlebury scene (`middlebury_depth_of`), at its own resolution."""
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.metrics import compute_depth_metrics
+
+    return compute_depth_metrics(depth, load_motorcycle()[1])
+
+
+def middlebury_depth_of(predict, input_size):
+    """A predictor's depth of the Middlebury photo, at the photo's resolution."""
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.runtime.imaging import fit_to_input, restore_to_image
+
+    network_input, placement = fit_to_input(load_motorcycle()[0], input_size)
+    return restore_to_image(predict(network_input), placement)
+
+
+def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) -> dict:
+    """The int8 model's latency beside the all-int8 one of the same network, timed alternately under LiteRT."""
+    import tempfile
+
+    import numpy as np
+
+    from banet_tf.runtime.litert import DepthModel
+
+    if all_int8 is None:  # nothing beyond the float tail was kept float: the model is the all-int8 one
+        return {"int8_latency_ms": None, "all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "all_int8.tflite")
+        with open(path, "wb") as f:
+            f.write(all_int8)
+        models = [DepthModel(int8_path, threads=threads), DepthModel(path, threads=threads)]
+        # Alternate the two, so that a busy neighbour slows both alike.
+        times = [[], []]
+        for _ in range(5):
+            for i, model in enumerate(models):
+                times[i].append(model.benchmark(runs)["median_ms"])
+    selected, base = float(np.median(times[0])), float(np.median(times[1]))
+    return {"int8_latency_ms": selected, "all_int8_latency_ms": base, "float_layers_latency_cost": selected / base - 1}
+
+
+def int8_markdown(report: dict) -> str:
+    lines = ["### int8: what stays float, and where the error enters\n",
+             "| tried float | kept | median \\|int8 - float32\\| / float32 (calibration images) |", "|---|---|---|"]
+    for step in report["selection"]:
+        lines.append(f"| {step['tried'] or '- (all int8 but the float tail)'} | {'yes' if step['kept'] else 'no'} | "
+                     f"{100 * step['median_relative_difference']:.2f} % |")
+    if report.get("all_int8_latency_ms"):
+        lines.append(f"\nLatency: {report['int8_latency_ms']:.2f} ms against {report['all_int8_latency_ms']:.2f} ms "
+                     f"all-int8 ({100 * report['float_layers_latency_cost']:+.1f} %), timed alternately.\n")
+    lines += ["\nLargest per-layer errors (QuantizationDebugger; each op on its own int8 inputs):\n",
+              "| tensor | RMSE / std | RMSE / scale |", "|---|---|---|"]
+    lines += [f"| `{row['tensor']}` | {row['rmse_over_std']:.4f} | {row['rmse_over_scale']:.3f} |"
+              for row in report["layer_errors"]]
+    return "\n".join(lines) + "\n"
+
+
+def parity_rows(rows: dict, reference: str = "keras") -> dict:
+    """Adds `delta` (metric - reference's) to each row's metrics, per evaluation set."""
+    for row in rows.values():
+        row["delta"] = {}
+        for data_name, metrics in row["metrics"].items():
+            base = rows[reference]["metrics"][data_name]
+            row["delta"][data_name] = {k: metrics[k] - base[k] for k in METRIC_NAMES}
+    return rows
+
+
+def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
+    """Each threshold a quantized model breaks, as a sentence (on the evaluation sets in `gated`, default all).
+
+    The AbsRel and d25 limits are two-sided, as parity is: a quantized model
+    that scores better than float beyond them also differs from it (usually
+    QAT, whose fine-tuning moves the weights). The sentence says which way.
+    """
+    def direction(better):
+        return " (better than float)" if better else ""
+
+    found = []
+    for label, row in rows.items():
+        if label not in QUANTIZED:
+            continue
+        for data_name, delta in row["delta"].items():
+            if gated is not None and data_name not in gated:
+                continue
+            if abs(delta["absrel"]) > limits["absrel"]:
+                found.append(f"{label} on {data_name}: |delta AbsRel| {abs(delta['absrel']):.2f} > {limits['absrel']}"
+                             + direction(delta["absrel"] < 0))
+            if abs(delta["d25"]) > limits["d25"]:
+                found.append(f"{label} on {data_name}: |delta d25| {abs(delta['d25']):.2f} > {limits['d25']}"
+                             + direction(delta["d25"] > 0))
+            if delta["silog"] > limits["silog"]:
+                found.append(f"{label} on {data_name}: delta SILog {delta['silog']:+.2f} > +{limits['silog']}")
+    return found
+
+
+def parity_markdown(rows: dict) -> str:
+    lines = []
+    for data_name in next(iter(rows.values()))["metrics"]:
+        lines.append(f"### {data_name}\n")
+        lines.append("| model | size (MB) | latency (ms) | " + " | ".join(METRIC_NAMES) + " |")
+        lines.append("|" + "---|" * (len(METRIC_NAMES) + 3))
+        for label, row in rows.items():
+            size = "-" if row["size_mb"] is None else f"{row['size_mb']:.2f}"
+            latency = "-" if row["latency_ms"] is None else f"{row['latency_ms']:.1f}"
+            cells = []
+            for name in METRIC_NAMES:
+                value, delta = row["metrics"][data_name][name], row["delta"][data_name][name]
+                cells.append(f"{value:.2f}" if label == "keras" else f"{value:.2f} ({delta:+.2f})")
+            lines.append(f"| {label} | {size} | {latency} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
+    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches."""
+    import keras
+
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.deploy.int8 import relative_difference
+    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.training.evaluation import evaluate, evaluate_predictions
+
+    index = index_dataset(data, val_split).head(args.parity_samples)
+    dataset = build_dataset(index, data, "eval", 1)
+    data_name = f"{data.dataset} {index.split} ({len(index)} images)"
+    print(f"parity on {data_name} and the Middlebury scene")
+
+    def keras_predict(image):
+        return keras.ops.convert_to_numpy(model(image[None], training=False))[0, ..., 0]
+
+    rows = {"keras": {"file": os.path.abspath(model_path), "size_mb": os.path.getsize(model_path) / 1e6,
+                      "latency_ms": None,
+                      "metrics": {data_name: evaluate(model, dataset)["metrics"],
+                                  "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
+    runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
+    middlebury_depth = {fmt: middlebury_depth_of(runtime.predict, input_size) for fmt, runtime in runtimes.items()}
+    split_depth = {fmt: [] for fmt in runtimes}
+
+    def recorded(fmt):  # each model's depths of the split, to compare pixel by pixel with float32's
+        def predict(image):
+            split_depth[fmt].append(runtimes[fmt].predict(image))
+            return split_depth[fmt][-1]
+        return predict
+
+    for fmt, runtime in runtimes.items():
+        rows[fmt] = {"file": os.path.abspath(files[fmt]), "size_mb": os.path.getsize(files[fmt]) / 1e6,
+                     "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
+                     "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[fmt]],
+                                                                          [middlebury_depth["float32"]]),
+                     "metrics": {data_name: evaluate_predictions(recorded(fmt), dataset)["metrics"],
+                                 "middlebury": middlebury_metrics(middlebury_depth[fmt])}}
+        print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
+              f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
+    for fmt in runtimes:
+        rows[fmt]["split_vs_float32"] = 100.0 * relative_difference(split_depth[fmt], split_depth["float32"])
+    rows = parity_rows(rows)
+    limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
+    gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
+    failed = breaches(rows, limits, gated)
+    int8_float = None
+    if int8_report:
+        int8_float = {"selection": int8_report["selection"], "layer_errors": int8_report["layer_errors"],
+                      **float_cost(files["int8"], all_int8, args.threads, args.latency_runs)}
+    fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
+                                                          "breaches": failed, "int8_float_layers": int8_float,
+                                                          "threads": args.threads, "latency_runs": args.latency_runs})
+    def versus_float32(key):
+        return ", ".join(f"{fmt} {row[key]:.2f} %" for fmt, row in rows.items() if fmt in QUANTIZED)
+
+    markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth, pixel by pixel: " \
+        f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
+        f"{versus_float32('middlebury_vs_float32')}.\n\n"
+    markdown += "" if int8_float is None else int8_markdown(int8_float)
+    fileio.write_text(os.path.join(out, "parity.md"), markdown)
+    print(markdown)
+    print(f"wrote {os.path.join(out, 'parity.json')} and parity.md")
+    return failed
