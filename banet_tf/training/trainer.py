@@ -24,7 +24,6 @@ batches its epoch had already consumed, so `resume` continues the same stream.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -47,6 +46,7 @@ from banet_tf.metrics import METRIC_NAMES
 from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
+from banet_tf.training.state import TrainingState, variables_by_name
 
 # Exit codes of `training/fit.py`.
 EXIT_INTERRUPTED = 130
@@ -66,22 +66,6 @@ def _all_layers(model):
         yield layer
         if isinstance(layer, keras.Model):
             yield from _all_layers(layer)
-
-
-def _variables_by_name(variables) -> dict:
-    """Variables keyed by their unique path.
-
-    A checkpoint of `model=model` would miss what Keras 3 tracks only inside a
-    nested model (the backbone's BN statistics); naming every variable keeps
-    the checkpoint complete and lets `assert_consumed` prove the restore.
-    """
-    named = {}
-    for variable in variables:
-        key = variable.path.replace("/", ".")
-        if key in named:
-            raise ValueError(f"two variables share the path {variable.path!r}; cannot checkpoint them apart")
-        named[key] = variable
-    return named
 
 
 def _batchnorm_layers(model):
@@ -112,44 +96,6 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     for label, metrics in rows.items():
         lines.append(f"{label:<10}" + "".join(f"{metrics[name]:>9.3f}" for name in METRIC_NAMES))
     return "\n".join(lines)
-
-
-@dataclasses.dataclass
-class TrainingState:
-    """Where a run is and its schedule: what a checkpoint holds besides the weights and the optimizer.
-
-    Each field is a scalar `tf.Variable`, checkpointed under its field name
-    (the names of runs saved before, which `--resume` restores).
-    """
-
-    step: tf.Variable
-    epoch: tf.Variable
-    step_in_epoch: tf.Variable
-    learning_rate: tf.Variable
-    best_monitor: tf.Variable
-    plateau_best: tf.Variable
-    plateau_wait: tf.Variable
-
-    @classmethod
-    def start(cls, learning_rate: float) -> TrainingState:
-        """Step 0 of epoch 0 at `learning_rate`, nothing seen yet."""
-        def counter():
-            return tf.Variable(0, dtype=tf.int64, trainable=False)
-
-        def unseen():
-            return tf.Variable(math.inf, dtype=tf.float64, trainable=False)
-
-        return cls(step=counter(), epoch=counter(), step_in_epoch=counter(),
-                   learning_rate=tf.Variable(learning_rate, dtype=tf.float64, trainable=False),
-                   best_monitor=unseen(), plateau_best=unseen(), plateau_wait=counter())
-
-    def variables(self) -> dict[str, tf.Variable]:
-        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
-
-    def value(self, name: str):
-        """A field's value as a Python int or float."""
-        number = getattr(self, name).numpy()
-        return int(number) if getattr(self, name).dtype.is_integer else float(number)
 
 
 class Trainer:
@@ -323,8 +269,8 @@ class Trainer:
 
     def _restore(self, model, optimizer, state: TrainingState) -> tf.train.CheckpointManager:
         """The run's checkpoint manager, after restoring the last checkpoint into all three with `resume`."""
-        checkpoint = tf.train.Checkpoint(model=_variables_by_name(model.weights),
-                                         optimizer=_variables_by_name(optimizer.variables), **state.variables())
+        checkpoint = tf.train.Checkpoint(model=variables_by_name(model.weights),
+                                         optimizer=variables_by_name(optimizer.variables), **state.variables())
         manager = tf.train.CheckpointManager(checkpoint, self._checkpoint_dir(), self.train_config.keep_checkpoints)
         if self.train_config.resume:
             checkpoint.restore(tf.train.latest_checkpoint(os.path.join(self.run_dir, "checkpoints"))).assert_consumed()
