@@ -46,7 +46,7 @@ def table_markdown(rows: dict[str, dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None):
     parser = argparse.ArgumentParser(prog="python training/evaluate.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="a run folder of training/fit.py: its best.keras on its validation split")
     parser.add_argument("--model", help="a .keras model (with --dataset and --data-root)")
@@ -65,13 +65,16 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if bool(args.run) == bool(args.model):
         parser.error("give either --run DIR or --model FILE.keras")
+    if args.max_samples is not None and args.max_samples < 1:
+        parser.error(f"--max-samples must be a positive count, got {args.max_samples}")
+    return parser, args
 
+
+def _sources(parser, args):
+    """`(model, model_path, data config, split, out folder)` of `--run` or of `--model` with its dataset flags."""
     from banet_tf.config import DataConfig, from_dict
-    from banet_tf.data.pipeline import build_dataset
-    from banet_tf.data.registry import index_dataset
     from banet_tf.models.estimator import load_model
-    from banet_tf.summary import summarize
-    from banet_tf.training.evaluation import data_config_for_model, default_eval_split, evaluate
+    from banet_tf.training.evaluation import data_config_for_model, default_eval_split
 
     if args.run:
         config_path = os.path.join(args.run, "config.json")
@@ -79,23 +82,29 @@ def main(argv=None) -> int:
             parser.error(f"{args.run} is not a run folder: no config.json")
         with open(config_path) as f:
             saved = json.load(f)
-        data = from_dict(DataConfig, saved["data"])
-        split = args.split or saved["train"]["val_split"]
         model_path = os.path.join(args.run, "best.keras")
-        out = args.out or args.run
-    else:
-        if not (args.dataset and args.data_root):
-            parser.error("--model needs --dataset and --data-root")
-        model_path = args.model
-        out = args.out or os.path.dirname(os.path.abspath(args.model))
-    if not os.path.isfile(model_path):
-        parser.error(f"model file not found: {model_path}")
-    model = load_model(model_path)
-    if not args.run:
-        data = data_config_for_model(model, args.dataset, args.data_root, args.scene_type, args.downsample)
-        split = args.split or default_eval_split(args.dataset)
-    if args.max_samples is not None and args.max_samples < 1:
-        parser.error(f"--max-samples must be a positive count, got {args.max_samples}")
+        if not os.path.isfile(model_path):
+            parser.error(f"model file not found: {model_path}")
+        data = from_dict(DataConfig, saved["data"])
+        return load_model(model_path), model_path, data, args.split or saved["train"]["val_split"], args.out or args.run
+    if not (args.dataset and args.data_root):
+        parser.error("--model needs --dataset and --data-root")
+    if not os.path.isfile(args.model):
+        parser.error(f"model file not found: {args.model}")
+    model = load_model(args.model)
+    data = data_config_for_model(model, args.dataset, args.data_root, args.scene_type, args.downsample)
+    return (model, args.model, data, args.split or default_eval_split(args.dataset),
+            args.out or os.path.dirname(os.path.abspath(args.model)))
+
+
+def main(argv=None) -> int:
+    parser, args = parse_args(argv)
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.summary import summarize
+    from banet_tf.training.evaluation import evaluate
+
+    model, model_path, data, split, out = _sources(parser, args)
     index = index_dataset(data, split).head(args.max_samples)
     result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
     row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
