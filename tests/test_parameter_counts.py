@@ -6,6 +6,7 @@ global-context FC grows with the input size (so KITTI's and DIODE's rows differ)
 """
 
 import dataclasses
+import functools
 import glob
 import os
 
@@ -48,15 +49,26 @@ def test_paper_config_builds_with_the_papers_parameter_count(key, variant):
     assert model_config.backbone_weights == "weights/densenet161_imagenet.weights.h5"
 
     # Built as configured, but from random weights: the converted ImageNet file is not in the repository.
-    keras.backend.clear_session()
-    model = build_banet_from_config(dataclasses.replace(model_config, backbone_weights=None))
-    summary = summarize(model)
-    trainable = summary["parameters"]["trainable"]
-    assert trainable == sum(int(w.numpy().size) for w in model.trainable_weights)
+    trainable, weights, backbone = _counts(dataclasses.replace(model_config, backbone_weights=None, max_depth_m=1.0))
+    assert trainable == weights
     # The construction reproduces the table to its two decimals.
     assert round(trainable / 1e6, 2) == table.rows[variant]["params_m"]
     # torchvision's DenseNet161 without its classifier: 26,472,000 parameters.
-    assert summary["parameters"]["by_part"]["backbone"]["trainable"] == 26_472_000
+    assert backbone == 26_472_000
+
+
+@functools.cache
+def _counts(model_config):
+    """`(summarize's trainable count, the trainable weights' sizes summed, the backbone's)` of one build.
+
+    Called with the max depth set to 1: it only scales the output and holds no parameter, so DIODE's
+    three tables, which share an input size, build each variant once.
+    """
+    keras.backend.clear_session()
+    model = build_banet_from_config(model_config)
+    summary = summarize(model)
+    return (summary["parameters"]["trainable"], sum(int(w.numpy().size) for w in model.trainable_weights),
+            summary["parameters"]["by_part"]["backbone"]["trainable"])
 
 
 def test_a_config_without_a_data_root_is_refused(capsys):

@@ -44,6 +44,14 @@ SELECTION_IMAGES = 16
 LAYER_ERROR_IMAGES = 4
 
 
+@contextlib.contextmanager
+def _debugger_quiet():
+    """Around every QuantizationDebugger call: its Python prints, the converter's native notices and the
+    `tf.lite.Interpreter` deprecation warning of the interpreters it builds itself stay off the terminal."""
+    with contextlib.redirect_stdout(io.StringIO()), native_output(), deprecated_interpreter_warning():
+        yield
+
+
 def _op_outputs(float_content: bytes) -> list[str]:
     """Output tensor names of the float32 model's ops, in order, the model's outputs last."""
     interpreter = interpreter_of(model_content=float_content)
@@ -75,7 +83,7 @@ def convert_int8(converter, representative_images, float_content, select, report
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
     images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
     # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.
-    with contextlib.redirect_stdout(io.StringIO()), native_output(), deprecated_interpreter_warning():
+    with _debugger_quiet():
         debugger = tf.lite.experimental.QuantizationDebugger(
             converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
             debug_options=tf.lite.experimental.QuantizationDebugOptions(
@@ -136,7 +144,7 @@ def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:
     """
     from tensorflow.lite.python.util import modify_model_io_type
 
-    with contextlib.redirect_stdout(io.StringIO()), native_output():
+    with _debugger_quiet():
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
         content = debugger.get_nondebug_quantized_model()
     # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
@@ -274,7 +282,9 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
         return float(np.std(reference(float_values, quantized, scale, zero_point)))
 
     options = debugger.options
-    with native_output(), deprecated_interpreter_warning():
+    with _debugger_quiet():
+        # Tensors without statistics (e.g. of ops kept float) average an empty list in the debugger.
+        warnings.filterwarnings("ignore", message="Mean of empty slice", category=RuntimeWarning)
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(
             denylisted_nodes=options.denylisted_nodes,
             layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
@@ -288,6 +298,6 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
         rows.append({"tensor": re.sub(r":\d+$", "", tensor), "rmse": float(rmse), "std": float(std),
                      "scale": float(scale), "rmse_over_scale": float(rmse / scale),
                      "rmse_over_std": float(rmse / std)})
-    with native_output():
+    with _debugger_quiet():
         debugger.options = options
     return sorted(rows, key=lambda row: -row["rmse_over_std"])[:top]
