@@ -114,10 +114,10 @@ def full_input_range(calibrated_model: bytes, float_content: bytes) -> bytes:
     from tensorflow.lite.tools import flatbuffer_utils
 
     # Every tensor kept readable: the debugging option LiteRT warns about, used here on purpose.
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(), native_output():
         warnings.filterwarnings("ignore", message=r".*experimental_preserve_all_tensors", category=UserWarning)
         interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
-    interpreter.allocate_tensors()
+        interpreter.allocate_tensors()
     source = interpreter.get_input_details()[0]
     ranges: dict[str, list[float]] = {}
     for value in (0.0, 255.0):
