@@ -98,7 +98,7 @@ def run(args) -> dict:
         model = build_banet_from_config(args.config)
         weights = "untrained: random init" if args.config.backbone_weights is None else (
             f"untrained head, backbone weights {args.config.backbone_weights}")
-    input_size = tuple(model.input.shape[1:3])
+    input_size = model.input_size
     network_input, placement = imaging.fit_to_input(rgb, input_size)
 
     predict = tf.function(lambda x: model(x, training=False), reduce_retracing=True)

@@ -26,6 +26,14 @@ class MissingFileError(BanetError, FileNotFoundError):
     """A file or folder that the user named, or that a step needs, does not exist."""
 
 
+class InputError(BanetError, ValueError):
+    """An input image, video or folder that is missing, of an unknown kind, or cannot be decoded."""
+
+
+class ModelFileError(BanetError, ValueError):
+    """A model file (`.keras` or `.tflite`) that is missing, unreadable, or not a BANet depth model."""
+
+
 def run(main, argv=None) -> int:
     """`main(argv)`'s exit status; a `BanetError` becomes `error: <message>` on stderr and status 2."""
     try:

@@ -2,7 +2,8 @@
 
 Everything else in the model is a stock Keras layer, so that a saved model
 loads in Keras' safe mode and converts to builtin TFLite ops. Importing this
-module registers the layers; `banet_tf.load_model` does it for you.
+module registers the layers (`banet_tf.models.estimator` registers them and
+the model class; `banet_tf.load_model` does it for you).
 """
 
 from __future__ import annotations

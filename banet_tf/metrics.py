@@ -151,3 +151,12 @@ class MetricAccumulator:
         if not self.images:
             raise ValueError("no image with valid ground truth was evaluated")
         return {name: float(np.mean(v)) for name, v in self.values.items()}
+
+
+def format_metrics_table(rows: dict[str, dict[str, float]]) -> str:
+    """The paper's Table IV columns for each row: SILog, SqRel, AbsRel, MAE, RMSE, iRMSE, deltas."""
+    header = f"{'':<10}" + "".join(f"{name:>9}" for name in METRIC_NAMES)
+    lines = [header]
+    for label, metrics in rows.items():
+        lines.append(f"{label:<10}" + "".join(f"{metrics[name]:>9.3f}" for name in METRIC_NAMES))
+    return "\n".join(lines)

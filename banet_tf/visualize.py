@@ -47,7 +47,7 @@ def attention_maps(model, rgb: np.ndarray) -> dict[str, np.ndarray]:
     """Runs `model` on one image and returns its depth and attention tensors.
 
     Args:
-        model: A model from `build_banet` (or loaded from `.keras`).
+        model: A `BanetDepthEstimator` (from `build_banet` or `load_model`).
         rgb: (h, w, 3) RGB image in [0, 255].
 
     Returns:
@@ -57,7 +57,7 @@ def attention_maps(model, rgb: np.ndarray) -> dict[str, np.ndarray]:
     """
     from banet_tf.models.estimator import expose_intermediates
 
-    network_input, placement = imaging.fit_to_input(rgb, tuple(model.input.shape[1:3]))
+    network_input, placement = imaging.fit_to_input(rgb, model.input_size)
     outputs = expose_intermediates(model)(network_input[None], training=False)
     maps = {"input": network_input, "valid_size": np.array(placement.valid_size),
             "depth": np.asarray(outputs["depth"])[0, ..., 0]}
@@ -162,10 +162,7 @@ def main(argv=None) -> int:
         model = load_model(args.model)
     except (ValueError, OSError) as error:
         parser.error(f"could not load {args.model} as a Keras model: {error}")
-    try:
-        maps = attention_maps(model, rgb)
-    except ValueError as error:
-        parser.error(f"{args.model} is not a BANet model from build_banet: {error}")
+    maps = attention_maps(model, rgb)
     paths = write_figures(maps, args.out, args.max_depth)
     missing = [name for name, *_ in MAP_KINDS if name not in maps]
     print(f"wrote {len(paths)} files to {args.out}: figure.png, depth.png, "

@@ -44,6 +44,18 @@ def exported(trained_run):
 
 
 @pytest.mark.slow
+def test_the_export_prints_no_tensorflow_or_litert_notices(exported):
+    # Start-up lines, the converter's settings, the XNNPACK delegate's line (once per process: the
+    # input-range and parity interpreters, the QAT process's own), the Interpreter deprecation warning.
+    from banet_tf import quiet
+
+    _, result = exported
+    output = result.stdout + result.stderr
+    assert not [line for line in output.splitlines() if quiet.NOTICES.search(line)], output[-3000:]
+    assert "tf.lite.Interpreter is deprecated" not in output
+
+
+@pytest.mark.slow
 def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     folder, result = exported
     assert result.returncode in (0, 1), result.stderr[-3000:]

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from conftest import random_images
 
-from banet_tf import VARIANTS, build_banet, load_model
+from banet_tf import VARIANTS, ModelConfig, build_banet, build_banet_from_config, expose_intermediates, load_model
+from banet_tf.errors import ConfigError
 from banet_tf.layers import (
     AttentionFusion,
     DepthToSpace,
@@ -16,6 +17,7 @@ from banet_tf.layers import (
     MapSoftmax,
     MapwiseConvolution,
 )
+from banet_tf.models.estimator import BanetDepthEstimator, ModelFileError
 
 
 @pytest.mark.parametrize(
@@ -54,9 +56,7 @@ def test_layers_compute_what_they_say(rng):
 def test_keras_round_trip_reproduces_outputs(variant, tmp_path, rng):
     model = build_banet(variant, backbone="mobilenet_v2", input_size=(64, 96), max_depth=50.0)
     # Non-trivial BN statistics, so that a weight that failed to load would show.
-    for variable in model.non_trainable_weights:
-        if "moving_variance" in variable.path:
-            variable.assign(rng.uniform(0.5, 2.0, size=variable.shape).astype("float32"))
+    _perturb_batchnorm_statistics(model, rng)
     images = random_images(rng, size=(64, 96))
     expected = np.asarray(model(images, training=False))
     path = str(tmp_path / f"{variant}.keras")
@@ -67,13 +67,57 @@ def test_keras_round_trip_reproduces_outputs(variant, tmp_path, rng):
     # Safe mode, no custom_objects: the project's layers are registered.
     restored = keras.saving.load_model(path, safe_mode=True)
     np.testing.assert_allclose(np.asarray(restored(images, training=False)), expected, atol=1e-6, rtol=1e-6)
+    # The file holds the model's description, and the rebuilt model knows it.
+    assert config["class_name"] == "BanetDepthEstimator"
+    assert config["config"] == {"name": model.name, "trainable": True, "variant": variant,
+                                "backbone": "mobilenet_v2", "input_size": [64, 96], "max_depth_m": 50.0,
+                                "precision": "float32"}
+    assert isinstance(restored, BanetDepthEstimator)
+    assert (restored.variant, restored.backbone_name, restored.input_size, restored.max_depth_m) == (
+        variant, "mobilenet_v2", (64, 96), 50.0)
     assert load_model(path).name == model.name
+
+
+def _perturb_batchnorm_statistics(model, rng):
+    for variable in model.non_trainable_weights:
+        if "moving_variance" in variable.path:
+            variable.assign(rng.uniform(0.5, 2.0, size=variable.shape).astype("float32"))
+
+
+@pytest.mark.parametrize("variant", ["full", "vanilla"])
+def test_a_file_of_the_earlier_functional_model_loads_and_predicts_the_same(variant, tmp_path, rng):
+    # Before BanetDepthEstimator, build_banet returned keras.Model(images, depth, name="banet_<variant>_<backbone>")
+    # and .keras files held that plain functional graph.
+    model = build_banet(variant, backbone="mobilenet_v2", input_size=(64, 96), max_depth=50.0)
+    _perturb_batchnorm_statistics(model, rng)
+    earlier = keras.Model(model.input, model.output, name=model.name)
+    path = str(tmp_path / "earlier.keras")
+    earlier.save(path)
+    with zipfile.ZipFile(path) as archive:
+        assert json.loads(archive.read("config.json"))["class_name"] == "Functional"
+    images = random_images(rng, size=(64, 96))
+    loaded = load_model(path)
+    assert isinstance(loaded, BanetDepthEstimator)
+    assert (loaded.variant, loaded.input_size, loaded.max_depth_m) == (variant, (64, 96), 50.0)
+    np.testing.assert_array_equal(np.asarray(loaded(images, training=False)),
+                                  np.asarray(model(images, training=False)))
+    assert sorted(expose_intermediates(loaded).output) == sorted(expose_intermediates(model).output)
+
+
+def test_a_file_of_another_model_is_refused_with_its_path(tmp_path):
+    inputs = keras.Input((8, 8, 3))
+    path = str(tmp_path / "other.keras")
+    keras.Model(inputs, keras.layers.Conv2D(1, 1)(inputs), name="segmenter").save(path)
+    with pytest.raises(ModelFileError, match=r"other\.keras: model 'segmenter' is not a BANet model"):
+        load_model(path)
+    with pytest.raises(ModelFileError, match="not a BanetDepthEstimator"):
+        expose_intermediates(keras.saving.load_model(path))
 
 
 @pytest.mark.parametrize(
     "loader",
     ["import banet_tf; m = banet_tf.load_model(path)",
-     "import keras, banet_tf.layers; m = keras.saving.load_model(path)"],
+     "import keras, banet_tf.models.estimator; m = keras.saving.load_model(path)"],
     ids=["banet_tf.load_model", "keras.saving.load_model"],
 )
 def test_fresh_process_loads_without_custom_objects(loader, tmp_path):
@@ -86,3 +130,25 @@ def test_fresh_process_loads_without_custom_objects(loader, tmp_path):
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert "banet_markov_mobilenet_v2 (None, 64, 64, 1)" in result.stdout
+
+
+def test_a_mixed_precision_model_keeps_its_precision_through_a_file(tmp_path, rng):
+    model = build_banet_from_config(ModelConfig("forward", "mobilenet_v2", (64, 64)), precision="mixed_float16")
+    assert keras.mixed_precision.global_policy().name == "float32"  # the process's policy is left alone
+    assert model.backbone.dtype_policy.name == "mixed_float16"
+    assert model.output.dtype == "float32"  # depth stays float32
+    path = str(tmp_path / "mixed.keras")
+    model.save(path)
+    restored = load_model(path)
+    assert restored.precision == "mixed_float16" and restored.get_layer("attention").compute_dtype == "float16"
+    images = random_images(rng, size=(64, 64))
+    np.testing.assert_array_equal(np.asarray(restored(images, training=False)),
+                                  np.asarray(model(images, training=False)))
+    # Without a precision, the model follows Keras' global policy, as Keras layers do.
+    keras.mixed_precision.set_global_policy("mixed_bfloat16")
+    try:
+        assert BanetDepthEstimator(backbone="mobilenet_v2", input_size=(64, 64)).precision == "mixed_bfloat16"
+    finally:
+        keras.mixed_precision.set_global_policy("float32")
+    with pytest.raises(ConfigError, match="Unknown precision 'float8'"):
+        BanetDepthEstimator(backbone="mobilenet_v2", input_size=(64, 64), precision="float8")

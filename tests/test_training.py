@@ -5,12 +5,13 @@ import socket
 import subprocess
 import sys
 import time
-import zipfile
 
+import keras
 import numpy as np
 import pytest
 
 from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+from banet_tf.models.estimator import load_model
 from banet_tf.training import options
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -268,9 +269,11 @@ def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
     assert (tmp_path / "run" / "metrics.json").is_file()
     assert not (tmp_path / "run" / "checkpoints" / ".worker_1").exists()
     assert results[0]["synchronized_bn"] > 50  # every BN layer of the model normalised with the global batch
-    with zipfile.ZipFile(tmp_path / "run" / "best.keras") as archive:
-        saved = archive.read("config.json").decode()
-    assert '"synchronized": false' in saved and '"synchronized": true' not in saved  # saved for one device
+    # Saved for one device: the loaded model's BNs use their own batch's statistics.
+    loaded = load_model(str(tmp_path / "run" / "best.keras"))
+    batchnorms = [layer for layer in [*loaded.layers, *loaded.backbone.layers]
+                  if isinstance(layer, keras.layers.BatchNormalization)]
+    assert len(batchnorms) > 50 and not any(layer.synchronized for layer in batchnorms)
 
 
 @pytest.mark.slow

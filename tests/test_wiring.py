@@ -1,5 +1,6 @@
 """The attention wiring of Eq. 1: which stages each attention map may see."""
 
+import keras
 import numpy as np
 import pytest
 from conftest import TINY_STAGE_SHAPES, random_images, random_stages
@@ -105,6 +106,14 @@ def test_expose_intermediates_shares_weights_with_the_model(rng):
     assert set(intermediates.output) == {
         "depth", "stages", "features", "forward_attention", "attention_logits", "attention", "depth_logits"
     }
+    # The accessors are the backbone's outputs and the head's layers' outputs in the model's own graph.
+    stages = keras.Model(model.input, model.stage_outputs)(images, training=False)
+    expected = model.backbone(model.get_layer("preprocessing")(images), training=False)
+    for stage, reference in zip(stages, expected, strict=True):
+        np.testing.assert_array_equal(np.asarray(stage), np.asarray(reference))
+    assert model.intermediate_outputs["attention"] is model.get_layer("attention").output
+    assert list(model.intermediate_outputs) == ["features", "forward_attention", "attention_logits", "attention",
+                                                "depth_logits"]
 
 
 def test_head_rejects_stages_at_wrong_strides():

@@ -272,6 +272,27 @@ def check_sizes(index: DatasetIndex, config: DataConfig) -> None:
                 "or a crop_size.")
 
 
+def _parsed(ds: tf.data.Dataset, config: DataConfig, mode: str, has_depth: bool, epoch: int) -> tf.data.Dataset:
+    """Decoded samples to network inputs: augmented in training, images only for calibration."""
+    if mode == "calibration" and not has_depth:
+        def parse_image(sample):
+            dummy = tf.zeros_like(sample["image"][..., :1], tf.float32)
+            parsed = parse({**sample, "depth": dummy, "valid": dummy > 0}, config, training=False)
+            return {"name": parsed["name"], "image": parsed["image"]}
+        ds = ds.map(parse_image, num_parallel_calls=tf.data.AUTOTUNE)
+    elif mode == "train":
+        # Each element gets its own augmentation seed from a running counter,
+        # so a run is reproducible whatever the parallelism.
+        seeds = tf.data.Dataset.counter(start=epoch << 32).map(lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
+        ds = tf.data.Dataset.zip(ds, seeds).map(
+            lambda s, seed: parse(s, config, training=True, seed=seed), num_parallel_calls=tf.data.AUTOTUNE)
+    else:
+        ds = ds.map(lambda s: parse(s, config, training=False), num_parallel_calls=tf.data.AUTOTUNE)
+        if mode == "calibration":
+            ds = ds.map(lambda s: {"name": s["name"], "image": s["image"]})
+    return ds
+
+
 def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", batch_size: int = 1,
                   repeat: int | None = 1, drop_remainder: bool | None = None, epoch: int = 0) -> tf.data.Dataset:
     """Builds the batched pipeline of one split.
@@ -319,22 +340,7 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
     ds = ds.repeat(repeat) if repeat != 1 else ds
     if not config.cache:
         ds = ds.map(decode_record, num_parallel_calls=tf.data.AUTOTUNE)
-    if mode == "calibration" and not has_depth:
-        def parse_image(sample):
-            dummy = tf.zeros_like(sample["image"][..., :1], tf.float32)
-            parsed = parse({**sample, "depth": dummy, "valid": dummy > 0}, config, training=False)
-            return {"name": parsed["name"], "image": parsed["image"]}
-        ds = ds.map(parse_image, num_parallel_calls=tf.data.AUTOTUNE)
-    elif training:
-        # Each element gets its own augmentation seed from a running counter,
-        # so a run is reproducible whatever the parallelism.
-        seeds = tf.data.Dataset.counter(start=epoch << 32).map(lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
-        ds = tf.data.Dataset.zip(ds, seeds).map(
-            lambda s, seed: parse(s, config, training=True, seed=seed), num_parallel_calls=tf.data.AUTOTUNE)
-    else:
-        ds = ds.map(lambda s: parse(s, config, training=False), num_parallel_calls=tf.data.AUTOTUNE)
-        if mode == "calibration":
-            ds = ds.map(lambda s: {"name": s["name"], "image": s["image"]})
+    ds = _parsed(ds, config, mode, has_depth, epoch)
     if drop_remainder is None:
         drop_remainder = training
     return ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(tf.data.AUTOTUNE).with_options(options)

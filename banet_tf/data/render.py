@@ -159,6 +159,22 @@ def render(scene: Scene, camera: Camera, rng: np.random.Generator | None = None)
         `inf` where a ray hits nothing (sky).
     """
     h, w = camera.height, camera.width
+    dirs, hits = _cast(scene, camera)
+    rgb = _shade(scene, np.asarray(camera.position, np.float32), dirs, *hits)
+    if rng is not None:
+        rgb = rgb + 0.01 * rng.standard_normal(rgb.shape, dtype=np.float32)
+    rgb = np.clip(rgb.reshape(h, w, 3) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    depth = (hits[0] * dirs[:, 2]).reshape(h, w).astype(np.float32)
+    return rgb, depth
+
+
+def _cast(scene: Scene, camera: Camera):
+    """Each pixel's ray `dirs` (N, 3) and what it hits first: `(t, object index, face axis, face sign)`, each (N,).
+
+    `t` is inf and the index -1 where the ray hits nothing; the ground is
+    object `len(scene.boxes)`.
+    """
+    h, w = camera.height, camera.width
     u, v = np.meshgrid(np.arange(w, dtype=np.float32) + 0.5, np.arange(h, dtype=np.float32) + 0.5)
     dirs = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones_like(u)], -1)
     origin = np.asarray(camera.position, np.float32)
@@ -196,8 +212,12 @@ def render(scene: Scene, camera: Camera, rng: np.random.Generator | None = None)
             best_t[closer], best_id[closer] = t[closer], len(scene.boxes)
             best_axis[closer], best_sign[closer] = 1, -1.0
 
-    dirs, best_t, best_id = dirs.reshape(-1, 3), best_t.reshape(-1), best_id.reshape(-1)
-    best_axis, best_sign = best_axis.reshape(-1), best_sign.reshape(-1)
+    hits = (best_t.reshape(-1), best_id.reshape(-1), best_axis.reshape(-1), best_sign.reshape(-1))
+    return dirs.reshape(-1, 3), hits
+
+
+def _shade(scene: Scene, origin, dirs, best_t, best_id, best_axis, best_sign) -> np.ndarray:
+    """(N, 3) linear RGB in [0, 1]: the sky, and each hit's material, lit by the sun and fogged by distance."""
     # Sky: a vertical gradient, darker towards the zenith.
     elevation = np.clip(-dirs[:, 1] / np.linalg.norm(dirs, axis=1), 0, 1)[:, None]
     horizon, top = np.asarray(scene.sky_horizon, np.float32), np.asarray(scene.sky_top, np.float32)
@@ -216,12 +236,7 @@ def render(scene: Scene, camera: Camera, rng: np.random.Generator | None = None)
         lambert = 0.45 + 0.55 * np.clip(normal @ light, 0, 1)[:, None]
         fog = 1.0 - np.exp(-best_t[sel, None] / scene.fog_m)
         rgb[sel] = (albedo * lambert) * (1 - fog) + np.asarray(scene.sky_horizon) * fog
-
-    if rng is not None:
-        rgb = rgb + 0.01 * rng.standard_normal(rgb.shape, dtype=np.float32)
-    rgb = np.clip(rgb.reshape(h, w, 3) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    depth = (best_t * dirs[:, 2]).reshape(h, w).astype(np.float32)
-    return rgb, depth
+    return rgb
 
 
 def street_scene(rng: np.random.Generator, length_m: float = 120.0, camera_height_m: float = 1.65) -> Scene:

@@ -24,6 +24,7 @@ import os
 import sys
 
 from banet_tf import fileio
+from banet_tf.deploy import qat_options
 from banet_tf.errors import run
 
 # `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
@@ -47,12 +48,7 @@ def parse_args(argv=None):
                         help="int8 calibration images from the run's training split (default 64)")
     parser.add_argument("--qat", action="store_true",
                         help="also quantization-aware fine-tuning (tfmot, in its own process) and its int8 export")
-    parser.add_argument("--qat-steps", type=int, default=100, help="QAT fine-tuning steps K (default 100)")
-    parser.add_argument("--qat-batch-size", type=int, default=4, help="QAT batch size (default 4)")
-    parser.add_argument("--qat-learning-rate", type=float, default=3e-6, help="QAT Adam learning rate (default 3e-6)")
-    parser.add_argument("--qat-target", choices=("float", "ground-truth"), default="float",
-                        help="what QAT fits: the float model's own depth (distillation, default: a quantized model "
-                             "should reproduce its float model), or the ground truth with the run's loss")
+    qat_options.add_arguments(parser, prefix="qat-")
     parser.add_argument("--parity-samples", type=int, default=None,
                         help="score the first N samples of the split only (default: all)")
     parser.add_argument("--max-absrel-delta", type=float, default=1.0,
@@ -78,11 +74,10 @@ def parse_args(argv=None):
     args = parser.parse_args(argv)
     if "float32" not in args.formats:
         args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
-    for name in ("calibration_samples", "threads", "latency_runs", "qat_steps", "qat_batch_size"):
+    for name in ("calibration_samples", "threads", "latency_runs"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.qat_learning_rate > 0:
-        parser.error(f"--qat-learning-rate must be > 0, got {args.qat_learning_rate}")
+    qat_options.check(parser, args, prefix="qat-")
     if args.latency_runs < 20:
         parser.error("--latency-runs must be at least 20 for a stable median")
     if not args.int8_target > 0:
@@ -145,8 +140,7 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
     command = [sys.executable, "-m", "banet_tf.deploy.qat", "--model", model_path,
                "--data", json.dumps(dataclasses.asdict(data)), "--split", train_split, "--out", out_path,
                "--report", report_path, "--loss", loss["loss"], "--variance-focus", str(loss["variance_focus"]),
-               "--steps", str(args.qat_steps), "--batch-size", str(args.qat_batch_size),
-               "--learning-rate", str(args.qat_learning_rate), "--target", args.qat_target,
+               *qat_options.forwarded(args, prefix="qat-"),
                "--calibration-samples", str(min(args.calibration_samples, 16))]
     patterns = dict(FLOAT_CANDIDATES)
     if float_groups:

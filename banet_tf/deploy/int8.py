@@ -82,16 +82,17 @@ def convert_int8(converter, representative_images, float_content, select, report
     converter.representative_dataset = calibration
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
     images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
+    op_outputs = _op_outputs(float_content)
     # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.
     with _debugger_quiet():
         debugger = tf.lite.experimental.QuantizationDebugger(
             converter=converter, debug_dataset=lambda: ([image] for image in images[:LAYER_ERROR_IMAGES]),
             debug_options=tf.lite.experimental.QuantizationDebugOptions(
-                denylisted_nodes=_float_tail(_op_outputs(float_content))),
+                denylisted_nodes=_float_tail(op_outputs)),
         )
     debugger.calibrated_model = full_input_range(debugger.calibrated_model, float_content)
     steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
-                         target=target)
+                         target=target, op_outputs=op_outputs)
     content = selected(steps)["content"]
     if report is not None:
         # The all-int8 model (the first step) stays, for a side-by-side latency; the others go.
@@ -208,7 +209,7 @@ def relative_difference(depths, references) -> float:
 
 
 def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
-                 target: float = INT8_TARGET) -> list[dict]:
+                 target: float = INT8_TARGET, op_outputs: list[str] | None = None) -> list[dict]:
     """Keeps float, one candidate group at a time, what the int8 model needs to match the float32 one.
 
     Starts from everything int8 but the float tail. While the median relative
@@ -216,7 +217,8 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     `target`, tries the next candidate group (a name and a regular expression
     on layer names) that the model has, and keeps it float if that brings the
     difference down by at least `MIN_GAIN` of its value: a group that does not
-    help is not worth its latency.
+    help is not worth its latency. `op_outputs`: the float32 model's op
+    outputs (`_op_outputs`), if already at hand.
 
     Returns:
         One dict per step: `"tried"` (the group, None for the first),
@@ -226,7 +228,8 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         (that model). The result is the last step whose group was kept
         (`selected`).
     """
-    op_outputs, references = _op_outputs(float_content), predictions(float_content, images)
+    op_outputs = op_outputs or _op_outputs(float_content)
+    references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
     content = _quantize(debugger, denylist)
     difference = relative_difference(predictions(content, images), references)

@@ -203,32 +203,14 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
     import keras
 
     translated: dict[int, tuple] = {}  # id(Keras 3 layer) -> (Keras 3 layer, tf_keras layer, weights)
-    convolutions = (keras.layers.Conv2D, keras.layers.DepthwiseConv2D)
-
-    def after_convolution(layer):
-        node = layer._inbound_nodes[0]
-        return any(isinstance(t._keras_history[0], convolutions) for t in node.input_tensors)
 
     def operation_fn(layer):
+        # Keras 3 has no public graph walk; `_run_through_graph` is how Functional calls itself.
         if isinstance(layer, keras.Model):
             return lambda *args, **kwargs: layer._run_through_graph(args[0] if len(args) == 1 else list(args),
                                                                      operation_fn)
         if id(layer) not in translated:
-            rewrite = affine and not (isinstance(layer, keras.layers.BatchNormalization) and after_convolution(layer))
-            weights = _affine_weights(layer) if rewrite else None
-            if weights is not None:
-                # A per-channel scale is a 1x1 depthwise convolution; the preprocessing's 3x3 matrix a 1x1 one.
-                depthwise = isinstance(layer, keras.layers.BatchNormalization)
-                target = (tf_keras.layers.DepthwiseConv2D(1, name=layer.name) if depthwise
-                          else tf_keras.layers.Conv2D(weights[0].shape[-1], 1, name=layer.name))
-                weights = list(weights)
-            else:
-                cls, kwargs = _layer_config(layer)
-                target = cls(**kwargs)
-                if affine and isinstance(target, tf_keras.layers.BatchNormalization):
-                    target.trainable = False
-                weights = layer.get_weights()
-            translated[id(layer)] = (layer, target, weights)
+            translated[id(layer)] = (layer, *_translate(layer, affine))
         target = translated[id(layer)][1]
         # Keras 3 records its call defaults (mask=None, ...), which tf_keras layers may not take.
         return lambda *args, **kwargs: target(*args, **{k: v for k, v in kwargs.items() if v is not None})
@@ -249,6 +231,34 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
                 f"{[tuple(v.shape) for v in target.weights]}")
         target.set_weights(weights)
     return result
+
+
+def _after_convolution(layer) -> bool:
+    """Whether a convolution computes `layer`'s input (Keras 3 keeps the graph's nodes private)."""
+    import keras
+
+    node = layer._inbound_nodes[0]
+    convolutions = (keras.layers.Conv2D, keras.layers.DepthwiseConv2D)
+    return any(isinstance(t._keras_history[0], convolutions) for t in node.input_tensors)
+
+
+def _translate(layer, affine: bool) -> tuple:
+    """`(tf_keras layer, its weights)` for one Keras 3 layer; with `affine`, a per-pixel affine layer as a conv."""
+    import keras
+
+    batchnorm = isinstance(layer, keras.layers.BatchNormalization)
+    rewrite = affine and not (batchnorm and _after_convolution(layer))
+    weights = _affine_weights(layer) if rewrite else None
+    if weights is not None:
+        # A per-channel scale is a 1x1 depthwise convolution; the preprocessing's 3x3 matrix a 1x1 one.
+        target = (tf_keras.layers.DepthwiseConv2D(1, name=layer.name) if batchnorm
+                  else tf_keras.layers.Conv2D(weights[0].shape[-1], 1, name=layer.name))
+        return target, list(weights)
+    cls, kwargs = _layer_config(layer)
+    target = cls(**kwargs)
+    if affine and isinstance(target, tf_keras.layers.BatchNormalization):
+        target.trainable = False
+    return target, layer.get_weights()
 
 
 def max_difference(model, tk_model, images: np.ndarray) -> float:

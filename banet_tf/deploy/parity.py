@@ -130,20 +130,14 @@ def parity_markdown(rows: dict) -> str:
     return "\n".join(lines)
 
 
-def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
-    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches."""
+def _score(args, model, model_path, dataset, data_name, files, input_size) -> dict:
+    """Each model's row: its file, size, LiteRT latency, metrics on the split and Middlebury, and its
+    median relative difference from the float32 `.tflite`'s depth on both."""
     import keras
 
-    from banet_tf.data.pipeline import build_dataset
-    from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.int8 import relative_difference
     from banet_tf.runtime.litert import DepthModel
     from banet_tf.training.evaluation import evaluate, evaluate_predictions
-
-    index = index_dataset(data, val_split).head(args.parity_samples)
-    dataset = build_dataset(index, data, "eval", 1)
-    data_name = f"{data.dataset} {index.split} ({len(index)} images)"
-    print(f"parity on {data_name} and the Middlebury scene")
 
     def keras_predict(image):
         return keras.ops.convert_to_numpy(model(image[None], training=False))[0, ..., 0]
@@ -173,7 +167,18 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
               f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
     for fmt in runtimes:
         rows[fmt]["split_vs_float32"] = 100.0 * relative_difference(split_depth[fmt], split_depth["float32"])
-    rows = parity_rows(rows)
+    return parity_rows(rows)
+
+
+def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
+    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches."""
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+
+    index = index_dataset(data, val_split).head(args.parity_samples)
+    data_name = f"{data.dataset} {index.split} ({len(index)} images)"
+    print(f"parity on {data_name} and the Middlebury scene")
+    rows = _score(args, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)
     limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
     gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
     failed = breaches(rows, limits, gated)
@@ -184,6 +189,7 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
                                                           "breaches": failed, "int8_float_layers": int8_float,
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
+
     def versus_float32(key):
         return ", ".join(f"{fmt} {row[key]:.2f} %" for fmt, row in rows.items() if fmt in QUANTIZED)
 

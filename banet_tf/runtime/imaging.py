@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
-from banet_tf.errors import MissingFileError
+from banet_tf.errors import InputError, MissingFileError
 
 # KITTI's convention for depth PNGs: uint16, metres = value / 256, 0 = none.
 DEPTH_PNG_SCALE = 256.0
@@ -184,5 +184,5 @@ def read_rgb(path: str) -> np.ndarray:
         raise MissingFileError(f"Image not found: {path}")
     image = cv2.imread(path, cv2.IMREAD_COLOR)
     if image is None:
-        raise ValueError(f"Could not decode {path} as an image (unreadable, truncated or not an image file).")
+        raise InputError(f"Could not decode {path} as an image (unreadable, truncated or not an image file).")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

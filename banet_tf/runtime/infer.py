@@ -18,14 +18,10 @@ import os
 import sys
 import time
 
-from banet_tf.errors import BanetError, run
+from banet_tf.errors import InputError, run
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
-
-
-class InputError(BanetError, ValueError):
-    """An input path that is missing, of an unknown kind, or a folder without images."""
 
 
 def collect_inputs(paths: list[str]) -> list[tuple[str, str]]:
@@ -137,14 +133,10 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
-    from banet_tf.runtime.litert import DepthModel, ModelFileError
+    from banet_tf.runtime.litert import DepthModel
 
-    try:
-        inputs = collect_inputs(args.inputs)
-        model = DepthModel(args.model, threads=args.threads)
-    except (InputError, ModelFileError, ValueError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+    inputs = collect_inputs(args.inputs)
+    model = DepthModel(args.model, threads=args.threads)
     h, w = model.input_size
     print(f"{args.model}: {h}x{w} {model.input_dtype.name} input, {args.threads} thread(s), "
           f"{len(inputs)} input(s)")
@@ -161,7 +153,8 @@ def main(argv=None) -> int:
                 frames = run_video(model, path, out_path, args.max_depth)
                 seconds = time.perf_counter() - start
                 print(f"{path}: {frames} frames, {frames / seconds:.1f} frames/s -> {out_path}")
-    except (InputError, ValueError, FileNotFoundError, OSError) as error:
+    except (ValueError, OSError) as error:
+        # Writing the outputs: a folder that cannot be written, a depth beyond the uint16 PNG's 256 m.
         print(f"error: {error}", file=sys.stderr)
         return 2
     if args.benchmark:

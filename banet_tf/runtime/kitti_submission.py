@@ -54,18 +54,18 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="interpreter CPU threads (default 2)")
     args = parser.parse_args(argv)
 
-    from banet_tf.data.index import DatasetError
     from banet_tf.data.kitti import index_kitti
-    from banet_tf.runtime.litert import DepthModel, ModelFileError
+    from banet_tf.runtime.litert import DepthModel
 
+    model = DepthModel(args.model, threads=args.threads)
+    index = index_kitti(args.data_root, "test", selection_root=args.selection_root)
+    if len(index) != BENCHMARK_IMAGES:
+        print(f"note: {len(index)} test images, the benchmark has {BENCHMARK_IMAGES}", file=sys.stderr)
+    print(f"{index.describe()}; predicting with {args.model}")
     try:
-        model = DepthModel(args.model, threads=args.threads)
-        index = index_kitti(args.data_root, "test", selection_root=args.selection_root)
-        if len(index) != BENCHMARK_IMAGES:
-            print(f"note: {len(index)} test images, the benchmark has {BENCHMARK_IMAGES}", file=sys.stderr)
-        print(f"{index.describe()}; predicting with {args.model}")
         count = write_submission(model, index.samples, args.out)
-    except (DatasetError, ModelFileError, ValueError, FileNotFoundError, OSError) as error:
+    except (ValueError, OSError) as error:
+        # Writing the zip: a folder that cannot be written, a depth beyond the uint16 PNG's 256 m.
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}: {count} depth PNGs (uint16, metres x 256), named as the test images")

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from banet_tf.errors import BanetError
+from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
 from banet_tf.quiet import native_output
 
 
@@ -31,10 +31,6 @@ def interpreter_of(threads: int | None = None, **model) -> object:
 
     with native_output():
         return Interpreter(**model, num_threads=threads)
-
-
-class ModelFileError(BanetError, ValueError):
-    """A `.tflite` file that is missing, unreadable, or not a depth model of this project."""
 
 
 _INTEGER_INPUTS = (np.uint8, np.int8)

@@ -20,18 +20,12 @@ from banet_tf.errors import run
 from banet_tf.metrics import METRIC_NAMES
 
 
-def paper_row(dataset: str, scene_type: str, model_name: str) -> tuple[str, dict, str] | None:
-    """The paper's row of the model's variant on `dataset`: `(label, row, table title)`, or None.
-
-    The variant comes from the model's name, `banet_<variant>_<backbone>` (as `build_banet` names it).
-    """
-    from banet_tf.config import VARIANTS
+def paper_row(dataset: str, scene_type: str, variant: str) -> tuple[str, dict, str] | None:
+    """The paper's row of `variant` on `dataset`: `(label, row, table title)`, or None."""
     from banet_tf.paper import table_for
 
     table = table_for(dataset, scene_type)
-    parts = model_name.split("_")
-    variant = parts[1] if len(parts) > 2 and parts[0] == "banet" and parts[1] in VARIANTS else None
-    if table is None or variant is None:
+    if table is None:
         return None
     return f"paper, BANet-{variant.capitalize()}, {table.title.split(': ')[1]}", table.rows[variant], table.title
 
@@ -109,7 +103,7 @@ def main(argv=None) -> int:
     result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
     row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
            **result["metrics"]}
-    paper = paper_row(data.dataset, data.scene_type, model.name)
+    paper = paper_row(data.dataset, data.scene_type, model.variant)
     report = {"model": os.path.abspath(model_path), "dataset": data.dataset, "split": index.split,
               "images": result["images"], "row": row,
               "paper": None if paper is None else {"label": paper[0], "table": paper[2], "row": paper[1]}}

@@ -160,18 +160,16 @@ def data_config_for_model(model, dataset: str, data_root: str, scene_type: str =
                           downsample: int | None = None):
     """The `DataConfig` that evaluating a bare `.keras` model on `dataset` implies.
 
-    The input size and the depth range are the model's own (its `depth`
-    layer scales the sigmoid to metres); the downsampling factor, unless
+    The input size and the depth range are the model's own; the downsampling factor, unless
     given, is the smallest that fits the dataset's frame into the input
     (2 where the frame size is unknown, as for CSV data).
     """
     from banet_tf.config import DataConfig
-    from banet_tf.models.estimator import OUTPUT_NAME
 
-    size = tuple(int(d) for d in model.input.shape[1:3])
+    size = model.input_size
     if downsample is None:
         frame = EVALUATED_FRAME.get(dataset)
         downsample = 2 if frame is None else max(1, *(-(-side // s) for side, s in zip(frame, size, strict=True)))
     return DataConfig(dataset=dataset, data_root=data_root, scene_type=scene_type, input_size=size,
                       crop_size=EVALUATED_FRAME["kitti"] if dataset == "kitti" else None, downsample=downsample,
-                      max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))
+                      max_depth_m=model.max_depth_m)

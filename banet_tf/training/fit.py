@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import os
+import sys
 
 from banet_tf.training.options import SAMPLE_COUNT, resolve
+
+# Exit codes besides 0, 1 (a bug) and 2 (bad input, `banet_tf.errors.run`).
+EXIT_INTERRUPTED = 130
+EXIT_DIVERGED = 3
 
 
 def ensure_sample(root: str, log=print) -> None:
@@ -25,7 +30,13 @@ def main(argv=None) -> int:
     data, model, train, sample = resolve(argv)
     if sample:
         ensure_sample(data.data_root)
-    from banet_tf.training.trainer import main_guard
+    from banet_tf.training.trainer import TrainingDiverged, TrainingInterrupted
     from banet_tf.training.trainer import train as run_training
 
-    return main_guard(run_training, data, model, train)
+    try:
+        run_training(data, model, train)
+    except (TrainingInterrupted, TrainingDiverged) as error:
+        # Expected ends of a run: the message says what was kept and how to go on.
+        print(f"\n{error}", file=sys.stderr)
+        return EXIT_INTERRUPTED if isinstance(error, TrainingInterrupted) else EXIT_DIVERGED
+    return 0

@@ -30,7 +30,6 @@ import os
 import resource
 import shutil
 import signal
-import sys
 import time
 
 import keras
@@ -42,15 +41,11 @@ from banet_tf.data.pipeline import build_dataset
 from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
-from banet_tf.metrics import METRIC_NAMES
+from banet_tf.metrics import format_metrics_table
 from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
 from banet_tf.training.state import TrainingState, variables_by_name
-
-# Exit codes of `training/fit.py`.
-EXIT_INTERRUPTED = 130
-EXIT_DIVERGED = 3
 
 
 class TrainingDiverged(RuntimeError):
@@ -73,29 +68,14 @@ def _batchnorm_layers(model):
 
 
 def _save_keras(model: keras.Model, path: str) -> None:
-    # The saved model is for one device: no cross-replica BN in its config.
-    layers = [layer for layer in _batchnorm_layers(model) if layer.synchronized]
-    for layer in layers:
-        layer.synchronized = False
-    try:
-        with fileio.atomic_path(path) as tmp:
-            model.save(tmp)
-    finally:
-        for layer in layers:
-            layer.synchronized = True
+    # The file's config is the model's arguments: the BN momentum and cross-replica BN set here are
+    # training settings, and a loaded model is for one device.
+    with fileio.atomic_path(path) as tmp:
+        model.save(tmp)
 
 
 def _peak_memory_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def format_table(rows: dict[str, dict[str, float]]) -> str:
-    """The paper's Table IV columns for each row: SILog, SqRel, AbsRel, MAE, RMSE, iRMSE, deltas."""
-    header = f"{'':<10}" + "".join(f"{name:>9}" for name in METRIC_NAMES)
-    lines = [header]
-    for label, metrics in rows.items():
-        lines.append(f"{label:<10}" + "".join(f"{metrics[name]:>9.3f}" for name in METRIC_NAMES))
-    return "\n".join(lines)
 
 
 class Trainer:
@@ -154,14 +134,8 @@ class Trainer:
         from banet_tf.models.estimator import build_banet_from_config
 
         keras.utils.set_random_seed(self.train_config.seed)
-        previous_policy = keras.mixed_precision.global_policy()
-        keras.mixed_precision.set_global_policy(self.train_config.mixed_precision)
-        try:
-            with self.strategy.scope():
-                model = build_banet_from_config(self.model_config)
-        finally:
-            # Layers keep the policy they were built with; later models of this process are not affected.
-            keras.mixed_precision.set_global_policy(previous_policy)
+        with self.strategy.scope():
+            model = build_banet_from_config(self.model_config, precision=self.train_config.mixed_precision)
         sync = self.train_config.sync_batchnorm and self.strategy.num_replicas_in_sync > 1
         with self.strategy.scope():
             for layer in _batchnorm_layers(model):
@@ -388,7 +362,7 @@ class Trainer:
             "model": best_path,
         }
         fileio.write_json(os.path.join(self.run_dir, "metrics.json"), summary)
-        self.log(format_table({"BANet": summary["val"], "baseline": summary["baseline"]}))
+        self.log(format_metrics_table({"BANet": summary["val"], "baseline": summary["baseline"]}))
         self.log(f"AbsRel {100 * summary['relative_absrel_improvement']:.1f} % below the constant baseline; "
                  f"{throughput['images_per_s']:.1f} images/s, peak memory "
                  f"{throughput['peak_memory_mb']:.0f} MB; run folder {self.run_dir}")
@@ -398,22 +372,3 @@ class Trainer:
 def train(data: DataConfig, model: ModelConfig, train_config: TrainConfig, log=print) -> dict:
     """Trains and evaluates; returns what `metrics.json` holds."""
     return Trainer(data, model, train_config, log=log).run()
-
-
-def exit_code(error: BaseException) -> int:
-    if isinstance(error, TrainingInterrupted):
-        return EXIT_INTERRUPTED
-    if isinstance(error, TrainingDiverged):
-        return EXIT_DIVERGED
-    return 1
-
-
-def main_guard(function, *args, **kwargs) -> int:
-    """Runs `function`, turning the run's expected failures into a message and an exit code."""
-    try:
-        function(*args, **kwargs)
-        return 0
-    except (TrainingInterrupted, TrainingDiverged) as error:
-        print(f"\n{error}", file=sys.stderr)
-        return exit_code(error)
-

@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from banet_tf import fileio
-from banet_tf.deploy import legacy
+from banet_tf.deploy import legacy, qat_options
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
 from banet_tf.deploy.qat.tuning import difference_from_float, fine_tune, initialise_ranges
@@ -27,12 +27,7 @@ def parse_args(argv=None):
     parser.add_argument("--report", help="also write the step losses and timings here as JSON")
     parser.add_argument("--loss", choices=("silog", "l1"), default="silog", help="training loss (the run's)")
     parser.add_argument("--variance-focus", type=float, default=0.85, help="SILog's lambda (the run's)")
-    parser.add_argument("--steps", type=int, default=100, help="fine-tuning steps K (default 100)")
-    parser.add_argument("--batch-size", type=int, default=4, help="fine-tuning batch size (default 4)")
-    parser.add_argument("--learning-rate", type=float, default=3e-6, help="Adam's learning rate (default 3e-6)")
-    parser.add_argument("--target", choices=("float", "ground-truth"), default="float",
-                        help="what the fine-tune fits: the float model's own depth (distillation, default) or the "
-                             "ground truth with the run's loss")
+    qat_options.add_arguments(parser)
     parser.add_argument("--float-layers", help="regular expression of the layer names to keep float, as the "
                              "post-training int8 export's float-layer selection did (default: the float tail only)")
     parser.add_argument("--calibration-samples", type=int, default=16,
@@ -41,11 +36,10 @@ def parse_args(argv=None):
                         help="training images after the calibration ones on which the fine-tuned model is compared "
                              "with the calibrated one, against the float model; the closer is converted (default 16)")
     args = parser.parse_args(argv)
-    for name in ("steps", "batch_size", "calibration_samples", "held_out_samples"):
+    qat_options.check(parser, args)
+    for name in ("calibration_samples", "held_out_samples"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not args.learning_rate > 0:
-        parser.error(f"--learning-rate must be > 0, got {args.learning_rate}")
     if not os.path.isfile(args.model):
         parser.error(f"model file not found: {args.model}")
     try:
@@ -57,45 +51,42 @@ def parse_args(argv=None):
     return args
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    from banet_tf.config import DataConfig, from_dict
+def _rebuild(args, index, data):
+    """The run's model rebuilt in tf_keras, its input size, the calibration images and the rebuild's report."""
     from banet_tf.data.pipeline import build_dataset
-    from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import ExportError, input_size_of
-    from banet_tf.losses import get_loss
     from banet_tf.models.estimator import load_model
 
-    data = from_dict(DataConfig, args.data)
     model = load_model(args.model)
-    input_size = input_size_of(model)
     tk_model = legacy.to_tf_keras(model, affine=True)
-    index = index_dataset(data, args.split, progress=False)
     calibration = [np.asarray(b["image"], np.float32)
                    for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
     gap = legacy.max_difference(model, tk_model, calibration[0])
     print(f"tf_keras rebuild of {model.name}: {len(tk_model.layers)} layers, max |depth difference| "
           f"{gap:.2e} m against Keras 3", flush=True)
-    del model
-    teacher = tk_model if args.target == "float" else None
-    qat_model = quantize_model(tk_model, args.float_layers)
-    count = initialise_ranges(tk_model, qat_model, calibration)
-    print(f"fake-quantized: {count} activation ranges set from {len(calibration)} calibration images", flush=True)
-    dataset = build_dataset(index, data, "train", args.batch_size, repeat=None)
-    # The fine-tune stays only if it brings the model closer to the float model, on images other than
-    # those that set the ranges (the calibration images come first in the training split, these next).
+    return tk_model, model.input_size, calibration, {"keras3_tf_keras_max_diff_m": gap}
+
+
+def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
+    """Fine-tunes `qat_model`, keeping the fine-tune only if it brings the model closer to the float model.
+
+    "Closer" is judged on images other than those that set the ranges (the
+    calibration images come first in the training split, these next).
+
+    Raises:
+        FloatingPointError: the loss became NaN or inf.
+    """
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.losses import get_loss
+
     held_out = [np.asarray(b["image"], np.float32) for b in build_dataset(
         index.head(args.calibration_samples + args.held_out_samples), data, "calibration", 1)][
         args.calibration_samples:] or calibration
     start_weights = qat_model.get_weights()
     before = difference_from_float(qat_model, tk_model, held_out)
     start = time.perf_counter()
-    try:
-        losses = fine_tune(qat_model, dataset, get_loss(args.loss, args.variance_focus), args.steps,
-                           args.learning_rate, teacher=teacher)
-    except FloatingPointError as error:
-        print(f"error: {error}; nothing written", file=sys.stderr)
-        return 3
+    losses = fine_tune(qat_model, build_dataset(index, data, "train", args.batch_size, repeat=None),
+                       get_loss(args.loss, args.variance_focus), args.steps, args.learning_rate,
+                       teacher=tk_model if args.target == "float" else None)
     train_s = time.perf_counter() - start
     after = difference_from_float(qat_model, tk_model, held_out)
     kept = after <= before
@@ -105,23 +96,35 @@ def main(argv=None) -> int:
     print(f"median relative difference from the float model on {len(held_out)} {which} images: "
           f"{100 * before:.2f} % before the fine-tune, {100 * after:.2f} % after; "
           f"{'the fine-tuned' if kept else 'the calibrated (not fine-tuned)'} model is converted", flush=True)
-    print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
+    return {"losses": losses, "train_s": round(train_s, 1), "held_out_images": len(held_out),
+            "difference_from_float": {"before": before, "after": after}, "fine_tune_kept": kept}
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    from banet_tf.config import DataConfig, from_dict
+    from banet_tf.data.registry import index_dataset
+
+    data = from_dict(DataConfig, args.data)
+    index = index_dataset(data, args.split, progress=False)
+    tk_model, input_size, calibration, report = _rebuild(args, index, data)
+    qat_model = quantize_model(tk_model, args.float_layers)
+    report["ranges_initialised"] = initialise_ranges(tk_model, qat_model, calibration)
+    print(f"fake-quantized: {report['ranges_initialised']} activation ranges set from {len(calibration)} "
+          "calibration images", flush=True)
     try:
-        content = convert_qat(qat_model, input_size)
-    except ExportError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        report.update(_tune(args, qat_model, tk_model, index, data, calibration))
+    except FloatingPointError as error:
+        print(f"error: {error}; nothing written", file=sys.stderr)
+        return 3
+    print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
+    content = convert_qat(qat_model, input_size)
     fileio.write_bytes(args.out, content)
     print(f"wrote {args.out} ({len(content) / 1e6:.2f} MB)")
     if args.report:
         fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
-                                        "target": args.target, "float_layers": args.float_layers,
-                                        "keras3_tf_keras_max_diff_m": gap, "losses": losses,
-                                        "train_s": round(train_s, 1), "ranges_initialised": count,
-                                        "held_out_images": len(held_out),
-                                        "difference_from_float": {"before": before, "after": after},
-                                        "fine_tune_kept": kept})
+                                        "target": args.target, "float_layers": args.float_layers, **report})
     return 0
 
 
