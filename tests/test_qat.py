@@ -39,6 +39,10 @@ for layer in qat_model.layers:
         ranges = [v for v in layer.weights if v.name.split("/")[-1].startswith("depthwise_kernel_min")]
         if ranges:  # none for a layer kept float
             depthwise[inner.name] = [int(ranges[0].shape[0]), int(np.prod(inner.depthwise_kernel.shape[2:]))]
+# Calibration images darker than 255 leave the input normalisation's range at all of [0, 255]'s.
+narrow = qat.quantize_model(tk_model, stacks)
+qat.initialise_ranges(tk_model, narrow, [0.5 * x for x in images])
+low, high = (float(v.numpy().min()) for v in qat.tuning._activation_range_variables(narrow)["preprocessing"])
 content = qat.convert_qat(qat_model, (64, 96))
 interpreter = Interpreter(model_content=content)
 interpreter.allocate_tensors()
@@ -63,7 +67,7 @@ for x in images:
     ratios.append(np.log(deployed / simulated))
 ratios = np.concatenate(ratios)
 print(json.dumps({"depthwise": depthwise, "attention_filters_constant": attention_filters,
-                  "stack_concatenations": stack_concatenations,
+                  "stack_concatenations": stack_concatenations, "preprocessing_range": sorted([low, high]),
                   "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
                   "bias": float(np.mean(ratios))}))
 """
@@ -105,3 +109,11 @@ def test_the_converted_qat_model_computes_its_fake_quantized_graph(fidelity):
     # scale: a clipped concatenation showed as a bias of about 1 % in the depth.
     assert fidelity["median_relative_difference"] < 0.01, fidelity
     assert abs(fidelity["bias"]) < 0.002, fidelity
+
+
+@pytest.mark.slow
+def test_the_input_normalisation_keeps_the_range_of_every_input_value(fidelity):
+    # As in the post-training int8 model: calibration images need not reach 255, a real frame does.
+    # mobilenet_v2's normalisation maps [0, 255] to [-1, 1].
+    assert fidelity["preprocessing_range"] == pytest.approx([-1.0, 1.0], abs=1e-6)
+

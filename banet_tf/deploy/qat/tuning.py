@@ -27,13 +27,32 @@ def _activation_range_variables(qat_model) -> dict[str, list]:
     return found
 
 
+# The input normalisation's layer (a 1x1 convolution in the QAT graph, `legacy.to_tf_keras(affine=True)`).
+PREPROCESSING = "preprocessing"
+
+
+def _full_input_range(layer, observed) -> tuple[float, float]:
+    """The range of a per-channel affine `layer` over all of [0, 255], joined with the `observed` one.
+
+    Calibration images need not reach 0 or 255 in every channel (one without
+    a saturated pixel spans e.g. [0, 232]); a range from them would clip
+    the brighter pixels of a real frame. The map is affine per channel, so
+    its extremes are those of two constant images, 0 and 255.
+    """
+    shape = (1, 1, 1, 3)
+    ends = np.concatenate([layer(tf.fill(shape, value)).numpy().ravel() for value in (0.0, 255.0)])
+    return float(min(ends.min(), observed[0])), float(max(ends.max(), observed[1]))
+
+
 def initialise_ranges(tk_model, qat_model, images) -> int:
     """Sets each activation fake-quantizer's range to the float model's observed range on `images`, and the kernels'.
 
     tfmot starts every range at [-6, 6] and moves it by a 0.999 moving average,
     so a short fine-tune would keep ranges far from the real ones (the depth
     head's maps span other scales). Starting from the calibrated float ranges,
-    as post-training quantization does, fine-tuning only refines them.
+    as post-training quantization does, fine-tuning only refines them. The
+    input and its normalisation get the range of all of [0, 255], as in the
+    post-training int8 model (`int8.full_input_range`).
 
     Returns:
         How many ranges were set.
@@ -57,6 +76,8 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
         raise ValueError("no calibration images to initialise the quantization ranges")
     bounds = dict(zip(names, zip(np.minimum(low, 0.0), np.maximum(high, 0.0), strict=True), strict=True))
     bounds["__input__"] = (0.0, 255.0)
+    if PREPROCESSING in bounds:
+        bounds[PREPROCESSING] = _full_input_range(tk_model.get_layer(PREPROCESSING), bounds[PREPROCESSING])
 
     def assign():
         for name, pair in variables.items():
