@@ -12,6 +12,7 @@ __version__ = "0.1.0"
 quiet.install()
 
 _EXPORTS = {
+    "BanetDepthEstimator": "banet_tf.models.estimator",
     "build_banet": "banet_tf.models.estimator",
     "build_banet_from_config": "banet_tf.models.estimator",
     "build_banet_head": "banet_tf.models.estimator",

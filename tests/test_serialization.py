@@ -6,8 +6,16 @@ import numpy as np
 import pytest
 from conftest import random_images
 
-from banet_tf import VARIANTS, ModelConfig, build_banet, build_banet_from_config, expose_intermediates, load_model
-from banet_tf.errors import ConfigError
+from banet_tf import (
+    VARIANTS,
+    BanetDepthEstimator,
+    ModelConfig,
+    build_banet,
+    build_banet_from_config,
+    expose_intermediates,
+    load_model,
+)
+from banet_tf.errors import ConfigError, ModelFileError
 from banet_tf.layers import (
     AttentionFusion,
     DepthToSpace,
@@ -17,7 +25,6 @@ from banet_tf.layers import (
     MapSoftmax,
     MapwiseConvolution,
 )
-from banet_tf.models.estimator import BanetDepthEstimator, ModelFileError
 
 
 @pytest.mark.parametrize(
