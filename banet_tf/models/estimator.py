@@ -74,7 +74,7 @@ class BanetDepthEstimator(keras.Model):
 
     def __init__(self, variant="full", backbone="densenet161", input_size=(192, 608), max_depth_m=80.0,
                  backbone_weights=None, precision=None, **kwargs):
-        config = ModelConfig(variant=variant, backbone=backbone, input_size=tuple(input_size),
+        config = ModelConfig(variant=variant, backbone=backbone, input_size=input_size,
                              max_depth_m=max_depth_m, backbone_weights=backbone_weights)
         precision = precision or keras.mixed_precision.global_policy().name
         if precision not in MIXED_PRECISION:
@@ -180,16 +180,9 @@ def build_banet(
         ValueError: a bad variant, backbone, input size or max depth, naming
             the value and the valid choices.
     """
-    config = ModelConfig(
-        variant=variant,
-        backbone=backbone,
-        input_size=input_size,
-        max_depth_m=max_depth,
-        backbone_weights=backbone_weights,
-    )
     if outputs not in ("depth", "all"):
         raise ValueError(f"outputs must be 'depth' or 'all'. Received: outputs={outputs!r}")
-    model = build_banet_from_config(config)
+    model = BanetDepthEstimator(variant, backbone, input_size, max_depth, backbone_weights)
     return expose_intermediates(model) if outputs == "all" else model
 
 

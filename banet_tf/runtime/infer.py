@@ -154,7 +154,8 @@ def main(argv=None) -> int:
                 seconds = time.perf_counter() - start
                 print(f"{path}: {frames} frames, {frames / seconds:.1f} frames/s -> {out_path}")
     except (ValueError, OSError) as error:
-        # Writing the outputs: a folder that cannot be written, a depth beyond the uint16 PNG's 256 m.
+        # Besides the project's own errors (an undecodable image): a folder that cannot be written,
+        # a depth beyond the uint16 PNG's 256 m.
         print(f"error: {error}", file=sys.stderr)
         return 2
     if args.benchmark:
