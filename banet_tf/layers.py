@@ -11,8 +11,14 @@ from __future__ import annotations
 import keras
 import tensorflow as tf
 
-from banet_tf.fast.blocks import assemble_attention_kernel, directional_attention
-from banet_tf.fast.planes import add_maps, batchnorm_on_planes, fuse_attention, softmax_over_maps
+from banet_tf.fast.blocks import assemble_attention_kernel, block_shape, conv_same_on_blocks, directional_attention
+from banet_tf.fast.planes import (
+    add_maps,
+    batchnorm_as_depthwise,
+    batchnorm_on_planes,
+    fuse_attention,
+    softmax_over_maps,
+)
 
 PACKAGE = "banet_tf"
 
@@ -194,6 +200,71 @@ class MapBatchNormalization(keras.layers.BatchNormalization):
                 or self.axis not in (-1, 3):
             return super().call(inputs, training=training, mask=mask)
         return tf.cast(batchnorm_on_planes(self, inputs), self.compute_dtype)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class StageBatchNormalization(keras.layers.BatchNormalization):
+    """BatchNormalization of a backbone stage (last axis) whose inference is a 1x1 depthwise convolution.
+
+    Training is BatchNormalization's own. In inference the same per-channel
+    affine map, `x * s + (beta - mean * s)` with `s = gamma / sqrt(var + eps)`,
+    is computed as a 1x1 depthwise convolution with bias: the converter makes
+    that one DEPTHWISE_CONV_2D with the ReLU after it fused, where a stock
+    BN becomes a MUL and an ADD, two passes over a map of many channels (the
+    D2S modules' stage-1 BNs run on 96 x 304 x 96 at 192x608, three roles
+    each). The weights, and so the parameter counts and saved files, are a
+    stock BN's.
+    """
+
+    def call(self, inputs, training=None, mask=None):
+        """BatchNormalization; in inference `x * s + (beta - mean * s)` as a 1x1 depthwise convolution."""
+        if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
+                or self.axis not in (-1, 3):
+            return super().call(inputs, training=training, mask=mask)
+        return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+
+
+# The fusion convolution runs on blocks of 1 row x 4 columns (`BlockConvolution`).
+FUSION_BLOCK = (1, 4)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class BlockConvolution(keras.layers.Conv2D):
+    """A stride-1 `same` Conv2D computed on blocks of pixels (`conv_same_on_blocks`): the same function.
+
+    For a convolution from and to a few maps at full resolution (the
+    attention fusion G of Eq. 2, 10 -> 5 maps, 3x3), a CPU's GEMM kernels
+    are mostly idle: five output channels fill a third of a SIMD row. On
+    blocks of `1 x 4` pixels the input is a reshape of the map (no data
+    moves in NHWC), the convolution has four times the channels on a quarter
+    of the pixels, and the kernel, assembled from this layer's own, is one
+    constant after export. The weights are a stock Conv2D's.
+
+    Args:
+        block: `(rows, columns)` of a block, or an int for a square one.
+        **kwargs: Conv2D's; the kernel must be odd and square, with stride 1,
+            `same` padding, no dilation and one group.
+    """
+
+    def __init__(self, filters, kernel_size, block=FUSION_BLOCK, **kwargs):
+        super().__init__(filters, kernel_size, **kwargs)
+        self.block = block_shape(block)
+        k = self.kernel_size
+        if k[0] != k[1] or k[0] % 2 == 0 or self.strides != (1, 1) or self.padding != "same" \
+                or self.dilation_rate != (1, 1) or self.groups != 1 or self.data_format != "channels_last":
+            raise ValueError(f"BlockConvolution needs an odd square kernel, stride 1, 'same' padding, no dilation, "
+                             f"one group and channels_last. Received: kernel_size={k}, strides={self.strides}, "
+                             f"padding={self.padding!r}, dilation_rate={self.dilation_rate}, groups={self.groups}")
+
+    def call(self, inputs):
+        """`activation(conv2d(x, kernel, SAME) + bias)`, on blocks (tests/test_blocks.py)."""
+        bias = self.bias if self.use_bias else tf.zeros([self.filters], self.compute_dtype)
+        x = conv_same_on_blocks(inputs, tf.cast(self.kernel, self.compute_dtype), tf.cast(bias, self.compute_dtype),
+                                self.block)
+        return self.activation(x) if self.activation is not None else x
+
+    def get_config(self):
+        return {**super().get_config(), "block": list(self.block)}
 
 
 ATTENTION_DIRECTIONS = ("forward", "backward")

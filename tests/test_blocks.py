@@ -118,3 +118,43 @@ def test_a_block_whose_columns_are_no_multiple_of_its_rows_is_refused(block):
 
     with pytest.raises(ValueError, match=r"columns must be a positive multiple of its rows.*block="):
         block_shape(block)
+
+
+def test_block_convolution_is_the_stock_convolution(rng):
+    """The fusion convolution on 1x4 blocks: a Conv2D's weights, values and gradients (and the plain fallback)."""
+    import keras
+    import tensorflow as tf
+
+    from banet_tf.layers import BlockConvolution
+
+    for size in ((8, 24), (8, 22)):  # 22 columns do not divide by 4: the plain convolution
+        x = tf.constant(rng.normal(size=(2, *size, 10)).astype("float32"))
+        ours = BlockConvolution(5, 3, padding="same")
+        stock = keras.layers.Conv2D(5, 3, padding="same")
+        ours.build(x.shape)
+        stock.build(x.shape)
+        assert [tuple(w.shape) for w in ours.weights] == [tuple(w.shape) for w in stock.weights]
+        weights = [rng.normal(size=(3, 3, 10, 5)).astype("float32"), rng.normal(size=(5,)).astype("float32")]
+        ours.set_weights(weights)
+        stock.set_weights(weights)
+        results = []
+        for layer in (ours, stock):
+            with tf.GradientTape() as tape:
+                tape.watch(x)
+                y = layer(x)
+                loss = tf.reduce_sum(y * tf.sin(y))
+            results.append([y, *tape.gradient(loss, [x, *layer.trainable_weights])])
+        for a, b in zip(*results, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
+    restored = BlockConvolution.from_config(ours.get_config())
+    assert restored.block == (1, 4)
+
+
+@pytest.mark.parametrize("kwargs", [{"kernel_size": 2}, {"kernel_size": (3, 5)}, {"strides": 2},
+                                    {"padding": "valid"}, {"dilation_rate": 2}])
+def test_a_block_convolution_it_cannot_compute_is_refused(kwargs):
+    from banet_tf.layers import BlockConvolution
+
+    arguments = {"filters": 5, "kernel_size": 3, "padding": "same", **kwargs}
+    with pytest.raises(ValueError, match="BlockConvolution needs"):
+        BlockConvolution(**arguments)

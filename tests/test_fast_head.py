@@ -12,6 +12,7 @@ H, W, N = 64, 128, 5
 
 def _operators(variant):
     """`[(op name, output name, output shape, [input shapes])]` of the variant's float32 .tflite."""
+    import keras
     import tensorflow as tf
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
@@ -19,6 +20,12 @@ def _operators(variant):
     from banet_tf.runtime.litert import op_details
 
     model = build_banet(variant, "mobilenet_v2", (H, W))
+    rng = np.random.default_rng(0)
+    for layer in model.layers + model.backbone.layers:
+        if isinstance(layer, keras.layers.BatchNormalization):  # as trained: the converter drops identity BNs
+            n = layer.moving_mean.shape[0]
+            layer.set_weights([rng.uniform(0.5, 1.5, n), rng.normal(0, 0.2, n), rng.normal(0, 0.2, n),
+                               rng.uniform(0.5, 1.5, n)][:len(layer.get_weights())])
     content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
     interpreter = Interpreter(model_content=content,
                               experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
@@ -100,3 +107,35 @@ def test_the_local_context_is_one_grouped_convolution(operators, role):
     assert conv[3][0] == (1, H // 2, W // 4, 8 * N)
     assert conv[3][1] == (8 * N, 5, 3, 8)  # each output sees its own map's 8 sub-pixels: 5 groups
     assert np.prod(conv[3][1]) == N * 8 * 8 * 15
+
+
+def test_the_fusion_convolution_runs_on_1x4_blocks(operators):
+    """G of Eq. 2 (10 -> 5 maps, 3x3) as one convolution of 40 -> 20 channels on a quarter of the pixels."""
+    (conv,) = [op for op in _named(operators, "attention_logits") if op[0] == "CONV_2D"]
+    assert conv[3][0] == (1, H, W // 4, 4 * 2 * N)
+    assert conv[3][1] == (4 * N, 3, 3, 4 * 2 * N)
+    assert conv[2] == (1, H, W // 4, 4 * N)
+
+
+@pytest.mark.parametrize("role", ["forward", "backward", "feature"])
+def test_the_stage_bns_are_depthwise_convolutions_with_the_relu_fused(operators, role):
+    for i in range(1, N + 1):
+        ops = [op for op in operators if f"/d2s_{role}_{i}_bn" in op[1] or f"/d2s_{role}_{i}_relu" in op[1]]
+        assert [op[0] for op in ops] == ["DEPTHWISE_CONV_2D"], ops  # no MUL, ADD or separate ReLU
+        assert ops[0][3][1][:3] == (1, 1, 1)
+
+
+def test_the_export_keeps_the_fusion_form_that_runs_faster_here(monkeypatch):
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+
+    model = build_banet("full", "mobilenet_v2", (H, W))
+    report = forms.choose_fusion_form(model, threads=1, runs=3)
+    assert set(report["int8_ms"]) == set(forms.FUSION_FORMS) and all(ms > 0 for ms in report["int8_ms"].values())
+    assert report["kept"] == min(report["int8_ms"], key=report["int8_ms"].get)
+    assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["kept"]]
+    # Timed as if the plain convolution were the faster (an AVX2 CPU without VNNI): it is kept.
+    monkeypatch.setattr(forms, "_int8_latency_ms", lambda shape, kernel, block, threads, runs: float(block[1]))
+    assert forms.choose_fusion_form(model, threads=1)["kept"] == "plain"
+    assert model.get_layer("attention_logits").block == (1, 1)
+    assert forms.choose_fusion_form(build_banet("vanilla", "mobilenet_v2", (H, W)), threads=1) is None

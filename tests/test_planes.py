@@ -35,18 +35,21 @@ def test_map_addition_is_addition(rng):
         MapAddition().compute_output_shape([(2, 8, 12, N), (2, 8, 12, N - 1)])
 
 
-def test_map_batch_normalization_is_batch_normalization(rng):
-    """Its inference runs on planes; in training and inference it is the stock BN."""
+@pytest.mark.parametrize("name,channels", [("MapBatchNormalization", N), ("StageBatchNormalization", 24)])
+def test_the_heads_batch_normalizations_are_batch_normalization(name, channels, rng):
+    """Their inference runs on planes (the maps') or as a 1x1 depthwise convolution (the stages'); in training
+    and inference each is the stock BN."""
     import keras
 
-    from banet_tf.layers import MapBatchNormalization
+    from banet_tf import layers
 
-    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, 12, N)).astype("float32")
-    ours, stock = MapBatchNormalization(), keras.layers.BatchNormalization()
+    x = rng.normal(loc=0.3, scale=2.0, size=(4, 8, 12, channels)).astype("float32")
+    ours, stock = getattr(layers, name)(), keras.layers.BatchNormalization()
     ours.build(x.shape)
     stock.build(x.shape)
-    weights = [rng.uniform(0.5, 1.5, N), rng.uniform(-0.2, 0.2, N), rng.uniform(-0.2, 0.2, N),
-               rng.uniform(0.5, 1.5, N)]  # gamma, beta, moving mean, moving variance
+    n = channels
+    weights = [rng.uniform(0.5, 1.5, n), rng.uniform(-0.2, 0.2, n), rng.uniform(-0.2, 0.2, n),
+               rng.uniform(0.5, 1.5, n)]  # gamma, beta, moving mean, moving variance
     for layer in (ours, stock):
         layer.set_weights([w.astype("float32") for w in weights])
     np.testing.assert_allclose(np.asarray(ours(x, training=False)), np.asarray(stock(x, training=False)),

@@ -70,6 +70,35 @@ class MapBatchNormalization(tf_keras.layers.BatchNormalization):
         return tf.cast(planes.batchnorm_on_planes(self, inputs), self.compute_dtype)
 
 
+class StageBatchNormalization(tf_keras.layers.BatchNormalization):
+    """tf_keras twin of `banet_tf.layers.StageBatchNormalization`: its inference is a 1x1 depthwise conv alike."""
+
+    def call(self, inputs, training=None):
+        if self._get_training_value(training) is not False:
+            return super().call(inputs, training=training)
+        return tf.cast(planes.batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+
+
+class BlockConvolution(tf_keras.layers.Conv2D):
+    """tf_keras twin of `banet_tf.layers.BlockConvolution`: the same weights, computed on the same blocks.
+
+    For QAT the translation takes a plain Conv2D instead (`_translate`), the
+    layer tfmot's registry quantizes.
+    """
+
+    def __init__(self, filters, kernel_size, block=banet_layers.FUSION_BLOCK, **kwargs):
+        super().__init__(filters, kernel_size, **kwargs)
+        self.block = blocks.block_shape(block)
+
+    def call(self, inputs):
+        bias = self.bias if self.use_bias else tf.zeros([self.filters], self.compute_dtype)
+        x = blocks.conv_same_on_blocks(inputs, self.kernel, bias, self.block)
+        return self.activation(x) if self.activation is not None else x
+
+    def get_config(self):
+        return {**super().get_config(), "block": list(self.block)}
+
+
 class MapAddition(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.MapAddition`."""
 
@@ -130,22 +159,30 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
 
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, MapBatchNormalization,
-                                                MapAddition, AttentionFusion, DirectionalAttention,
-                                                MapwiseConvolution)}
+                                                StageBatchNormalization, BlockConvolution, MapAddition,
+                                                AttentionFusion, DirectionalAttention, MapwiseConvolution)}
+
+
+# For QAT (`to_tf_keras(affine=True)`): the twins that tfmot's registry would not know, as stock layers.
+QAT_STOCK = {BlockConvolution: tf_keras.layers.Conv2D, StageBatchNormalization: tf_keras.layers.BatchNormalization}
 
 
 class TranslationError(BanetError, ValueError):
     """A layer of the Keras 3 model that has no tf_keras counterpart here."""
 
 
-def _layer_config(layer) -> tuple[type, dict]:
-    """The tf_keras class of a Keras 3 layer and the config arguments that class takes."""
+def _layer_config(layer, affine: bool = False) -> tuple[type, dict]:
+    """The tf_keras class of a Keras 3 layer and the config arguments that class takes (`QAT_STOCK`'s with `affine`)."""
     name = type(layer).__name__
     cls = CUSTOM_LAYERS.get(name) or getattr(tf_keras.layers, name, None)
     if cls is None:
         raise TranslationError(f"layer {layer.name!r} ({name}) has no tf_keras counterpart")
+    if affine:
+        cls = QAT_STOCK.get(cls, cls)
     config = layer.get_config()
-    accepted = set(inspect.signature(cls.__init__).parameters) | {"name", "trainable"}
+    # A twin passes most of its arguments on to its stock base class: those count as taken too.
+    accepted = {p for c in cls.__mro__ if "__init__" in vars(c) for p in inspect.signature(c.__init__).parameters}
+    accepted = (accepted - {"args", "kwargs"}) | {"name", "trainable"}
     # Initializers, regularizers and constraints do not matter: the weights are copied.
     skip = ("_initializer", "_regularizer", "_constraint")
     kwargs = {k: v for k, v in config.items() if k in accepted and not k.endswith(skip) and k != "dtype"}
@@ -254,7 +291,7 @@ def _translate(layer, affine: bool) -> tuple:
         target = (tf_keras.layers.DepthwiseConv2D(1, name=layer.name) if batchnorm
                   else tf_keras.layers.Conv2D(weights[0].shape[-1], 1, name=layer.name))
         return target, list(weights)
-    cls, kwargs = _layer_config(layer)
+    cls, kwargs = _layer_config(layer, affine)
     target = cls(**kwargs)
     if affine and isinstance(target, tf_keras.layers.BatchNormalization):
         target.trainable = False

@@ -60,18 +60,37 @@ def add_maps(stacks):
     return from_planes(functools.reduce(tf.add, [to_planes(x) for x in stacks]), h, w)
 
 
+def _inference_affine(layer, inputs):
+    """`(x, scale, offset)`: `inputs` in float32 at least (as Keras' BN computes) and `layer`'s inference affine map."""
+    x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
+    channels = inputs.shape[-1]
+    gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
+    beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
+    scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
+                                     tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
+    return x, scale, offset
+
+
 def batchnorm_on_planes(layer, inputs):
     """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, N) `inputs`, computed on planes.
 
     Computed in float32 at least, as Keras' BN does; returns that dtype.
     """
-    x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
-    _, h, w, channels = inputs.shape
-    gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
-    beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
-    scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
-                                     tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
+    _, h, w, _ = inputs.shape
+    x, scale, offset = _inference_affine(layer, inputs)
     return from_planes(to_planes(x) * scale[:, None] + offset[:, None], h, w)
+
+
+def batchnorm_as_depthwise(layer, inputs):
+    """Inference-mode BN of `layer` (Keras 3 or tf_keras, last axis) on (B, H, W, C) `inputs`, as a 1x1 depthwise conv.
+
+    `depthwise_conv2d(x, scale) + offset`: one DEPTHWISE_CONV_2D under LiteRT
+    (a ReLU after it fused), where `x * scale + offset` is a MUL and an ADD.
+    Computed in float32 at least; returns that dtype.
+    """
+    x, scale, offset = _inference_affine(layer, inputs)
+    kernel = tf.reshape(scale, [1, 1, -1, 1])
+    return tf.nn.bias_add(tf.nn.depthwise_conv2d(x, kernel, [1, 1, 1, 1], "VALID"), offset)
 
 
 def batchnorm_affine(gamma, beta, mean, variance, epsilon):

@@ -41,12 +41,14 @@ import keras
 from banet_tf.config import VARIANTS
 from banet_tf.layers import (
     AttentionFusion,
+    BlockConvolution,
     DepthToSpace,
     DirectionalAttention,
     MapAddition,
     MapBatchNormalization,
     MapSoftmax,
     MapwiseConvolution,
+    StageBatchNormalization,
 )
 from banet_tf.models.registry import VARIANT_DIRECTIONS
 
@@ -169,7 +171,7 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     """
     local = []
     for i, (stage, stride) in enumerate(zip(stages, strides, strict=True), start=1):
-        x = keras.layers.BatchNormalization(name=f"{name}_{i}_bn")(stage)
+        x = StageBatchNormalization(name=f"{name}_{i}_bn")(stage)
         x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
         x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
         local.append(DepthToSpace(stride, name=f"{name}_{i}_d2s")(x))
@@ -286,7 +288,7 @@ def banet_head(stages, variant="full"):
     outputs["features"] = d2s_maps(stages, strides, name="d2s_feature", context=context,
                                    output_activation=False, output_name="features")
     x = concatenate_maps(attention_parts, name="attention_inputs")
-    outputs["attention_logits"] = keras.layers.Conv2D(
+    outputs["attention_logits"] = BlockConvolution(
         len(stages), FUSION_KERNEL, padding="same", name="attention_logits"
     )(x)
     outputs["attention"] = MapSoftmax(name="attention")(outputs["attention_logits"])
