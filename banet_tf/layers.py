@@ -11,13 +11,21 @@ from __future__ import annotations
 import keras
 import tensorflow as tf
 
-from banet_tf.fast.blocks import assemble_attention_kernel, block_shape, conv_same_on_blocks, directional_attention
+from banet_tf.fast.blocks import (
+    ATTENTION_BLOCK,
+    assemble_attention_kernel,
+    block_shape,
+    conv_same_on_blocks,
+    directional_attention,
+)
 from banet_tf.fast.planes import (
     add_maps,
     batchnorm_as_depthwise,
     batchnorm_on_planes,
+    from_planes,
     fuse_attention,
     softmax_over_maps,
+    upsample_bilinear_to_planes,
 )
 
 PACKAGE = "banet_tf"
@@ -224,6 +232,41 @@ class StageBatchNormalization(keras.layers.BatchNormalization):
         return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
 
 
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class ContextUpsampling(keras.layers.Layer):
+    """`UpSampling2D(factor, interpolation="bilinear")` of (B, h, w, N) maps, computed as two matrix products.
+
+    The global context's upsampling of its pooled cells back to full
+    resolution (`upsample_bilinear_to_planes`): the same function, with no
+    weights. The maps come out of the products as planes, and go back to
+    (B, H, W, N) by the transpose that the map addition after them cancels
+    (`MapAddition`), so under LiteRT the upsampled maps are never transposed.
+
+    Args:
+        factor: The upsampling factor (the pool size, 32).
+    """
+
+    def __init__(self, factor, **kwargs):
+        super().__init__(**kwargs)
+        if not isinstance(factor, int) or factor < 1:
+            raise ValueError(f"factor must be a positive int. Received: factor={factor!r}")
+        self.factor = factor
+
+    def call(self, inputs):
+        """Bilinear upsampling by `factor`, half-pixel centres, as Keras' UpSampling2D (tests/test_planes.py)."""
+        _, h, w, _ = inputs.shape
+        x = tf.cast(inputs, self.compute_dtype)
+        return from_planes(upsample_bilinear_to_planes(x, self.factor), h * self.factor, w * self.factor)
+
+    def compute_output_shape(self, input_shape):
+        n, h, w, c = input_shape
+        f = self.factor
+        return n, None if h is None else h * f, None if w is None else w * f, c
+
+    def get_config(self):
+        return {**super().get_config(), "factor": self.factor}
+
+
 # The fusion convolution runs on blocks of 1 row x 4 columns (`BlockConvolution`).
 FUSION_BLOCK = (1, 4)
 
@@ -290,7 +333,9 @@ class DirectionalAttention(keras.layers.Layer):
     Each `a_i` is a `k x k` convolution (k = 9) over its own subset of the
     maps `s_1..s_n` (`attention_inputs`), with its own kernel and bias: the
     paper's parameters exactly. The n small convolutions run as one or two
-    multi-map convolutions on 2x4 blocks whose kernels are assembled from
+    multi-map convolutions on blocks of pixels (2x4 unless `block` says
+    otherwise; the export keeps the block shape that runs faster,
+    `banet_tf.deploy.forms`) whose kernels are assembled from
     theirs, with exact zeros where `a_i` may not look
     (`directional_attention`): the same function, at a fraction of the
     cost, as five one-channel-output 9x9 convolutions are dominated by
@@ -304,14 +349,17 @@ class DirectionalAttention(keras.layers.Layer):
         direction: `"forward"` or `"backward"`.
         markov: BANet-Markov's neighbour-only attention.
         kernel_size: The side of each kernel (9 in the paper).
+        block: `(rows, columns)` of the blocks the convolutions run on: how
+            the layer computes, not what.
     """
 
-    def __init__(self, direction, markov=False, kernel_size=9, **kwargs):
+    def __init__(self, direction, markov=False, kernel_size=9, block=ATTENTION_BLOCK, **kwargs):
         super().__init__(**kwargs)
         attention_inputs(1, 0, direction)  # validates the direction
         if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be a positive odd int. Received: kernel_size={kernel_size!r}")
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
+        self.block = block_shape(block)
 
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         """`[lo, hi)` of the maps that output i sees, for each of the n outputs."""
@@ -335,7 +383,7 @@ class DirectionalAttention(keras.layers.Layer):
 
     def convolve(self, inputs, kernels, biases):
         """The n convolutions with these kernels and biases (the tf_keras twin passes its own)."""
-        return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
+        return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block)
 
     def call(self, inputs):
         """Eq. 1: `a_i = conv_9x9(s_lo..s_hi) + b_i`, each over its own maps; on blocks (tests/test_blocks.py)."""
@@ -350,7 +398,7 @@ class DirectionalAttention(keras.layers.Layer):
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
-                "kernel_size": self.kernel_size}
+                "kernel_size": self.kernel_size, "block": list(self.block)}
 
 
 class MapwiseInputs:

@@ -83,19 +83,19 @@ def trained_like_statistics(model, seed: int = 0) -> None:
 
 def convert_variant(variant: str, args, workdir: str) -> dict:
     from banet_tf.deploy.export import convert, export_saved_model
-    from banet_tf.deploy.forms import choose_fusion_form
+    from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.models.estimator import build_banet
     from banet_tf.summary import summarize
 
     model = build_banet(variant, args.backbone, args.input_size)
     trained_like_statistics(model)
     macs = summarize(model)["macs"]["total"]
-    fusion = choose_fusion_form(model, args.threads)
+    forms = choose_forms(model, args.threads)
     saved = export_saved_model(model, os.path.join(workdir, variant, "saved_model"))
     rng = np.random.default_rng(0)
     frames = [rng.uniform(0, 255, (1, *args.input_size, 3)).astype(np.float32)
               for _ in range(args.calibration_samples)]
-    row = {"variant": variant, "macs": int(macs), "fusion_form": fusion}
+    row = {"variant": variant, "macs": int(macs), "forms": forms}
     float_content = None
     for fmt in ("float32", "int8"):
         start = time.perf_counter()
@@ -107,8 +107,7 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
         fileio.write_bytes(path, content)
         row[fmt] = {"path": path, "size_mb": round(len(content) / 1e6, 2),
                     "convert_s": round(time.perf_counter() - start, 1)}
-    form = f" (attention fusion: {fusion['kept']})" if fusion else ""
-    print(f"  {variant}: converted float32 and int8{form}", flush=True)
+    print(f"  {variant}: converted float32 and int8; head forms, {describe(forms)}", flush=True)
     return row
 
 

@@ -14,13 +14,15 @@ N = len(TINY_STAGE_SHAPES)
 
 @pytest.mark.parametrize("direction,markov", [("forward", False), ("backward", False), ("forward", True),
                                               ("backward", True)])
-def test_directional_attention_is_the_papers_separate_convolutions(direction, markov, rng):
-    """One assembled n -> n convolution equals the n separate 9x9 convolutions of Eq. 1."""
+@pytest.mark.parametrize("block", [(2, 4), (4, 4)])
+def test_directional_attention_is_the_papers_separate_convolutions(direction, markov, block, rng):
+    """One assembled n -> n convolution equals the n separate 9x9 convolutions of Eq. 1, in either block form."""
     import tensorflow as tf
 
     from banet_tf.layers import DirectionalAttention, attention_inputs
 
-    layer = DirectionalAttention(direction, markov=markov)
+    layer = DirectionalAttention(direction, markov=markov, block=block)
+    assert DirectionalAttention.from_config(layer.get_config()).block == block
     maps = rng.normal(size=(2, 24, 40, N)).astype("float32")
     layer.build(maps.shape)
     for bias in layer.biases:  # non-zero biases, so a mix-up shows
@@ -77,9 +79,10 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
 
 
-@pytest.mark.parametrize("size", [(24, 40), (10, 14)])  # blocks, and the dense fallback
+@pytest.mark.parametrize("size,block", [((24, 40), (2, 4)), ((24, 40), (4, 4)), ((10, 14), (2, 4))])  # blocks of
+# both forms the export chooses from, and the dense fallback
 @pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward", "forward", "backward"])
-def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, inputs, rng):
+def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, block, inputs, rng):
     """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
     import tensorflow as tf
 
@@ -105,9 +108,9 @@ def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(
         return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
                           for kernel, bias, (lo, hi) in zip(kernels, biases, ranges, strict=True)], axis=-1)
 
-    np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges)),
+    np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges, block=block)),
                                np.asarray(separate()), rtol=1e-4, atol=1e-4)
-    got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges))
+    got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges, block=block))
     for got, expected in zip(got_gradients, gradients(separate), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
 

@@ -65,10 +65,11 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert not info["flex_ops"] and not info["dynamic_tensors"]
         assert info["input"]["shape"] == [1, 96, 320, 3] and info["output"]["dtype"] == "float32"
     assert report["files"]["int8"]["input"]["dtype"] == "uint8"
-    # The attention fusion's form, timed here: the faster of the two kept, both timings recorded.
-    fusion = report["fusion_form"]
-    assert set(fusion["int8_ms"]) == {"1x4 blocks", "plain"}
-    assert fusion["kept"] == min(fusion["int8_ms"], key=fusion["int8_ms"].get)
+    # The head's forms, timed here: the faster of each kept, the timings recorded.
+    for what, forms in (("fusion", {"1x4 blocks", "plain"}), ("attention", {"2x4 blocks", "4x4 blocks"})):
+        timed = report["forms"][what]
+        assert set(timed["int8_ms"]) == forms
+        assert timed["kept"] == min(timed["int8_ms"], key=timed["int8_ms"].get)
     # The float tail: the int8 model's depth is not cut to the 256 levels of an int8 tensor.
     from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.runtime.imaging import fit_to_input

@@ -125,17 +125,34 @@ def test_the_stage_bns_are_depthwise_convolutions_with_the_relu_fused(operators,
         assert ops[0][3][1][:3] == (1, 1, 1)
 
 
-def test_the_export_keeps_the_fusion_form_that_runs_faster_here(monkeypatch):
+def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
     from banet_tf import build_banet
     from banet_tf.deploy import forms
+    from banet_tf.layers import DirectionalAttention
 
-    model = build_banet("full", "mobilenet_v2", (H, W))
-    report = forms.choose_fusion_form(model, threads=1, runs=3)
-    assert set(report["int8_ms"]) == set(forms.FUSION_FORMS) and all(ms > 0 for ms in report["int8_ms"].values())
-    assert report["kept"] == min(report["int8_ms"], key=report["int8_ms"].get)
-    assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["kept"]]
-    # Timed as if the plain convolution were the faster (an AVX2 CPU without VNNI): it is kept.
-    monkeypatch.setattr(forms, "_int8_latency_ms", lambda shape, kernel, block, threads, runs: float(block[1]))
-    assert forms.choose_fusion_form(model, threads=1)["kept"] == "plain"
-    assert model.get_layer("attention_logits").block == (1, 1)
-    assert forms.choose_fusion_form(build_banet("vanilla", "mobilenet_v2", (H, W)), threads=1) is None
+    model = build_banet("local", "mobilenet_v2", (H, W))
+    attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+    assert len(attention) == 5  # forward, backward and the three roles' local contexts
+    report = forms.choose_forms(model, threads=1, runs=3)
+    for what, options in (("fusion", forms.FUSION_FORMS), ("attention", forms.ATTENTION_FORMS)):
+        assert set(report[what]["int8_ms"]) == set(options) and all(ms > 0 for ms in report[what]["int8_ms"].values())
+        assert report[what]["kept"] == min(report[what]["int8_ms"], key=report[what]["int8_ms"].get)
+    assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["fusion"]["kept"]]
+    assert {layer.block for layer in attention} == {forms.ATTENTION_FORMS[report["attention"]["kept"]]}
+    # Timed as if the smallest blocks were the faster (as on an AVX2 CPU without VNNI): they are kept.
+    monkeypatch.setattr(forms, "_time_form", lambda shapes, compute, block, threads, runs: float(np.prod(block)))
+    report = forms.choose_forms(model, threads=1)
+    assert (report["fusion"]["kept"], report["attention"]["kept"]) == ("plain", "2x4 blocks")
+    assert model.get_layer("attention_logits").block == (1, 1) and {layer.block for layer in attention} == {(2, 4)}
+    assert forms.choose_forms(build_banet("vanilla", "mobilenet_v2", (H, W)), threads=1) == {"fusion": None,
+                                                                                              "attention": None}
+
+
+def test_the_context_is_upsampled_by_two_matrix_products_onto_planes():
+    operators = _operators("full")
+    assert "RESIZE_BILINEAR" not in {op[0] for op in operators}
+    for role in ("forward", "backward", "feature"):
+        products = [op for op in _named(operators, f"d2s_{role}_context_upsample") if op[0] == "FULLY_CONNECTED"]
+        assert [op[2][-1] for op in products] == [H, W]  # along the rows, then the columns
+        # No transpose of the upsampled maps: the second product writes the planes the addition takes.
+        assert not [op for op in _named(operators, f"d2s_{role}_add") if op[0] == "TRANSPOSE"]

@@ -63,3 +63,16 @@ def test_the_heads_batch_normalizations_are_batch_normalization(name, channels, 
     stock.trainable = False
     np.testing.assert_allclose(np.asarray(ours(x, training=True)), np.asarray(stock(x, training=True)),
                                rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("cells,factor", [((2, 3, N), 32), ((3, 5, 2), 4), ((1, 4, 1), 8)])
+def test_the_context_upsampling_is_bilinear_upsampling(cells, factor, rng):
+    """Two matrix products, the same function as Keras' bilinear UpSampling2D (half-pixel centres, clamped edges)."""
+    import keras
+
+    from banet_tf.layers import ContextUpsampling
+
+    x = rng.normal(size=(2, *cells)).astype("float32")
+    expected = np.asarray(keras.layers.UpSampling2D(factor, interpolation="bilinear")(x))
+    np.testing.assert_allclose(np.asarray(ContextUpsampling(factor)(x)), expected, rtol=1e-5, atol=1e-5)
+    assert ContextUpsampling.from_config(ContextUpsampling(factor).get_config()).factor == factor

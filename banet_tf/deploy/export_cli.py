@@ -216,19 +216,17 @@ def export_all(args, model, model_path, data, train_split, loss, out):
     """
     from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of
-    from banet_tf.deploy.forms import choose_fusion_form
+    from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.deploy.int8 import selected
 
-    fusion = choose_fusion_form(model, args.threads)
-    if fusion:
-        timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in fusion["int8_ms"].items())
-        print(f"  attention fusion: {fusion['kept']} (int8 here: {timed})")
+    forms = choose_forms(model, args.threads)
+    print(f"  head forms, {describe(forms)}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
     print("  saved_model/ written")
     calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
         if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
-                         "fusion_form": fusion, "files": {}}
+                         "forms": forms, "files": {}}
     int8_report: dict = {}
     float_content = None
     for fmt in args.formats:

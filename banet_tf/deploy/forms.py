@@ -1,14 +1,22 @@
-"""The LiteRT form of the attention fusion that runs fastest on the exporting machine.
+"""The LiteRT forms of the head's small convolutions that run fastest on the exporting machine.
 
-The fusion G of Eq. 2 (a 3x3 convolution of 10 -> 5 maps at full
-resolution) has two exact forms (`banet_tf.layers.BlockConvolution`): the
-plain convolution, and the same convolution on blocks of 1 x 4 pixels. Which
-is faster depends on the CPU. Where int8 has dot-product instructions
-(AVX-512 VNNI, AVX-VNNI, Arm's dotprod) the blocks' wider channels fill the
-GEMM kernels and run about four times faster; on AVX2 without VNNI the plain
-convolution was the faster one. The export therefore times both, as
-one-layer int8 models of the model's size under LiteRT, and keeps the
-faster; `export.json` records both timings and the form kept.
+Two of the head's computations have several exact forms, and which is
+faster depends on the CPU:
+
+- the attention fusion G of Eq. 2 (a 3x3 convolution of 10 -> 5 maps at full
+  resolution, `banet_tf.layers.BlockConvolution`): plain, or on blocks of
+  1 x 4 pixels;
+- the attention's 9x9 convolutions of Eq. 1 and BANet-Local's context
+  (`banet_tf.layers.DirectionalAttention`, `MapwiseConvolution`): on blocks
+  of 2 x 4 or of 4 x 4 pixels.
+
+Where int8 has dot-product instructions (AVX-512 VNNI, AVX-VNNI, Arm's
+dotprod) the wider blocks fill the GEMM kernels and run faster; on AVX2
+without VNNI the narrower forms measured faster (benchmarks/README.md). The
+export therefore times each form of the model's own layers, in int8 under
+LiteRT at the model's size, and keeps the faster; `export.json` records the
+timings and the forms kept (`forms`). A form changes how a layer computes,
+not what (tests/test_blocks.py).
 """
 
 from __future__ import annotations
@@ -17,34 +25,31 @@ import time
 
 import numpy as np
 
-FUSION_LAYER = "attention_logits"
-# name -> block of `BlockConvolution`; (1, 1) is the plain convolution.
+# name -> block; a (1, 1) block is the plain convolution.
 FUSION_FORMS = {"1x4 blocks": (1, 4), "plain": (1, 1)}
+ATTENTION_FORMS = {"2x4 blocks": (2, 4), "4x4 blocks": (4, 4)}
 TIMED_RUNS = 30
 
 
-def _int8_latency_ms(input_shape, kernel_shape, block, threads: int, runs: int) -> float:
-    """Median int8 latency under LiteRT of `conv_same_on_blocks` in one form (weights: constants of these shapes)."""
+def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
+    """Median int8 latency under LiteRT of `compute(*inputs)` (its weights are constants) on inputs of these shapes."""
     import warnings
 
     import tensorflow as tf
 
-    from banet_tf.fast.blocks import conv_same_on_blocks
     from banet_tf.quiet import native_output
     from banet_tf.runtime.litert import interpreter_of
 
     rng = np.random.default_rng(0)
-    kernel = tf.constant(rng.normal(size=kernel_shape).astype(np.float32))
-    bias = tf.constant(rng.normal(size=kernel_shape[-1:]).astype(np.float32))
     module = tf.Module()
-    module.fusion = tf.function(lambda x: conv_same_on_blocks(x, kernel, bias, block))
-    function = module.fusion.get_concrete_function(tf.TensorSpec((1, *input_shape), tf.float32))
+    module.compute = tf.function(compute)
+    function = module.compute.get_concrete_function(*(tf.TensorSpec((1, *s), tf.float32) for s in input_shapes))
     converter = tf.lite.TFLiteConverter.from_concrete_functions([function], module)
     converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    converter.representative_dataset = lambda: ([rng.normal(size=(1, *input_shape)).astype(np.float32)]
+    converter.representative_dataset = lambda: ([rng.normal(size=(1, *s)).astype(np.float32) for s in input_shapes]
                                                 for _ in range(2))
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-    # int8 in and out: the convolution alone is timed, not a quantization of its input.
+    # int8 in and out: the convolutions alone are timed, not a quantization of their inputs.
     converter.inference_input_type = converter.inference_output_type = tf.int8
     with native_output(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Statistics for quantized inputs")
@@ -62,30 +67,77 @@ def _int8_latency_ms(input_shape, kernel_shape, block, threads: int, runs: int) 
     return float(np.median(times))
 
 
-def choose_fusion_form(model, threads: int, runs: int = TIMED_RUNS) -> dict | None:
-    """Sets `model`'s fusion convolution to its fastest form here; returns the timings, or None if it has none.
+def _time_form(input_shapes, compute, block, threads: int, runs: int) -> float:
+    """The int8 latency of `compute(block)` (`_int8_latency_ms`)."""
+    return _int8_latency_ms(input_shapes, compute(block), threads, runs)
 
-    Each form is timed twice, alternately, as the median of `runs` invocations; the lower of its two
-    medians counts. The
-    choice changes how the layer is computed, not what: both forms are the
-    same function (tests/test_blocks.py).
 
-    Returns:
-        `{"kept": form name, "int8_ms": {form name: median ms}, "threads": threads}`.
-    """
-    from banet_tf.layers import BlockConvolution
+def _constants(shapes, seed=0):
+    import tensorflow as tf
 
-    names = {layer.name for layer in model.layers}
-    layer = model.get_layer(FUSION_LAYER) if FUSION_LAYER in names else None
-    if not isinstance(layer, BlockConvolution):
+    rng = np.random.default_rng(seed)
+    return [tf.constant(rng.normal(size=shape).astype(np.float32)) for shape in shapes]
+
+
+def _fusion_timing(layers):
+    """`(input shapes, compute(block))` of the fusion convolution(s) with constant weights of their shapes."""
+    from banet_tf.fast.blocks import conv_same_on_blocks
+
+    shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
+    weights = [_constants([tuple(layer.kernel.shape), (layer.filters,)]) for layer in layers]
+    return shapes, lambda block: lambda *xs: [conv_same_on_blocks(x, k, b, block)
+                                             for x, (k, b) in zip(xs, weights, strict=True)]
+
+
+def _attention_timing(layers):
+    """`(input shapes, compute(block))` of the attention layers' convolutions with constant weights of their shapes."""
+    from banet_tf.fast.blocks import directional_attention
+
+    shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
+    weights = [(_constants([tuple(k.shape) for k in layer.kernels]), _constants([(1,)] * len(layer.biases)))
+               for layer in layers]
+    return shapes, lambda block: lambda *xs: [
+        directional_attention(x, kernels, biases, layer.ranges, block=block)
+        for x, layer, (kernels, biases) in zip(xs, layers, weights, strict=True)]
+
+
+def _choose(layers, forms, timing, threads, runs) -> dict | None:
+    """Times `layers` in each of `forms` (twice, alternately; the lower median counts), sets the fastest on them."""
+    if not layers:
         return None
-    input_shape = tuple(int(d) for d in layer.input.shape[1:])
-    kernel_shape = tuple(int(d) for d in layer.kernel.shape)
-    timings: dict[str, list[float]] = {name: [] for name in FUSION_FORMS}
+    shapes, compute = timing(layers)
+    timings: dict[str, list[float]] = {name: [] for name in forms}
     for _ in range(2):  # alternately, so that a noisy neighbour does not pick the form
-        for name, block in FUSION_FORMS.items():
-            timings[name].append(_int8_latency_ms(input_shape, kernel_shape, block, threads, runs))
+        for name, block in forms.items():
+            timings[name].append(_time_form(shapes, compute, block, threads, runs))
     medians = {name: round(min(values), 3) for name, values in timings.items()}
     kept = min(medians, key=medians.get)
-    layer.block = FUSION_FORMS[kept]
-    return {"kept": kept, "int8_ms": medians, "threads": threads}
+    for layer in layers:
+        layer.block = forms[kept]
+    return {"kept": kept, "int8_ms": medians, "layers": [layer.name for layer in layers], "threads": threads}
+
+
+def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
+    """Sets `model`'s fusion and attention layers to their fastest forms here; returns what was timed and kept.
+
+    Returns:
+        `{"fusion": ..., "attention": ...}`, each None where the model has no
+        such layer (vanilla), else `{"kept": form, "int8_ms": {form: median
+        ms}, "layers": [names], "threads": threads}`.
+    """
+    from banet_tf.layers import BlockConvolution, DirectionalAttention
+
+    fusion = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
+    attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+    return {"fusion": _choose(fusion, FUSION_FORMS, _fusion_timing, threads, runs),
+            "attention": _choose(attention, ATTENTION_FORMS, _attention_timing, threads, runs)}
+
+
+def describe(forms: dict) -> str:
+    """One line: each kept form with the timings it was chosen on."""
+    parts = []
+    for what, report in forms.items():
+        if report:
+            timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["int8_ms"].items())
+            parts.append(f"{what}: {report['kept']} (int8 here: {timed})")
+    return "; ".join(parts) or "no head forms to choose (vanilla)"

@@ -99,6 +99,22 @@ class BlockConvolution(tf_keras.layers.Conv2D):
         return {**super().get_config(), "block": list(self.block)}
 
 
+class ContextUpsampling(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.ContextUpsampling` (QAT takes the stock bilinear UpSampling2D)."""
+
+    def __init__(self, factor, **kwargs):
+        super().__init__(**kwargs)
+        self.factor = factor
+
+    def call(self, inputs):
+        _, h, w, _ = inputs.shape
+        return planes.from_planes(planes.upsample_bilinear_to_planes(inputs, self.factor), h * self.factor,
+                                  w * self.factor)
+
+    def get_config(self):
+        return {**super().get_config(), "factor": self.factor}
+
+
 class MapAddition(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.MapAddition`."""
 
@@ -120,9 +136,10 @@ class DirectionalAttention(tf_keras.layers.Layer):
     that a QuantizeConfig can replace each with its fake-quantized value.
     """
 
-    def __init__(self, direction, markov=False, kernel_size=9, **kwargs):
+    def __init__(self, direction, markov=False, kernel_size=9, block=blocks.ATTENTION_BLOCK, **kwargs):
         super().__init__(**kwargs)
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
+        self.block = blocks.block_shape(block)
 
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         return [banet_layers.attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
@@ -147,11 +164,11 @@ class DirectionalAttention(tf_keras.layers.Layer):
         return self.convolve(inputs, kernels, biases)
 
     def convolve(self, inputs, kernels, biases):
-        return blocks.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype)
+        return blocks.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block)
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
-                "kernel_size": self.kernel_size}
+                "kernel_size": self.kernel_size, "block": list(self.block)}
 
 
 class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
@@ -159,12 +176,19 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
 
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, MapBatchNormalization,
-                                                StageBatchNormalization, BlockConvolution, MapAddition,
+                                                StageBatchNormalization, BlockConvolution, ContextUpsampling,
+                                                MapAddition,
                                                 AttentionFusion, DirectionalAttention, MapwiseConvolution)}
 
 
 # For QAT (`to_tf_keras(affine=True)`): the twins that tfmot's registry would not know, as stock layers.
-QAT_STOCK = {BlockConvolution: tf_keras.layers.Conv2D, StageBatchNormalization: tf_keras.layers.BatchNormalization}
+# Each as `(stock class, its config from the twin's)`.
+QAT_STOCK = {
+    BlockConvolution: (tf_keras.layers.Conv2D, lambda config: config),
+    StageBatchNormalization: (tf_keras.layers.BatchNormalization, lambda config: config),
+    ContextUpsampling: (tf_keras.layers.UpSampling2D,
+                        lambda config: {**config, "size": config["factor"], "interpolation": "bilinear"}),
+}
 
 
 class TranslationError(BanetError, ValueError):
@@ -177,9 +201,10 @@ def _layer_config(layer, affine: bool = False) -> tuple[type, dict]:
     cls = CUSTOM_LAYERS.get(name) or getattr(tf_keras.layers, name, None)
     if cls is None:
         raise TranslationError(f"layer {layer.name!r} ({name}) has no tf_keras counterpart")
-    if affine:
-        cls = QAT_STOCK.get(cls, cls)
     config = layer.get_config()
+    if affine and cls in QAT_STOCK:
+        cls, translate = QAT_STOCK[cls]
+        config = translate(config)
     # A twin passes most of its arguments on to its stock base class: those count as taken too.
     accepted = {p for c in cls.__mro__ if "__init__" in vars(c) for p in inspect.signature(c.__init__).parameters}
     accepted = (accepted - {"args", "kwargs"}) | {"name", "trainable"}

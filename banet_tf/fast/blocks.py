@@ -178,10 +178,10 @@ def attention_parts(ranges) -> list[tuple[int, int]]:
     return min([[(0, n)], *([(0, t), (t, n)] for t in range(1, n))], key=key)
 
 
-def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
+def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK):
     """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n): output i is a `same`-padded convolution of maps `[lo, hi)`.
 
-    The n convolutions run on 2x4 blocks, in the form that executes the
+    The n convolutions run on `block`s (2x4 pixels unless told), in the form that executes the
     fewest of the zeros between maps that the assembled kernel
     (`assemble_attention_kernel`) holds:
 
@@ -195,15 +195,15 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32"):
     """
     kernels = [tf.cast(kernel, dtype) for kernel in kernels]
     bias = tf.cast(tf.concat(biases, axis=0), dtype)
-    rows, columns = block_shape(ATTENTION_BLOCK)
+    rows, columns = block_shape(block)
     _, h, w, n = maps.shape
     if h is not None and w is not None and not h % rows and not w % columns:
         if 2 * attention_windows(ranges, n)[0] <= n:
-            return windowed_convolution(maps, kernels, bias, ranges)
+            return windowed_convolution(maps, kernels, bias, ranges, block)
         parts = attention_parts(ranges)
         if len(parts) > 1:
-            return split_convolution(maps, kernels, bias, ranges, parts)
-    return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias)
+            return split_convolution(maps, kernels, bias, ranges, parts, block)
+    return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
 
 
 def grouped_conv_same(x, kernel, groups: int):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 
+import numpy as np
 import tensorflow as tf
 
 
@@ -101,3 +102,40 @@ def batchnorm_affine(gamma, beta, mean, variance, epsilon):
     scale = gamma * (variance + epsilon) ** -0.5
     return scale, beta - mean * scale
 
+
+
+@functools.cache
+def bilinear_matrix(size: int, factor: int) -> np.ndarray:
+    """(size * factor, size): row o holds the weights of `tf.image.resize`'s bilinear output o along one axis.
+
+    Half-pixel centres, as Keras' `UpSampling2D(interpolation="bilinear")`:
+    output o samples input coordinate `(o + 0.5) / factor - 0.5`, clamped to
+    the edges, from its two neighbours.
+    """
+    out = np.arange(size * factor)
+    source = np.clip((out + 0.5) / factor - 0.5, 0, size - 1)
+    low = np.floor(source).astype(int)
+    high = np.minimum(low + 1, size - 1)
+    t = source - low
+    matrix = np.zeros((size * factor, size), np.float64)
+    np.add.at(matrix, (out, low), 1 - t)
+    np.add.at(matrix, (out, high), t)
+    return matrix
+
+
+def upsample_bilinear_to_planes(cells, factor: int):
+    """Bilinear upsampling by `factor` of (B, h, w, N) maps, as (B, N, h * factor * w * factor) planes.
+
+    The same function as `UpSampling2D(factor, interpolation="bilinear")`,
+    separable: one matrix product along the rows, one along the columns
+    (`bilinear_matrix`). Under LiteRT that is two FULLY_CONNECTED ops whose
+    second writes the planes directly; a RESIZE_BILINEAR of few channels,
+    and the transpose that puts its output on planes, cost several times as
+    much.
+    """
+    _, h, w, n = cells.shape
+    rows = tf.constant(bilinear_matrix(h, factor).T, cells.dtype)  # (h, H)
+    columns = tf.constant(bilinear_matrix(w, factor).T, cells.dtype)  # (w, W)
+    x = tf.matmul(tf.transpose(cells, [0, 3, 2, 1]), rows)  # (B, N, w, H)
+    x = tf.matmul(tf.transpose(x, [0, 1, 3, 2]), columns)  # (B, N, H, W)
+    return tf.reshape(x, [-1, n, h * factor * w * factor])

@@ -42,6 +42,7 @@ from banet_tf.config import VARIANTS
 from banet_tf.layers import (
     AttentionFusion,
     BlockConvolution,
+    ContextUpsampling,
     DepthToSpace,
     DirectionalAttention,
     MapAddition,
@@ -113,9 +114,7 @@ def global_context(local_maps, name):
                                      name=f"{name}_fc")(x)
     x = keras.layers.Reshape((n, height, width), name=f"{name}_reshape")(x)
     x = keras.layers.Permute((2, 3, 1), name=f"{name}_cells")(x)
-    return keras.layers.UpSampling2D(
-        GLOBAL_CONTEXT_POOL, interpolation="bilinear", name=f"{name}_upsample"
-    )(x)
+    return ContextUpsampling(GLOBAL_CONTEXT_POOL, name=f"{name}_upsample")(x)
 
 
 def average_pool_in_two_steps(maps, pool, name):
