@@ -351,15 +351,17 @@ class DirectionalAttention(keras.layers.Layer):
         kernel_size: The side of each kernel (9 in the paper).
         block: `(rows, columns)` of the blocks the convolutions run on: how
             the layer computes, not what.
+        grouped: Whether outputs that see few maps run as one grouped
+            convolution (`directional_attention`); also how, not what.
     """
 
-    def __init__(self, direction, markov=False, kernel_size=9, block=ATTENTION_BLOCK, **kwargs):
+    def __init__(self, direction, markov=False, kernel_size=9, block=ATTENTION_BLOCK, grouped=True, **kwargs):
         super().__init__(**kwargs)
         attention_inputs(1, 0, direction)  # validates the direction
         if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be a positive odd int. Received: kernel_size={kernel_size!r}")
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
-        self.block = block_shape(block)
+        self.block, self.grouped = block_shape(block), bool(grouped)
 
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         """`[lo, hi)` of the maps that output i sees, for each of the n outputs."""
@@ -383,7 +385,8 @@ class DirectionalAttention(keras.layers.Layer):
 
     def convolve(self, inputs, kernels, biases):
         """The n convolutions with these kernels and biases (the tf_keras twin passes its own)."""
-        return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block)
+        return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block,
+                                     self.grouped)
 
     def call(self, inputs):
         """Eq. 1: `a_i = conv_9x9(s_lo..s_hi) + b_i`, each over its own maps; on blocks (tests/test_blocks.py)."""
@@ -398,7 +401,7 @@ class DirectionalAttention(keras.layers.Layer):
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
-                "kernel_size": self.kernel_size, "block": list(self.block)}
+                "kernel_size": self.kernel_size, "block": list(self.block), "grouped": self.grouped}
 
 
 class MapwiseInputs:

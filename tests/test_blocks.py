@@ -79,10 +79,11 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
 
 
-@pytest.mark.parametrize("size,block", [((24, 40), (2, 4)), ((24, 40), (4, 4)), ((10, 14), (2, 4))])  # blocks of
-# both forms the export chooses from, and the dense fallback
+@pytest.mark.parametrize("size,block,grouped", [((24, 40), (2, 4), True), ((24, 40), (4, 4), True),
+                                                ((24, 40), (4, 4), False), ((10, 14), (2, 4), True)])  # the forms
+# the export chooses from, and the dense fallback
 @pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward", "forward", "backward"])
-def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, block, inputs, rng):
+def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, block, grouped, inputs, rng):
     """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
     import tensorflow as tf
 
@@ -108,9 +109,11 @@ def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(
         return tf.concat([tf.nn.conv2d(maps[..., lo:hi], kernel, 1, "SAME") + bias
                           for kernel, bias, (lo, hi) in zip(kernels, biases, ranges, strict=True)], axis=-1)
 
-    np.testing.assert_allclose(np.asarray(directional_attention(maps, kernels, biases, ranges, block=block)),
-                               np.asarray(separate()), rtol=1e-4, atol=1e-4)
-    got_gradients = gradients(lambda: directional_attention(maps, kernels, biases, ranges, block=block))
+    def formed():
+        return directional_attention(maps, kernels, biases, ranges, block=block, grouped=grouped)
+
+    np.testing.assert_allclose(np.asarray(formed()), np.asarray(separate()), rtol=1e-4, atol=1e-4)
+    got_gradients = gradients(formed)
     for got, expected in zip(got_gradients, gradients(separate), strict=True):
         np.testing.assert_allclose(np.asarray(got), np.asarray(expected), rtol=1e-4, atol=1e-3)
 

@@ -137,13 +137,19 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
     for what, options in (("fusion", forms.FUSION_FORMS), ("attention", forms.ATTENTION_FORMS)):
         assert set(report[what]["int8_ms"]) == set(options) and all(ms > 0 for ms in report[what]["int8_ms"].values())
         assert report[what]["kept"] == min(report[what]["int8_ms"], key=report[what]["int8_ms"].get)
-    assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["fusion"]["kept"]]
-    assert {layer.block for layer in attention} == {forms.ATTENTION_FORMS[report["attention"]["kept"]]}
+    assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["fusion"]["kept"]]["block"]
+    kept = forms.ATTENTION_FORMS[report["attention"]["kept"]]
+    assert {(layer.block, layer.grouped) for layer in attention} == {(kept["block"], kept["grouped"])}
     # Timed as if the smallest blocks were the faster (as on an AVX2 CPU without VNNI): they are kept.
-    monkeypatch.setattr(forms, "_time_form", lambda shapes, compute, block, threads, runs: float(np.prod(block)))
+    monkeypatch.setattr(forms, "_time_form", lambda shapes, compute, form, threads, runs:
+                        float(np.prod(form["block"])) - 0.5 * form.get("grouped", False))
     report = forms.choose_forms(model, threads=1)
     assert (report["fusion"]["kept"], report["attention"]["kept"]) == ("plain", "2x4 blocks")
-    assert model.get_layer("attention_logits").block == (1, 1) and {layer.block for layer in attention} == {(2, 4)}
+    assert model.get_layer("attention_logits").block == (1, 1)
+    assert {(layer.block, layer.grouped) for layer in attention} == {((2, 4), True)}
+    # A model with no grouped convolution is not timed without them.
+    full = forms.choose_forms(build_banet("full", "mobilenet_v2", (H, W)), threads=1)
+    assert set(full["attention"]["int8_ms"]) == {"2x4 blocks", "4x4 blocks"}
     assert forms.choose_forms(build_banet("vanilla", "mobilenet_v2", (H, W)), threads=1) == {"fusion": None,
                                                                                               "attention": None}
 

@@ -8,11 +8,15 @@ faster depends on the CPU:
   1 x 4 pixels;
 - the attention's 9x9 convolutions of Eq. 1 and BANet-Local's context
   (`banet_tf.layers.DirectionalAttention`, `MapwiseConvolution`): on blocks
-  of 2 x 4 or of 4 x 4 pixels.
+  of 2 x 4 or of 4 x 4 pixels, and, where each output sees few maps
+  (BANet-Markov, the local context), as one grouped convolution or as
+  dense ones with zeros between the maps.
 
 Where int8 has dot-product instructions (AVX-512 VNNI, AVX-VNNI, Arm's
-dotprod) the wider blocks fill the GEMM kernels and run faster; on AVX2
-without VNNI the narrower forms measured faster (benchmarks/README.md). The
+dotprod) the wider blocks fill the GEMM kernels and run faster, and grouped
+int8 convolutions run slower than dense ones with twice their MACs; on AVX2
+without VNNI the narrower and grouped forms measured faster
+(benchmarks/README.md). The
 export therefore times each form of the model's own layers, in int8 under
 LiteRT at the model's size, and keeps the faster; `export.json` records the
 timings and the forms kept (`forms`). A form changes how a layer computes,
@@ -25,9 +29,11 @@ import time
 
 import numpy as np
 
-# name -> block; a (1, 1) block is the plain convolution.
-FUSION_FORMS = {"1x4 blocks": (1, 4), "plain": (1, 1)}
-ATTENTION_FORMS = {"2x4 blocks": (2, 4), "4x4 blocks": (4, 4)}
+# name -> the layers' attributes; a (1, 1) block is the plain convolution.
+FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "plain": {"block": (1, 1)}}
+ATTENTION_FORMS = {"2x4 blocks": {"block": (2, 4), "grouped": True}, "4x4 blocks": {"block": (4, 4), "grouped": True},
+                   "2x4 blocks, no grouped convolutions": {"block": (2, 4), "grouped": False},
+                   "4x4 blocks, no grouped convolutions": {"block": (4, 4), "grouped": False}}
 TIMED_RUNS = 30
 
 
@@ -67,9 +73,9 @@ def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
     return float(np.median(times))
 
 
-def _time_form(input_shapes, compute, block, threads: int, runs: int) -> float:
-    """The int8 latency of `compute(block)` (`_int8_latency_ms`)."""
-    return _int8_latency_ms(input_shapes, compute(block), threads, runs)
+def _time_form(input_shapes, compute, form: dict, threads: int, runs: int) -> float:
+    """The int8 latency of `compute(form)` (`_int8_latency_ms`)."""
+    return _int8_latency_ms(input_shapes, compute(form), threads, runs)
 
 
 def _constants(shapes, seed=0):
@@ -85,8 +91,8 @@ def _fusion_timing(layers):
 
     shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [_constants([tuple(layer.kernel.shape), (layer.filters,)]) for layer in layers]
-    return shapes, lambda block: lambda *xs: [conv_same_on_blocks(x, k, b, block)
-                                             for x, (k, b) in zip(xs, weights, strict=True)]
+    return shapes, lambda form: lambda *xs: [conv_same_on_blocks(x, k, b, form["block"])
+                                            for x, (k, b) in zip(xs, weights, strict=True)]
 
 
 def _attention_timing(layers):
@@ -96,8 +102,8 @@ def _attention_timing(layers):
     shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [(_constants([tuple(k.shape) for k in layer.kernels]), _constants([(1,)] * len(layer.biases)))
                for layer in layers]
-    return shapes, lambda block: lambda *xs: [
-        directional_attention(x, kernels, biases, layer.ranges, block=block)
+    return shapes, lambda form: lambda *xs: [
+        directional_attention(x, kernels, biases, layer.ranges, block=form["block"], grouped=form["grouped"])
         for x, layer, (kernels, biases) in zip(xs, layers, weights, strict=True)]
 
 
@@ -108,12 +114,13 @@ def _choose(layers, forms, timing, threads, runs) -> dict | None:
     shapes, compute = timing(layers)
     timings: dict[str, list[float]] = {name: [] for name in forms}
     for _ in range(2):  # alternately, so that a noisy neighbour does not pick the form
-        for name, block in forms.items():
-            timings[name].append(_time_form(shapes, compute, block, threads, runs))
+        for name, form in forms.items():
+            timings[name].append(_time_form(shapes, compute, form, threads, runs))
     medians = {name: round(min(values), 3) for name, values in timings.items()}
     kept = min(medians, key=medians.get)
     for layer in layers:
-        layer.block = forms[kept]
+        for attribute, value in forms[kept].items():
+            setattr(layer, attribute, value)
     return {"kept": kept, "int8_ms": medians, "layers": [layer.name for layer in layers], "threads": threads}
 
 
@@ -129,8 +136,18 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
 
     fusion = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
     attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+    forms = ATTENTION_FORMS
+    if not any(windowed(layer) for layer in attention):  # no grouped convolution to leave out
+        forms = {name: form for name, form in forms.items() if form["grouped"]}
     return {"fusion": _choose(fusion, FUSION_FORMS, _fusion_timing, threads, runs),
-            "attention": _choose(attention, ATTENTION_FORMS, _attention_timing, threads, runs)}
+            "attention": _choose(attention, forms, _attention_timing, threads, runs)}
+
+
+def windowed(layer) -> bool:
+    """Whether an attention layer's outputs each see at most half of the maps (a grouped convolution's case)."""
+    from banet_tf.fast.blocks import attention_windows
+
+    return 2 * attention_windows(layer.ranges, len(layer.ranges))[0] <= len(layer.ranges)
 
 
 def describe(forms: dict) -> str:

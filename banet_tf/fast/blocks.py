@@ -178,7 +178,7 @@ def attention_parts(ranges) -> list[tuple[int, int]]:
     return min([[(0, n)], *([(0, t), (t, n)] for t in range(1, n))], key=key)
 
 
-def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK):
+def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK, grouped=True):
     """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n): output i is a `same`-padded convolution of maps `[lo, hi)`.
 
     The n convolutions run on `block`s (2x4 pixels unless told), in the form that executes the
@@ -186,8 +186,9 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
     (`assemble_attention_kernel`) holds:
 
     - when each output sees at most half of the maps (BANet-Markov, the local
-      context), one grouped convolution with a group per output
-      (`windowed_convolution`);
+      context) and `grouped`, one grouped convolution with a group per output
+      (`windowed_convolution`); on CPUs whose grouped int8 convolutions are
+      slow the export turns `grouped` off (`banet_tf.deploy.forms`);
     - when two convolutions, each for a run of outputs and the maps they see,
       execute fewer map pairs than one (`attention_parts`: the forward and
       backward attention), those two (`split_convolution`);
@@ -198,7 +199,7 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
     rows, columns = block_shape(block)
     _, h, w, n = maps.shape
     if h is not None and w is not None and not h % rows and not w % columns:
-        if 2 * attention_windows(ranges, n)[0] <= n:
+        if grouped and 2 * attention_windows(ranges, n)[0] <= n:
             return windowed_convolution(maps, kernels, bias, ranges, block)
         parts = attention_parts(ranges)
         if len(parts) > 1:
