@@ -20,6 +20,7 @@ from banet_tf.fast.blocks import (
 )
 from banet_tf.fast.planes import (
     add_maps,
+    average_pool_planes,
     batchnorm_as_depthwise,
     batchnorm_on_planes,
     from_planes,
@@ -230,6 +231,36 @@ class StageBatchNormalization(keras.layers.BatchNormalization):
                 or self.axis not in (-1, 3):
             return super().call(inputs, training=training, mask=mask)
         return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+
+
+@keras.saving.register_keras_serializable(package=PACKAGE)
+class ContextPooling(keras.layers.Layer):
+    """`AveragePooling2D(pool)` of (B, H, W, N) maps, computed as two matrix products (`average_pool_planes`).
+
+    The global context's pooling of the full-resolution maps into their
+    cells: the same function, with no weights.
+
+    Args:
+        pool: The side of a cell (32); H and W must divide by it.
+    """
+
+    def __init__(self, pool, **kwargs):
+        super().__init__(**kwargs)
+        if not isinstance(pool, int) or pool < 1:
+            raise ValueError(f"pool must be a positive int. Received: pool={pool!r}")
+        self.pool = pool
+
+    def call(self, inputs):
+        """The mean of each `pool x pool` cell of each map (tests/test_planes.py)."""
+        return average_pool_planes(tf.cast(inputs, self.compute_dtype), self.pool)
+
+    def compute_output_shape(self, input_shape):
+        n, h, w, c = input_shape
+        p = self.pool
+        return n, None if h is None else h // p, None if w is None else w // p, c
+
+    def get_config(self):
+        return {**super().get_config(), "pool": self.pool}
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)

@@ -154,9 +154,12 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
                                                                                               "attention": None}
 
 
-def test_the_context_is_upsampled_by_two_matrix_products_onto_planes():
+def test_the_context_is_pooled_and_upsampled_by_matrix_products_on_planes():
     operators = _operators("full")
-    assert "RESIZE_BILINEAR" not in {op[0] for op in operators}
+    assert not {"RESIZE_BILINEAR", "AVERAGE_POOL_2D"} & {op[0] for op in operators}
+    for role in ("forward", "backward", "feature"):
+        pooling = [op for op in _named(operators, f"d2s_{role}_context_pool") if op[0] == "FULLY_CONNECTED"]
+        assert [op[3][0] for op in pooling] == [(1, N, H, W), (1, N, W // 32, H)]  # the planes, read once
     for role in ("forward", "backward", "feature"):
         products = [op for op in _named(operators, f"d2s_{role}_context_upsample") if op[0] == "FULLY_CONNECTED"]
         assert [op[2][-1] for op in products] == [H, W]  # along the rows, then the columns

@@ -76,3 +76,15 @@ def test_the_context_upsampling_is_bilinear_upsampling(cells, factor, rng):
     expected = np.asarray(keras.layers.UpSampling2D(factor, interpolation="bilinear")(x))
     np.testing.assert_allclose(np.asarray(ContextUpsampling(factor)(x)), expected, rtol=1e-5, atol=1e-5)
     assert ContextUpsampling.from_config(ContextUpsampling(factor).get_config()).factor == factor
+
+
+@pytest.mark.parametrize("size,pool", [((64, 96, N), 32), ((8, 12, 2), 4), ((6, 3, 1), 3)])
+def test_the_context_pooling_is_average_pooling(size, pool, rng):
+    import keras
+
+    from banet_tf.layers import ContextPooling
+
+    x = rng.normal(size=(2, *size)).astype("float32")
+    expected = np.asarray(keras.layers.AveragePooling2D(pool)(x))
+    np.testing.assert_allclose(np.asarray(ContextPooling(pool)(x)), expected, rtol=1e-5, atol=1e-6)
+    assert ContextPooling.from_config(ContextPooling(pool).get_config()).pool == pool

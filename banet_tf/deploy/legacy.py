@@ -99,6 +99,20 @@ class BlockConvolution(tf_keras.layers.Conv2D):
         return {**super().get_config(), "block": list(self.block)}
 
 
+class ContextPooling(tf_keras.layers.Layer):
+    """tf_keras twin of `banet_tf.layers.ContextPooling` (QAT takes the stock AveragePooling2D)."""
+
+    def __init__(self, pool, **kwargs):
+        super().__init__(**kwargs)
+        self.pool = pool
+
+    def call(self, inputs):
+        return planes.average_pool_planes(inputs, self.pool)
+
+    def get_config(self):
+        return {**super().get_config(), "pool": self.pool}
+
+
 class ContextUpsampling(tf_keras.layers.Layer):
     """tf_keras twin of `banet_tf.layers.ContextUpsampling` (QAT takes the stock bilinear UpSampling2D)."""
 
@@ -177,7 +191,8 @@ class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):
 
 
 CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace, MapSoftmax, MapBatchNormalization,
-                                                StageBatchNormalization, BlockConvolution, ContextUpsampling,
+                                                StageBatchNormalization, BlockConvolution, ContextPooling,
+                                                ContextUpsampling,
                                                 MapAddition,
                                                 AttentionFusion, DirectionalAttention, MapwiseConvolution)}
 
@@ -187,6 +202,7 @@ CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace,
 QAT_STOCK = {
     BlockConvolution: (tf_keras.layers.Conv2D, lambda config: config),
     StageBatchNormalization: (tf_keras.layers.BatchNormalization, lambda config: config),
+    ContextPooling: (tf_keras.layers.AveragePooling2D, lambda config: {**config, "pool_size": config["pool"]}),
     ContextUpsampling: (tf_keras.layers.UpSampling2D,
                         lambda config: {**config, "size": config["factor"], "interpolation": "bilinear"}),
 }

@@ -139,3 +139,21 @@ def upsample_bilinear_to_planes(cells, factor: int):
     x = tf.matmul(tf.transpose(cells, [0, 3, 2, 1]), rows)  # (B, N, w, H)
     x = tf.matmul(tf.transpose(x, [0, 1, 3, 2]), columns)  # (B, N, H, W)
     return tf.reshape(x, [-1, n, h * factor * w * factor])
+
+
+def average_pool_planes(maps, pool: int):
+    """`AveragePooling2D(pool)` of (B, H, W, N) maps, as (B, H / pool, W / pool, N) cells: two matrix products.
+
+    The maps go to planes (`to_planes`, the transpose that the converter
+    cancels against the stacking's), are averaged over each cell's `pool`
+    columns by one product and over its `pool` rows by another; under
+    LiteRT two FULLY_CONNECTED ops read the planes once, where average
+    pooling of few channels runs far below the memory's speed.
+    """
+    _, h, w, n = maps.shape
+    cell = np.full((pool, 1), 1.0 / pool)
+    columns = tf.constant(np.kron(np.eye(w // pool), cell), maps.dtype)  # (W, W / pool)
+    rows = tf.constant(np.kron(np.eye(h // pool), cell), maps.dtype)  # (H, H / pool)
+    x = tf.matmul(tf.reshape(to_planes(maps), [-1, n, h, w]), columns)  # (B, N, H, w)
+    x = tf.matmul(tf.transpose(x, [0, 1, 3, 2]), rows)  # (B, N, w, h)
+    return tf.transpose(x, [0, 3, 2, 1])  # (B, h, w, N)

@@ -42,6 +42,7 @@ from banet_tf.config import VARIANTS
 from banet_tf.layers import (
     AttentionFusion,
     BlockConvolution,
+    ContextPooling,
     ContextUpsampling,
     DepthToSpace,
     DirectionalAttention,
@@ -89,8 +90,8 @@ def global_context(local_maps, name):
     is upsampled bilinearly back to H x W. The parameter count therefore
     depends on the input size, as the paper's tables show.
 
-    The N maps share the ops: one pooling (`average_pool_in_two_steps`, on
-    the planes), one upsampling, and the N FCs as
+    The N maps share the ops: one pooling (`ContextPooling`, on the planes),
+    one upsampling (`ContextUpsampling`, onto the planes), and the N FCs as
     one depthwise convolution whose kernel covers the whole pooled map, with
     `n` outputs per map (`kernel[y, x, i, m]` is FC i's weight from cell
     `(y, x)` to output cell `m`). That is the same function as N separate
@@ -108,36 +109,13 @@ def global_context(local_maps, name):
     pool = GLOBAL_CONTEXT_POOL
     height, width = h // pool, w // pool
     cells = height * width
-    x = average_pool_in_two_steps(local_maps, pool, name=f"{name}_pool")
+    x = ContextPooling(pool, name=f"{name}_pool")(local_maps)
     # (B, 1, 1, N * cells): channel i * cells + m is output cell m of map i.
     x = keras.layers.DepthwiseConv2D((height, width), depth_multiplier=cells, activation="relu",
                                      name=f"{name}_fc")(x)
     x = keras.layers.Reshape((n, height, width), name=f"{name}_reshape")(x)
     x = keras.layers.Permute((2, 3, 1), name=f"{name}_cells")(x)
     return ContextUpsampling(GLOBAL_CONTEXT_POOL, name=f"{name}_upsample")(x)
-
-
-def average_pool_in_two_steps(maps, pool, name):
-    """`AveragePooling2D(pool)` of (B, H, W, N) maps with few channels, on their planes: rows, then columns.
-
-    The N planes (a transpose, which the converter cancels against the one
-    that stacked them, `concatenate_maps`) are viewed as
-    (B, N*H, W / pool, pool) (a reshape, no data moves), pooled over `pool`
-    rows, viewed as (B, N * cells, pool, 1) and pooled over the `pool`
-    columns: the mean of equal-sized means is the mean. The first step runs
-    on 32 channels, which fill the SIMD vectors that five do not. Stock
-    layers only; the last, named `name`, returns the
-    cells as (B, H / pool, W / pool, N).
-    """
-    _, h, w, n = maps.shape
-    height, width = h // pool, w // pool
-    x = _planes(maps, name=f"{name}_planes")
-    x = keras.layers.Reshape((n * h, width, pool), name=f"{name}_rows")(x)
-    x = keras.layers.AveragePooling2D((pool, 1), name=f"{name}_row_mean")(x)
-    x = keras.layers.Reshape((n * height * width, pool, 1), name=f"{name}_columns")(x)
-    x = keras.layers.AveragePooling2D((1, pool), name=f"{name}_column_mean")(x)
-    x = keras.layers.Reshape((n, height, width), name=f"{name}_cells")(x)
-    return keras.layers.Permute((2, 3, 1), name=name)(x)
 
 
 def d2s_maps(stages, strides, name, context="global", output_activation=True, output_name=None):
