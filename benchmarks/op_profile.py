@@ -21,7 +21,6 @@ import collections
 import copy
 import os
 import sys
-import time
 
 import numpy as np
 
@@ -48,14 +47,9 @@ def parse_args(argv=None):
 
 
 def _median_ms(interpreter, runs: int, warmup: int = 3) -> float:
-    for _ in range(warmup):
-        interpreter.invoke()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        interpreter.invoke()
-        times.append(1000.0 * (time.perf_counter() - start))
-    return float(np.median(times))
+    from banet_tf.runtime.litert import invoke_times_ms
+
+    return float(np.median(invoke_times_ms(interpreter, runs, warmup)))
 
 
 def _random_inputs(interpreter, rng) -> None:

@@ -25,8 +25,6 @@ not what (tests/test_blocks.py).
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
@@ -44,7 +42,7 @@ def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
     import tensorflow as tf
 
     from banet_tf.quiet import native_output
-    from banet_tf.runtime.litert import interpreter_of
+    from banet_tf.runtime.litert import interpreter_of, invoke_times_ms
 
     rng = np.random.default_rng(0)
     module = tf.Module()
@@ -61,16 +59,10 @@ def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
         warnings.filterwarnings("ignore", message="Statistics for quantized inputs")
         content = converter.convert()
     interpreter = interpreter_of(threads, model_content=content)
-    with native_output():  # the XNNPACK delegate's start-up line
+    with native_output():  # the XNNPACK delegate's start-up line, on the first invoke
         interpreter.allocate_tensors()
-        for _ in range(3):
-            interpreter.invoke()
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
         interpreter.invoke()
-        times.append(1000.0 * (time.perf_counter() - start))
-    return float(np.median(times))
+    return float(np.median(invoke_times_ms(interpreter, runs)))
 
 
 def _time_form(input_shapes, compute, form: dict, threads: int, runs: int) -> float:

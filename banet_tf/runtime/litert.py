@@ -33,6 +33,18 @@ def interpreter_of(threads: int | None = None, **model) -> object:
         return Interpreter(**model, num_threads=threads)
 
 
+def invoke_times_ms(interpreter, runs: int, warmup: int = 2) -> list[float]:
+    """`runs` timings in ms of the interpreter's `invoke` on the inputs already set, after `warmup` untimed calls."""
+    for _ in range(warmup):
+        interpreter.invoke()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        interpreter.invoke()
+        times.append(1000.0 * (time.perf_counter() - start))
+    return times
+
+
 _INTEGER_INPUTS = (np.uint8, np.int8)
 
 
@@ -107,13 +119,7 @@ class DepthModel:
             raise ValueError(f"runs must be >= 1. Received: runs={runs!r}")
         image = np.random.default_rng(0).uniform(0, 255, (*self.input_size, 3))
         self.interpreter.set_tensor(self._input["index"], self._quantized_input(image)[None])
-        for _ in range(warmup):
-            self.interpreter.invoke()
-        times = []
-        for _ in range(runs):
-            start = time.perf_counter()
-            self.interpreter.invoke()
-            times.append(1000.0 * (time.perf_counter() - start))
+        times = invoke_times_ms(self.interpreter, runs, warmup)
         return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)), "runs": runs,
                 "threads": self.threads}
 
