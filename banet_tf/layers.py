@@ -306,13 +306,16 @@ FUSION_BLOCK = (1, 4)
 class BlockConvolution(keras.layers.Conv2D):
     """A stride-1 `same` Conv2D computed on blocks of pixels (`conv_same_on_blocks`): the same function.
 
-    For a convolution from and to a few maps at full resolution (the
-    attention fusion G of Eq. 2, 10 -> 5 maps, 3x3), a CPU's GEMM kernels
-    are mostly idle: five output channels fill a third of a SIMD row. On
-    blocks of `1 x 4` pixels the input is a reshape of the map (no data
-    moves in NHWC), the convolution has four times the channels on a quarter
-    of the pixels, and the kernel, assembled from this layer's own, is one
-    constant after export. The weights are a stock Conv2D's.
+    For a convolution with few output channels at high resolution (the
+    attention fusion G of Eq. 2, 10 -> 5 maps, 3x3; the D2S modules' 1x1
+    convolutions of the finest stages, 4 and 16 outputs) a CPU's GEMM
+    kernels are mostly idle: five outputs fill a third of a SIMD row. On
+    blocks of `1 x q` pixels the input is a reshape of the map (no data
+    moves in NHWC), the convolution has q times the channels on 1/q of the
+    pixels, and the kernel, assembled from this layer's own, is one constant
+    after export. The weights are a stock Conv2D's; a `(1, 1)` block is the
+    plain convolution. Which block runs fastest depends on the CPU, and the
+    export times them (`banet_tf.deploy.forms`).
 
     Args:
         block: `(rows, columns)` of a block, or an int for a square one.

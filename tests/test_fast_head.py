@@ -147,6 +147,12 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
     assert (report["fusion"]["kept"], report["attention"]["kept"]) == ("plain", "2x4 blocks")
     assert model.get_layer("attention_logits").block == (1, 1)
     assert {(layer.block, layer.grouped) for layer in attention} == {((2, 4), True)}
+    # The stage 1x1 convolutions with few outputs (4 at stage 1, 16 at stage 2), each stage on its own.
+    assert [key for key in report if key.startswith("stage")] == ["stage 1 1x1 convs", "stage 2 1x1 convs"]
+    assert report["stage 1 1x1 convs"]["layers"] == [f"d2s_{role}_1_conv" for role in ("forward", "backward",
+                                                                                      "feature")]
+    assert report["stage 1 1x1 convs"]["kept"] == "plain"
+    assert model.get_layer("d2s_feature_1_conv").block == (1, 1)
     # A model with no grouped convolution is not timed without them.
     full = forms.choose_forms(build_banet("full", "mobilenet_v2", (H, W)), threads=1)
     assert set(full["attention"]["int8_ms"]) == {"2x4 blocks", "4x4 blocks"}
@@ -165,3 +171,18 @@ def test_the_context_is_pooled_and_upsampled_by_matrix_products_on_planes():
         assert [op[2][-1] for op in products] == [H, W]  # along the rows, then the columns
         # No transpose of the upsampled maps: the second product writes the planes the addition takes.
         assert not [op for op in _named(operators, f"d2s_{role}_add") if op[0] == "TRANSPOSE"]
+
+
+
+def test_a_stage_convolution_on_blocks_is_the_plain_one(rng):
+    """The D2S modules' 1x1 convolutions as `BlockConvolution`: a Conv2D's weights; on 1x8 blocks, the same values."""
+    from banet_tf import build_banet
+    from banet_tf.layers import BlockConvolution
+
+    model = build_banet("forward", "mobilenet_v2", (H, W))
+    layer = model.get_layer("d2s_forward_1_conv")
+    assert isinstance(layer, BlockConvolution) and layer.block == (1, 1) and not layer.use_bias
+    x = rng.uniform(0, 255, (1, H, W, 3)).astype("float32")
+    expected = np.asarray(model(x))
+    layer.block = (1, 8)
+    np.testing.assert_allclose(np.asarray(model(x)), expected, rtol=1e-5, atol=1e-4)

@@ -1,11 +1,14 @@
 """The LiteRT forms of the head's small convolutions that run fastest on the exporting machine.
 
-Two of the head's computations have several exact forms, and which is
+Three of the head's computations have several exact forms, and which is
 faster depends on the CPU:
 
 - the attention fusion G of Eq. 2 (a 3x3 convolution of 10 -> 5 maps at full
   resolution, `banet_tf.layers.BlockConvolution`): plain, or on blocks of
   1 x 4 pixels;
+- the D2S modules' 1x1 convolutions of the finest stages, which have few
+  outputs (4 at stage 1, 16 at stage 2): plain, or on blocks of 1 x 4 or
+  1 x 8 pixels (`BlockConvolution` too);
 - the attention's 9x9 convolutions of Eq. 1 and BANet-Local's context
   (`banet_tf.layers.DirectionalAttention`, `MapwiseConvolution`): on blocks
   of 2 x 4 or of 4 x 4 pixels, and, where each output sees few maps
@@ -25,13 +28,20 @@ not what (tests/test_blocks.py).
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
+FUSION_LAYER = "attention_logits"
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
 FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "plain": {"block": (1, 1)}}
 ATTENTION_FORMS = {"2x4 blocks": {"block": (2, 4), "grouped": True}, "4x4 blocks": {"block": (4, 4), "grouped": True},
                    "2x4 blocks, no grouped convolutions": {"block": (2, 4), "grouped": False},
                    "4x4 blocks, no grouped convolutions": {"block": (4, 4), "grouped": False}}
+# The D2S modules' stage 1x1 convolutions with at most this many outputs (stride^2: 4 at stage 1, 16 at
+# stage 2) are timed on blocks too; wider ones keep the GEMM kernels busy as they are.
+STAGE_CONV_FORMS = {"plain": {"block": (1, 1)}, "1x4 blocks": {"block": (1, 4)}, "1x8 blocks": {"block": (1, 8)}}
+STAGE_CONV_MAX_FILTERS = 16
 TIMED_RUNS = 30
 
 
@@ -78,7 +88,7 @@ def _constants(shapes, seed=0):
 
 
 def _fusion_timing(layers):
-    """`(input shapes, compute(block))` of the fusion convolution(s) with constant weights of their shapes."""
+    """`(input shapes, compute(form))` of `BlockConvolution` layers with constant weights of their shapes."""
     from banet_tf.fast.blocks import conv_same_on_blocks
 
     shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
@@ -120,19 +130,29 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
     """Sets `model`'s fusion and attention layers to their fastest forms here; returns what was timed and kept.
 
     Returns:
-        `{"fusion": ..., "attention": ...}`, each None where the model has no
-        such layer (vanilla), else `{"kept": form, "int8_ms": {form: median
-        ms}, "layers": [names], "threads": threads}`.
+        `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
+        stages whose convolutions have few outputs), each None where the
+        model has no such layer (vanilla), else `{"kept": form, "int8_ms":
+        {form: median ms}, "layers": [names], "threads": threads}`.
     """
     from banet_tf.layers import BlockConvolution, DirectionalAttention
 
-    fusion = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
+    convolutions = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
+    fusion = [layer for layer in convolutions if layer.name == FUSION_LAYER]
     attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
     forms = ATTENTION_FORMS
     if not any(windowed(layer) for layer in attention):  # no grouped convolution to leave out
         forms = {name: form for name, form in forms.items() if form["grouped"]}
-    return {"fusion": _choose(fusion, FUSION_FORMS, _fusion_timing, threads, runs),
-            "attention": _choose(attention, forms, _attention_timing, threads, runs)}
+    chosen = {"fusion": _choose(fusion, FUSION_FORMS, _fusion_timing, threads, runs),
+              "attention": _choose(attention, forms, _attention_timing, threads, runs)}
+    stages: dict[int, list] = {}
+    for layer in convolutions:
+        match = re.fullmatch(r"d2s_[a-z]+_(\d+)_conv", layer.name)
+        if match and layer.filters <= STAGE_CONV_MAX_FILTERS:
+            stages.setdefault(int(match.group(1)), []).append(layer)
+    for stage, layers in sorted(stages.items()):
+        chosen[f"stage {stage} 1x1 convs"] = _choose(layers, STAGE_CONV_FORMS, _fusion_timing, threads, runs)
+    return chosen
 
 
 def windowed(layer) -> bool:

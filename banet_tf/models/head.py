@@ -150,7 +150,9 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     for i, (stage, stride) in enumerate(zip(stages, strides, strict=True), start=1):
         x = StageBatchNormalization(name=f"{name}_{i}_bn")(stage)
         x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
-        x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
+        # Plain unless the export finds blocks faster for the few outputs of the finest stages (deploy.forms).
+        x = BlockConvolution(stride * stride, 1, block=(1, 1), padding="same", use_bias=False,
+                             name=f"{name}_{i}_conv")(x)
         local.append(DepthToSpace(stride, name=f"{name}_{i}_d2s")(x))
     local_maps = concatenate_maps(local, name=f"{name}_local")
     if context == "global":
