@@ -111,6 +111,26 @@ def test_a_file_of_the_earlier_functional_model_loads_and_predicts_the_same(vari
     assert sorted(expose_intermediates(loaded).output) == sorted(expose_intermediates(model).output)
 
 
+def test_a_file_saved_before_the_heads_litert_forms_loads_and_predicts_the_same(tmp_path, rng):
+    # Such a file holds a BanetDepthEstimator's config, and weights that Keras stored by the layer classes and
+    # order of the head it had then: stock BNs, convolutions, pooling and upsampling (`head.stock_layers`).
+    from banet_tf.models.head import stock_layers
+
+    with stock_layers():
+        earlier = build_banet("full", backbone="mobilenet_v2", input_size=(64, 96), max_depth=50.0)
+    assert type(earlier.get_layer("attention_logits")) is keras.layers.Conv2D
+    _perturb_batchnorm_statistics(earlier, rng)
+    path = str(tmp_path / "earlier.keras")
+    earlier.save(path)
+    with pytest.raises(ValueError, match="could not be loaded"):  # the layout is not today's
+        keras.saving.load_model(path)
+    loaded = load_model(path)
+    assert type(loaded.get_layer("attention_logits")).__name__ == "BlockConvolution"
+    images = random_images(rng, size=(64, 96))
+    np.testing.assert_allclose(np.asarray(loaded(images, training=False)),
+                               np.asarray(earlier(images, training=False)), rtol=1e-5, atol=1e-4)
+
+
 def test_a_file_of_another_model_is_refused_with_its_path(tmp_path):
     inputs = keras.Input((8, 8, 3))
     path = str(tmp_path / "other.keras")

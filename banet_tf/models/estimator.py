@@ -236,10 +236,46 @@ def load_model(path: str) -> BanetDepthEstimator:
     Raises:
         ModelFileError: the file does not hold a BANet model.
     """
-    model = keras.saving.load_model(path, safe_mode=True)
+    try:
+        model = keras.saving.load_model(path, safe_mode=True)
+    except ValueError as error:
+        if "could not be loaded" not in str(error):
+            raise
+        return _load_stock_layers(path)
     if isinstance(model, BanetDepthEstimator):
         return model
     return _upgrade_functional(model, path)
+
+
+def _copy_weights(source: keras.Model, target: BanetDepthEstimator, path: str) -> BanetDepthEstimator:
+    """Copies every layer's weights from `source` to the layer of the same name in `target` (shapes checked)."""
+    layers = {layer.name: layer for layer in source.layers}
+    for layer in target.layers:
+        if not layer.weights:
+            continue
+        twin = layers.get(layer.name)
+        shapes = [tuple(w.shape) for w in layer.weights]
+        if twin is None or [tuple(w.shape) for w in twin.weights] != shapes:
+            raise ModelFileError(f"{path}: the weights of {source.name!r} do not match a rebuilt "
+                                 f"{target.variant} {target.backbone_name} model (layer {layer.name!r})")
+        layer.set_weights(twin.get_weights())
+    return target
+
+
+def _load_stock_layers(path: str) -> BanetDepthEstimator:
+    """A `BanetDepthEstimator` file saved before the head's LiteRT forms: its weights are stored by the layout
+    of the stock layers it had (`head.stock_layers`), so they are loaded into that build and copied over."""
+    import json
+    import zipfile
+
+    from banet_tf.models.head import stock_layers
+
+    with zipfile.ZipFile(path) as archive:
+        config = json.loads(archive.read("config.json"))["config"]
+    with stock_layers():
+        stock = BanetDepthEstimator.from_config(config)
+    stock.load_weights(path)
+    return _copy_weights(stock, BanetDepthEstimator.from_config(config), path)
 
 
 def _upgrade_functional(model: keras.Model, path: str) -> BanetDepthEstimator:
@@ -254,10 +290,4 @@ def _upgrade_functional(model: keras.Model, path: str) -> BanetDepthEstimator:
                          input_size=tuple(int(d) for d in model.input.shape[1:3]),
                          max_depth_m=float(model.get_layer(OUTPUT_NAME).scale))
     precision = model.get_layer(BACKBONE_NAME).dtype_policy.name
-    upgraded = build_banet_from_config(config, precision)
-    if len(upgraded.weights) != len(model.weights) or any(
-            tuple(a.shape) != tuple(b.shape) for a, b in zip(upgraded.weights, model.weights, strict=True)):
-        raise ModelFileError(f"{path}: the weights of {model.name!r} do not match a rebuilt {config.variant} "
-                             f"{config.backbone} model")
-    upgraded.set_weights(model.get_weights())
-    return upgraded
+    return _copy_weights(model, build_banet_from_config(config, precision), path)

@@ -36,6 +36,9 @@ Estimation", Section III-A, Eq. 1-3 and Fig. 2.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+
 import keras
 
 from banet_tf.config import VARIANTS
@@ -55,6 +58,21 @@ from banet_tf.layers import (
 from banet_tf.models.registry import VARIANT_DIRECTIONS
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
+
+# While set (`stock_layers`), the head is built from the stock layers that computed its stage BNs, stage
+# and fusion convolutions and global context before their LiteRT forms, in the same graph order: the
+# layout of `.keras` files saved then, whose weights Keras stores by layer class and order.
+_STOCK_LAYERS = contextvars.ContextVar("banet_stock_layers", default=False)
+
+
+@contextlib.contextmanager
+def stock_layers():
+    """Builds heads from the stock layers of the same functions while active (see `_STOCK_LAYERS`)."""
+    token = _STOCK_LAYERS.set(True)
+    try:
+        yield
+    finally:
+        _STOCK_LAYERS.reset(token)
 
 # The global context pools 32x32 windows of the full-resolution map.
 GLOBAL_CONTEXT_POOL = 32
@@ -109,13 +127,31 @@ def global_context(local_maps, name):
     pool = GLOBAL_CONTEXT_POOL
     height, width = h // pool, w // pool
     cells = height * width
-    x = ContextPooling(pool, name=f"{name}_pool")(local_maps)
+    if _STOCK_LAYERS.get():
+        x = _average_pool_in_two_steps(local_maps, pool, name=f"{name}_pool")
+    else:
+        x = ContextPooling(pool, name=f"{name}_pool")(local_maps)
     # (B, 1, 1, N * cells): channel i * cells + m is output cell m of map i.
     x = keras.layers.DepthwiseConv2D((height, width), depth_multiplier=cells, activation="relu",
                                      name=f"{name}_fc")(x)
     x = keras.layers.Reshape((n, height, width), name=f"{name}_reshape")(x)
     x = keras.layers.Permute((2, 3, 1), name=f"{name}_cells")(x)
+    if _STOCK_LAYERS.get():
+        return keras.layers.UpSampling2D(GLOBAL_CONTEXT_POOL, interpolation="bilinear", name=f"{name}_upsample")(x)
     return ContextUpsampling(GLOBAL_CONTEXT_POOL, name=f"{name}_upsample")(x)
+
+
+def _average_pool_in_two_steps(maps, pool, name):
+    """`ContextPooling`'s function in stock layers (`stock_layers`): planes, then pooled over rows and columns."""
+    _, h, w, n = maps.shape
+    height, width = h // pool, w // pool
+    x = _planes(maps, name=f"{name}_planes")
+    x = keras.layers.Reshape((n * h, width, pool), name=f"{name}_rows")(x)
+    x = keras.layers.AveragePooling2D((pool, 1), name=f"{name}_row_mean")(x)
+    x = keras.layers.Reshape((n * height * width, pool, 1), name=f"{name}_columns")(x)
+    x = keras.layers.AveragePooling2D((1, pool), name=f"{name}_column_mean")(x)
+    x = keras.layers.Reshape((n, height, width), name=f"{name}_cells")(x)
+    return keras.layers.Permute((2, 3, 1), name=name)(x)
 
 
 def d2s_maps(stages, strides, name, context="global", output_activation=True, output_name=None):
@@ -148,11 +184,14 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     """
     local = []
     for i, (stage, stride) in enumerate(zip(stages, strides, strict=True), start=1):
-        x = StageBatchNormalization(name=f"{name}_{i}_bn")(stage)
+        stock = _STOCK_LAYERS.get()
+        x = (keras.layers.BatchNormalization if stock else StageBatchNormalization)(name=f"{name}_{i}_bn")(stage)
         x = keras.layers.ReLU(name=f"{name}_{i}_relu")(x)
-        # Plain unless the export finds blocks faster for the few outputs of the finest stages (deploy.forms).
-        x = BlockConvolution(stride * stride, 1, block=(1, 1), padding="same", use_bias=False,
-                             name=f"{name}_{i}_conv")(x)
+        if stock:
+            x = keras.layers.Conv2D(stride * stride, 1, use_bias=False, name=f"{name}_{i}_conv")(x)
+        else:  # plain unless the export finds blocks faster for the few outputs of the finest stages (deploy.forms)
+            x = BlockConvolution(stride * stride, 1, block=(1, 1), padding="same", use_bias=False,
+                                 name=f"{name}_{i}_conv")(x)
         local.append(DepthToSpace(stride, name=f"{name}_{i}_d2s")(x))
     local_maps = concatenate_maps(local, name=f"{name}_local")
     if context == "global":
@@ -267,9 +306,8 @@ def banet_head(stages, variant="full"):
     outputs["features"] = d2s_maps(stages, strides, name="d2s_feature", context=context,
                                    output_activation=False, output_name="features")
     x = concatenate_maps(attention_parts, name="attention_inputs")
-    outputs["attention_logits"] = BlockConvolution(
-        len(stages), FUSION_KERNEL, padding="same", name="attention_logits"
-    )(x)
+    fusion = keras.layers.Conv2D if _STOCK_LAYERS.get() else BlockConvolution
+    outputs["attention_logits"] = fusion(len(stages), FUSION_KERNEL, padding="same", name="attention_logits")(x)
     outputs["attention"] = MapSoftmax(name="attention")(outputs["attention_logits"])
     outputs["depth_logits"] = AttentionFusion(name="depth_logits")(
         [outputs["attention"], outputs["features"]]
