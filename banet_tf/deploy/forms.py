@@ -87,7 +87,7 @@ def _constants(shapes, seed=0):
     return [tf.constant(rng.normal(size=shape).astype(np.float32)) for shape in shapes]
 
 
-def _fusion_timing(layers):
+def _convolution_timing(layers):
     """`(input shapes, compute(form))` of `BlockConvolution` layers with constant weights of their shapes."""
     from banet_tf.fast.blocks import conv_same_on_blocks
 
@@ -98,7 +98,7 @@ def _fusion_timing(layers):
 
 
 def _attention_timing(layers):
-    """`(input shapes, compute(block))` of the attention layers' convolutions with constant weights of their shapes."""
+    """`(input shapes, compute(form))` of the attention layers' convolutions with constant weights of their shapes."""
     from banet_tf.fast.blocks import directional_attention
 
     shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
@@ -127,7 +127,9 @@ def _choose(layers, forms, timing, threads, runs) -> dict | None:
 
 
 def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
-    """Sets `model`'s fusion and attention layers to their fastest forms here; returns what was timed and kept.
+    """Sets `model`'s fusion, attention and few-output stage convolutions to their fastest forms here.
+
+    Returns what was timed and kept.
 
     Returns:
         `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
@@ -135,15 +137,16 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
         model has no such layer (vanilla), else `{"kept": form, "int8_ms":
         {form: median ms}, "layers": [names], "threads": threads}`.
     """
+    from banet_tf.fast.blocks import windowed
     from banet_tf.layers import BlockConvolution, DirectionalAttention
 
     convolutions = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
     fusion = [layer for layer in convolutions if layer.name == FUSION_LAYER]
     attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
     forms = ATTENTION_FORMS
-    if not any(windowed(layer) for layer in attention):  # no grouped convolution to leave out
+    if not any(windowed(layer.ranges) for layer in attention):  # no grouped convolution to leave out
         forms = {name: form for name, form in forms.items() if form["grouped"]}
-    chosen = {"fusion": _choose(fusion, FUSION_FORMS, _fusion_timing, threads, runs),
+    chosen = {"fusion": _choose(fusion, FUSION_FORMS, _convolution_timing, threads, runs),
               "attention": _choose(attention, forms, _attention_timing, threads, runs)}
     stages: dict[int, list] = {}
     for layer in convolutions:
@@ -151,15 +154,8 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
         if match and layer.filters <= STAGE_CONV_MAX_FILTERS:
             stages.setdefault(int(match.group(1)), []).append(layer)
     for stage, layers in sorted(stages.items()):
-        chosen[f"stage {stage} 1x1 convs"] = _choose(layers, STAGE_CONV_FORMS, _fusion_timing, threads, runs)
+        chosen[f"stage {stage} 1x1 convs"] = _choose(layers, STAGE_CONV_FORMS, _convolution_timing, threads, runs)
     return chosen
-
-
-def windowed(layer) -> bool:
-    """Whether an attention layer's outputs each see at most half of the maps (a grouped convolution's case)."""
-    from banet_tf.fast.blocks import attention_windows
-
-    return 2 * attention_windows(layer.ranges, len(layer.ranges))[0] <= len(layer.ranges)
 
 
 def describe(forms: dict) -> str:

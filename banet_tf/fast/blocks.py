@@ -152,6 +152,12 @@ def attention_windows(ranges, n: int) -> tuple[int, list[int]]:
     return width, [min(lo, n - width) for lo, _ in ranges]
 
 
+def windowed(ranges) -> bool:
+    """Whether each output sees at most half of the maps: the case of one grouped convolution (BANet-Markov, the
+    local context)."""
+    return 2 * attention_windows(ranges, len(ranges))[0] <= len(ranges)
+
+
 def _span(ranges) -> tuple[int, int]:
     return min(lo for lo, _ in ranges), max(hi for _, hi in ranges)
 
@@ -199,7 +205,7 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
     rows, columns = block_shape(block)
     _, h, w, n = maps.shape
     if h is not None and w is not None and not h % rows and not w % columns:
-        if grouped and 2 * attention_windows(ranges, n)[0] <= n:
+        if grouped and windowed(ranges):
             return windowed_convolution(maps, kernels, bias, ranges, block)
         parts = attention_parts(ranges)
         if len(parts) > 1:
