@@ -1,4 +1,5 @@
 import json
+import warnings
 import zipfile
 
 import keras
@@ -122,9 +123,12 @@ def test_a_file_saved_before_the_heads_litert_forms_loads_and_predicts_the_same(
     _perturb_batchnorm_statistics(earlier, rng)
     path = str(tmp_path / "earlier.keras")
     earlier.save(path)
-    with pytest.raises(ValueError, match="could not be loaded"):  # the layout is not today's
+    with pytest.raises(ValueError, match="could not be loaded"), warnings.catch_warnings():  # not today's layout
+        warnings.simplefilter("ignore")  # Keras' notes on each part it skips
         keras.saving.load_model(path)
-    loaded = load_model(path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing about the parts the first attempt skipped
+        loaded = load_model(path)
     assert type(loaded.get_layer("attention_logits")).__name__ == "BlockConvolution"
     images = random_images(rng, size=(64, 96))
     np.testing.assert_allclose(np.asarray(loaded(images, training=False)),

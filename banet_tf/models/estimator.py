@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import re
+import warnings
 
 import keras
 
@@ -236,12 +237,20 @@ def load_model(path: str) -> BanetDepthEstimator:
     Raises:
         ModelFileError: the file does not hold a BANet model.
     """
-    try:
-        model = keras.saving.load_model(path, safe_mode=True)
-    except ValueError as error:
-        if "could not be loaded" not in str(error):
-            raise
+    # A file of the earlier layout fails to load after Keras warned about each part it skipped; those
+    # warnings are shown only if this load stands.
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model = keras.saving.load_model(path, safe_mode=True)
+        except ValueError as error:
+            if "could not be loaded" not in str(error):
+                raise
+            model = None
+    if model is None:
         return _load_stock_layers(path)
+    for warning in caught:
+        warnings.warn_explicit(warning.message, warning.category, warning.filename, warning.lineno)
     if isinstance(model, BanetDepthEstimator):
         return model
     return _upgrade_functional(model, path)
