@@ -14,8 +14,8 @@ import tensorflow as tf
 from banet_tf.fast.blocks import (
     ATTENTION_BLOCK,
     assemble_attention_kernel,
+    block_convolution,
     block_shape,
-    conv_same_on_blocks,
     directional_attention,
 )
 from banet_tf.fast.planes import (
@@ -23,10 +23,9 @@ from banet_tf.fast.planes import (
     average_pool_planes,
     batchnorm_as_depthwise,
     batchnorm_on_planes,
-    from_planes,
     fuse_attention,
     softmax_over_maps,
-    upsample_bilinear_to_planes,
+    upsample_bilinear,
 )
 
 PACKAGE = "banet_tf"
@@ -189,8 +188,26 @@ class MapAddition(keras.layers.Layer):
         return input_shape[0]
 
 
+class _AffineInferenceBatchNormalization(keras.layers.BatchNormalization):
+    """BatchNormalization whose inference, on (B, H, W, C) inputs and the last axis, is `_affine_inference`.
+
+    Training, masks, renormalisation and other axes or ranks take the stock
+    call; the weights, and so the parameter counts and saved files, are a
+    stock BN's.
+    """
+
+    def call(self, inputs, training=None, mask=None):
+        if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
+                or self.axis not in (-1, 3):
+            return super().call(inputs, training=training, mask=mask)
+        return tf.cast(self._affine_inference(inputs), self.compute_dtype)
+
+    def _affine_inference(self, inputs):
+        raise NotImplementedError
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
-class MapBatchNormalization(keras.layers.BatchNormalization):
+class MapBatchNormalization(_AffineInferenceBatchNormalization):
     """BatchNormalization over the last axis of (B, H, W, N) maps whose inference runs on their planes.
 
     Training is BatchNormalization's own (batch statistics, moving
@@ -203,16 +220,13 @@ class MapBatchNormalization(keras.layers.BatchNormalization):
     on many channels, stay stock.
     """
 
-    def call(self, inputs, training=None, mask=None):
-        """BatchNormalization; in inference `x * s + (beta - mean * s)` per map on planes (tests/test_planes.py)."""
-        if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
-                or self.axis not in (-1, 3):
-            return super().call(inputs, training=training, mask=mask)
-        return tf.cast(batchnorm_on_planes(self, inputs), self.compute_dtype)
+    def _affine_inference(self, inputs):
+        """`x * s + (beta - mean * s)` per map on planes (tests/test_planes.py)."""
+        return batchnorm_on_planes(self, inputs)
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)
-class StageBatchNormalization(keras.layers.BatchNormalization):
+class StageBatchNormalization(_AffineInferenceBatchNormalization):
     """BatchNormalization of a backbone stage (last axis) whose inference is a 1x1 depthwise convolution.
 
     Training is BatchNormalization's own. In inference the same per-channel
@@ -225,12 +239,9 @@ class StageBatchNormalization(keras.layers.BatchNormalization):
     stock BN's.
     """
 
-    def call(self, inputs, training=None, mask=None):
-        """BatchNormalization; in inference `x * s + (beta - mean * s)` as a 1x1 depthwise convolution."""
-        if (training and self.trainable) or mask is not None or self.renorm or len(inputs.shape) != 4 \
-                or self.axis not in (-1, 3):
-            return super().call(inputs, training=training, mask=mask)
-        return tf.cast(batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+    def _affine_inference(self, inputs):
+        """`x * s + (beta - mean * s)` as a 1x1 depthwise convolution (tests/test_fast_head.py)."""
+        return batchnorm_as_depthwise(self, inputs)
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)
@@ -285,9 +296,7 @@ class ContextUpsampling(keras.layers.Layer):
 
     def call(self, inputs):
         """Bilinear upsampling by `factor`, half-pixel centres, as Keras' UpSampling2D (tests/test_planes.py)."""
-        _, h, w, _ = inputs.shape
-        x = tf.cast(inputs, self.compute_dtype)
-        return from_planes(upsample_bilinear_to_planes(x, self.factor), h * self.factor, w * self.factor)
+        return upsample_bilinear(tf.cast(inputs, self.compute_dtype), self.factor)
 
     def compute_output_shape(self, input_shape):
         n, h, w, c = input_shape
@@ -335,10 +344,7 @@ class BlockConvolution(keras.layers.Conv2D):
 
     def call(self, inputs):
         """`activation(conv2d(x, kernel, SAME) + bias)`, on blocks (tests/test_blocks.py)."""
-        bias = self.bias if self.use_bias else tf.zeros([self.filters], self.compute_dtype)
-        x = conv_same_on_blocks(inputs, tf.cast(self.kernel, self.compute_dtype), tf.cast(bias, self.compute_dtype),
-                                self.block)
-        return self.activation(x) if self.activation is not None else x
+        return block_convolution(self, inputs)
 
     def get_config(self):
         return {**super().get_config(), "block": list(self.block)}

@@ -140,7 +140,10 @@ def test_block_convolution_is_the_stock_convolution(rng):
         ours.build(x.shape)
         stock.build(x.shape)
         assert [tuple(w.shape) for w in ours.weights] == [tuple(w.shape) for w in stock.weights]
-        weights = [rng.normal(size=(3, 3, 10, 5)).astype("float32"), rng.normal(size=(5,)).astype("float32")]
+        # Weights of unit output variance: the loss's sin(y) turns the float32 rounding of a large y (which
+        # differs between the two computations and between CPUs' kernels) into gradient differences.
+        weights = [(rng.normal(size=(3, 3, 10, 5)) / np.sqrt(90)).astype("float32"),
+                   rng.normal(size=(5,)).astype("float32")]
         ours.set_weights(weights)
         stock.set_weights(weights)
         results = []

@@ -60,23 +60,31 @@ class MapSoftmax(tf_keras.layers.Layer):
         return planes.softmax_over_maps(logits)
 
 
-class MapBatchNormalization(tf_keras.layers.BatchNormalization):
-    """tf_keras twin of `banet_tf.layers.MapBatchNormalization`: its inference runs on planes alike."""
+class _AffineInferenceBatchNormalization(tf_keras.layers.BatchNormalization):
+    """tf_keras twin of `banet_tf.layers._AffineInferenceBatchNormalization`."""
 
     def call(self, inputs, training=None):
         # tf_keras' own reading of `training` (the learning phase; False for a frozen layer).
         if self._get_training_value(training) is not False:
             return super().call(inputs, training=training)
-        return tf.cast(planes.batchnorm_on_planes(self, inputs), self.compute_dtype)
+        return tf.cast(self._affine_inference(inputs), self.compute_dtype)
+
+    def _affine_inference(self, inputs):
+        raise NotImplementedError
 
 
-class StageBatchNormalization(tf_keras.layers.BatchNormalization):
+class MapBatchNormalization(_AffineInferenceBatchNormalization):
+    """tf_keras twin of `banet_tf.layers.MapBatchNormalization`: its inference runs on planes alike."""
+
+    def _affine_inference(self, inputs):
+        return planes.batchnorm_on_planes(self, inputs)
+
+
+class StageBatchNormalization(_AffineInferenceBatchNormalization):
     """tf_keras twin of `banet_tf.layers.StageBatchNormalization`: its inference is a 1x1 depthwise conv alike."""
 
-    def call(self, inputs, training=None):
-        if self._get_training_value(training) is not False:
-            return super().call(inputs, training=training)
-        return tf.cast(planes.batchnorm_as_depthwise(self, inputs), self.compute_dtype)
+    def _affine_inference(self, inputs):
+        return planes.batchnorm_as_depthwise(self, inputs)
 
 
 class BlockConvolution(tf_keras.layers.Conv2D):
@@ -91,9 +99,7 @@ class BlockConvolution(tf_keras.layers.Conv2D):
         self.block = blocks.block_shape(block)
 
     def call(self, inputs):
-        bias = self.bias if self.use_bias else tf.zeros([self.filters], self.compute_dtype)
-        x = blocks.conv_same_on_blocks(inputs, self.kernel, bias, self.block)
-        return self.activation(x) if self.activation is not None else x
+        return blocks.block_convolution(self, inputs)
 
     def get_config(self):
         return {**super().get_config(), "block": list(self.block)}
@@ -121,9 +127,7 @@ class ContextUpsampling(tf_keras.layers.Layer):
         self.factor = factor
 
     def call(self, inputs):
-        _, h, w, _ = inputs.shape
-        return planes.from_planes(planes.upsample_bilinear_to_planes(inputs, self.factor), h * self.factor,
-                                  w * self.factor)
+        return planes.upsample_bilinear(inputs, self.factor)
 
     def get_config(self):
         return {**super().get_config(), "factor": self.factor}

@@ -124,8 +124,8 @@ def from_blocks(x, block):
     return tf.nn.depth_to_space(x, rows) if rows > 1 else x
 
 
-def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
-    """`conv2d(x, kernel, SAME) + bias` computed on blocks of `x` (`to_blocks`).
+def conv_same_on_blocks(x, kernel, bias=None, block=ATTENTION_BLOCK):
+    """`conv2d(x, kernel, SAME) + bias` computed on blocks of `x` (`to_blocks`); `bias=None` adds none.
 
     The same function (`space_to_depth_kernel_index`); for maps with few
     channels it is much cheaper, as a convolution with p*q times the channels
@@ -137,9 +137,21 @@ def conv_same_on_blocks(x, kernel, bias, block=ATTENTION_BLOCK):
     rows, columns = block_shape(block)
     h, w = x.shape[1], x.shape[2]
     if rows * columns == 1 or h is None or w is None or h % rows or w % columns:
-        return tf.nn.conv2d(x, kernel, 1, "SAME") + bias
+        y = tf.nn.conv2d(x, kernel, 1, "SAME")
+        return y if bias is None else tf.nn.bias_add(y, bias)
     blocks = tf.nn.conv2d(to_blocks(x, (rows, columns)), block_kernel(kernel, (rows, columns)), 1, "SAME")
-    return from_blocks(blocks + tf.tile(bias, [rows * columns]), (rows, columns))
+    if bias is not None:
+        blocks = tf.nn.bias_add(blocks, tf.tile(bias, [rows * columns]))
+    return from_blocks(blocks, (rows, columns))
+
+
+def block_convolution(layer, x):
+    """The call of a `BlockConvolution` (Keras 3 or its tf_keras twin): `activation(conv2d(x) + bias)` on
+    `layer.block`, in the layer's compute dtype."""
+    dtype = layer.compute_dtype
+    bias = tf.cast(layer.bias, dtype) if layer.use_bias else None
+    y = conv_same_on_blocks(tf.cast(x, dtype), tf.cast(layer.kernel, dtype), bias, layer.block)
+    return layer.activation(y) if layer.activation is not None else y
 
 
 def attention_windows(ranges, n: int) -> tuple[int, list[int]]:

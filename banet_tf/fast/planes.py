@@ -141,6 +141,17 @@ def upsample_bilinear_to_planes(cells, factor: int):
     return tf.reshape(x, [-1, n, h * factor * w * factor])
 
 
+def upsample_bilinear(cells, factor: int):
+    """`UpSampling2D(factor, interpolation="bilinear")` of (B, h, w, N) maps, back in (B, H, W, N).
+
+    The planes of `upsample_bilinear_to_planes`, transposed back; the map
+    addition after the global context cancels that transpose under LiteRT
+    (`banet_tf.layers.MapAddition`).
+    """
+    _, h, w, _ = cells.shape
+    return from_planes(upsample_bilinear_to_planes(cells, factor), h * factor, w * factor)
+
+
 def average_pool_planes(maps, pool: int):
     """`AveragePooling2D(pool)` of (B, H, W, N) maps, as (B, H / pool, W / pool, N) cells: two matrix products.
 
