@@ -12,7 +12,11 @@ import sys
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch", reason="the converter's test needs torch: pip install 'banet-tf[torch]'")
+if os.environ.get("BANET_REQUIRE_TORCH") == "1":  # CI: the test must run
+    import torch
+else:
+    torch = pytest.importorskip("torch", reason="the converter's test needs torch: BANET_WITH_TORCH=1 ./dev pytest "
+                                                "(or pip install 'banet-tf[torch]')")
 F = torch.nn.functional
 
 from banet_tf import build_banet  # noqa: E402

@@ -213,7 +213,7 @@ def test_csv_missing_columns_and_paths(tmp_path):
     row = _write_pair(tmp_path, "a")
     _write_csv(tmp_path / "train.csv", [row, ["a.png"]])
     with pytest.raises(DatasetError,
-                       match=r"train.csv has rows without the columns image,depth\[,mask\]: row 3: 1 column"):
+                       match=r"train.csv has rows without the columns image,depth\[,mask\[,fx\]\]: row 3: 1 column"):
         index_csv(str(tmp_path), "train")
     _write_csv(tmp_path / "train.csv", [row, ["b.png", "b_depth.png"]], header=False)
     with pytest.raises(DatasetError, match=r"b.png: listed in .*train.csv row 2 but does not exist"):

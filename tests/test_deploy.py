@@ -65,6 +65,24 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert not info["flex_ops"] and not info["dynamic_tensors"]
         assert info["input"]["shape"] == [1, 96, 320, 3] and info["output"]["dtype"] == "float32"
     assert report["files"]["int8"]["input"]["dtype"] == "uint8"
+    # Each file describes itself (banet_tf.runtime.metadata), read back without TensorFlow's help.
+    from banet_tf.data.sample import KITTI_FX
+    from banet_tf.runtime import metadata
+
+    camera = json.loads((folder.parent / "camera.json").read_text())
+    assert camera["focal_px"] == pytest.approx(KITTI_FX / 4)  # the run half-samples by 4
+    int8_groups = [s for s in report["files"]["int8"]["float_selection"] if s["kept"]][-1]["float_groups"]
+    for fmt in ("float32", "int8", "qat_int8"):
+        description = metadata.read_file(str(folder / f"banet_{fmt}.tflite"))
+        assert description["format"] == fmt and description["variant"] == "full"
+        assert description["backbone"] == "mobilenet_v2" and description["input"]["size"] == [96, 320]
+        assert description["output"] == {"units": "m", "max_depth": 80.0, "dtype": "float32"}
+        assert description["training"]["dataset"] == "kitti" and description["training"]["split"] == "train"
+        assert description["training"]["focal_px"] == pytest.approx(KITTI_FX / 4)
+        expected_input = ("uint8", 1.0, 0) if fmt != "float32" else ("float32", 0.0, 0)
+        assert (description["input"]["dtype"], description["input"]["scale"],
+                description["input"]["zero_point"]) == expected_input
+    assert metadata.read_file(str(folder / "banet_int8.tflite"))["float_layers"]["selected"] == int8_groups
     # The head's forms, timed here: the faster of each kept, the timings recorded.
     for what, forms in (("fusion", {"1x4 blocks", "plain"}), ("attention", {"2x4 blocks", "4x4 blocks"})):
         timed = report["forms"][what]
@@ -143,7 +161,8 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     assert result.returncode in (0, 1), result.stderr[-3000:]
     info = json.loads((folder / "export.json").read_text())["files"]["qat_int8"]
     assert not info["flex_ops"] and not info["dynamic_tensors"]
-    assert info["input"] == {"shape": [1, 96, 320, 3], "dtype": "uint8"} and info["output"]["dtype"] == "float32"
+    assert info["input"] == {"shape": [1, 96, 320, 3], "dtype": "uint8", "scale": 1.0, "zero_point": 0}
+    assert info["output"]["dtype"] == "float32"
     # Integer throughout but the float tail: no float island, i.e. nothing dequantized is quantized again
     # (the QUANTIZE ops take the uint8 input or requantize int8); what is dequantized feeds the tail only
     # (the logits, or ops of Eq. 2 that LiteRT can run in int8, such as the max over the maps; the features).
@@ -249,12 +268,26 @@ def test_infer_on_the_real_photo_without_tensorflow(exported, tmp_path):
     assert code == 0, result.stdout + result.stderr
     assert tf_imported == "False"
     assert "median" in result.stdout and "p90" in result.stdout
+    assert "model: BANet-full (mobilenet_v2), int8, 96x320 input, depth in m up to 80.0" in result.stdout
+    assert "camera: the training camera is assumed" in result.stdout
     png = cv2.imread(str(tmp_path / "out" / "motorcycle_depth.png"), cv2.IMREAD_UNCHANGED)
     depth = np.load(tmp_path / "out" / "motorcycle_depth.npy")
     assert png.dtype == np.uint16 and png.shape == depth.shape == rgb.shape[:2]
     np.testing.assert_allclose(png / 256.0, depth, atol=1 / 256.0)
     color = cv2.imread(str(tmp_path / "out" / "motorcycle_depth_color.png"))
     assert color.shape[0] == rgb.shape[0] and color.shape[1] > rgb.shape[1]  # the legend on the right
+    # Another camera: the same prediction, rescaled by the focal lengths and the fitting to the input.
+    from banet_tf.runtime.imaging import fit_to_input, focal_scale
+    from banet_tf.runtime.metadata import read_file
+
+    result, code, tf_imported = _infer(folder / "banet_int8.tflite", photo, "--out", tmp_path / "focal",
+                                       "--focal-px", "1000")
+    assert code == 0 and tf_imported == "False", result.stdout + result.stderr
+    assert "camera: fx 1000.0 px; depth rescaled" in result.stdout
+    trained = read_file(str(folder / "banet_int8.tflite"))["training"]["focal_px"]
+    factor = focal_scale(1000.0, fit_to_input(rgb, (96, 320))[1], trained)
+    assert abs(factor - 1) > 0.1
+    np.testing.assert_allclose(np.load(tmp_path / "focal" / "motorcycle_depth.npy"), depth * factor, rtol=1e-5)
 
 
 @pytest.mark.slow

@@ -1,7 +1,9 @@
 """A user's own RGB-D data, listed in CSV files.
 
-Each row is `image,depth[,mask]`; a first row of exactly those names is a
-header. Depth is a 16-bit PNG (metres x 256, 0 = none), a `.npy` or an
+Each row is `image,depth[,mask[,fx]]`; a first row of exactly those names is
+a header. `fx` is the image's focal length in pixels, which the model records
+so that its depth can be rescaled for another camera (`banet_tf.data.camera`);
+leave the mask cell empty to give fx without a mask. Depth is a 16-bit PNG (metres x 256, 0 = none), a `.npy` or an
 uncompressed `.npz` in metres; the optional mask is a PNG, `.npy` or `.npz`
 (nonzero = valid). Relative paths resolve against the CSV's folder.
 
@@ -14,9 +16,10 @@ from __future__ import annotations
 import csv
 import os
 
+from banet_tf.data.camera import parse_fx
 from banet_tf.data.index import BadSample, DatasetError, DatasetIndex, Sample, validate
 
-COLUMNS = ("image", "depth", "mask")
+COLUMNS = ("image", "depth", "mask", "fx")
 
 
 def csv_path(data_root: str, split: str | None) -> str:
@@ -48,14 +51,14 @@ def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.
     base = os.path.dirname(os.path.abspath(path))
     with open(path, newline="") as f:
         rows = [(n, row) for n, row in enumerate(csv.reader(f), start=1) if any(cell.strip() for cell in row)]
-    if rows and [c.strip().lower() for c in rows[0][1]] in (list(COLUMNS[:2]), list(COLUMNS)):
+    if rows and [c.strip().lower() for c in rows[0][1]] in [list(COLUMNS[:k]) for k in (2, 3, 4)]:
         rows = rows[1:]
     if not rows:
-        raise DatasetError(f"csv: {path} lists no samples (expected rows image,depth[,mask])")
-    problems = [f"row {n}: {len(row)} column(s) {row}" for n, row in rows if len(row) not in (2, 3)]
+        raise DatasetError(f"csv: {path} lists no samples (expected rows image,depth[,mask[,fx]])")
+    problems = [f"row {n}: {len(row)} column(s) {row}" for n, row in rows if len(row) not in (2, 3, 4)]
     if problems:
         raise DatasetError(
-            f"csv: {path} has rows without the columns image,depth[,mask]: {'; '.join(problems[:5])}"
+            f"csv: {path} has rows without the columns image,depth[,mask[,fx]]: {'; '.join(problems[:5])}"
             + (f" and {len(problems) - 5} more" if len(problems) > 5 else "")
         )
 
@@ -66,10 +69,11 @@ def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.
     candidates, missing = [], []
     for n, row in rows:
         image, depth = resolve(row[0]), resolve(row[1])
-        mask = resolve(row[2]) if len(row) == 3 and row[2].strip() else None
+        mask = resolve(row[2]) if len(row) >= 3 and row[2].strip() else None
+        fx = parse_fx(row[3], f"{path} row {n}") if len(row) == 4 and row[3].strip() else None
         absent = [p for p in (image, depth, mask) if p is not None and not os.path.isfile(p)]
         if absent:
             missing.append(BadSample(absent[0], f"listed in {path} row {n} but does not exist"))
             continue
-        candidates.append(Sample(f"row{n}", image, depth, mask, max_depth_m=max_depth_m))
+        candidates.append(Sample(f"row{n}", image, depth, mask, max_depth_m=max_depth_m, focal_px=fx))
     return validate("csv", split, path, candidates, missing, validation, skip_bad, progress=progress)

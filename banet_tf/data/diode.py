@@ -7,6 +7,8 @@
 
 A pixel is valid where the mask is set, the depth is > 0 and within the
 scene type's range: 50 m indoors, 300 m outdoors (the paper's ranges).
+Every image has the published focal length of DIODE's camera
+(`banet_tf.data.camera.DIODE_FX`).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from __future__ import annotations
 import glob
 import os
 
+from banet_tf.data.camera import DIODE_FX
 from banet_tf.data.index import BadSample, DatasetError, DatasetIndex, Sample, require_folder, validate
 
 SPLITS = ("train", "val")
@@ -55,7 +58,8 @@ def index_diode(data_root: str, split: str = "train", scene_type: str = "all", v
                     missing.append(BadSample(image, f"no counterpart: {', '.join(absent)} missing"))
                     continue
                 name = os.path.relpath(stem, split_dir)
-                candidates.append(Sample(name, image, depth, mask, max_depth_m=MAX_DEPTH_M[kind]))
+                candidates.append(Sample(name, image, depth, mask, max_depth_m=MAX_DEPTH_M[kind],
+                                         focal_px=DIODE_FX))
             for depth in sorted(glob.glob(os.path.join(scan, "*_depth.npy"))):
                 if depth[: -len("_depth.npy")] not in images:
                     image = f"{depth[:-len('_depth.npy')]}.png"

@@ -59,6 +59,8 @@ class Sample:
             300 m outdoors).
         depth_array: For `.npy`/`.npz` depth: where its data lies.
         mask_array: Likewise for the mask.
+        focal_px: The image's focal length fx in pixels, where the dataset
+            records it (`banet_tf.data.camera`), else None.
     """
 
     name: str
@@ -68,6 +70,7 @@ class Sample:
     max_depth_m: float = 80.0
     depth_array: ArrayFile | None = None
     mask_array: ArrayFile | None = None
+    focal_px: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,7 +13,9 @@
         test_depth_prediction_anonymous/{image,intrinsics}/
 
 The first and last 5 frames of a drive have no ground truth; raw frames
-without ground truth are not samples. Any of the three parts can live
+without ground truth are not samples. Each sample's focal length comes from
+its date's `calib_cam_to_cam.txt` or its `intrinsics/<name>.txt`
+(`banet_tf.data.camera`), and is None where that file is absent. Any of the three parts can live
 elsewhere (`raw_root`, `annotated_root`, `selection_root`).
 
 Splits: `train` and `val` (annotated depth + raw RGB, both cameras),
@@ -26,6 +28,7 @@ from __future__ import annotations
 import glob
 import os
 
+from banet_tf.data.camera import intrinsics_fx, kitti_calibration_fx
 from banet_tf.data.index import BadSample, DatasetError, DatasetIndex, Sample, require_folder, validate
 
 SPLITS = ("train", "val", "val_selection", "test")
@@ -88,6 +91,8 @@ def _annotated(raw, annotated, split, cameras, max_depth_m):
     for drive_dir in sorted(glob.glob(os.path.join(folder, "*_drive_*_sync"))):
         drive = os.path.basename(drive_dir)
         date = drive[:10]
+        calibration = os.path.join(raw, date, "calib_cam_to_cam.txt")
+        focal = kitti_calibration_fx(calibration) if os.path.isfile(calibration) else {}
         for camera in cameras:
             for depth in sorted(glob.glob(os.path.join(drive_dir, "proj_depth", "groundtruth", camera, "*.png"))):
                 frame = os.path.basename(depth)
@@ -96,7 +101,8 @@ def _annotated(raw, annotated, split, cameras, max_depth_m):
                     missing.append(BadSample(depth,
                                              f"no RGB counterpart: {image} is missing (KITTI raw {date}/{drive})"))
                     continue
-                candidates.append(Sample(f"{drive}/{camera}/{frame[:-4]}", image, depth, max_depth_m=max_depth_m))
+                candidates.append(Sample(f"{drive}/{camera}/{frame[:-4]}", image, depth, max_depth_m=max_depth_m,
+                                         focal_px=focal.get(camera)))
     return candidates, missing, folder
 
 
@@ -116,7 +122,8 @@ def _val_selection(selection, max_depth_m):
         if not os.path.isfile(depth):
             missing.append(BadSample(image, f"no ground-truth counterpart: {depth} is missing"))
             continue
-        candidates.append(Sample(name[:-4], image, depth, max_depth_m=max_depth_m))
+        candidates.append(Sample(name[:-4], image, depth, max_depth_m=max_depth_m,
+                                 focal_px=_selection_fx(folder, name)))
     for depth in sorted(glob.glob(os.path.join(folder, "groundtruth_depth", "*.png"))):
         if depth not in expected_depths:
             missing.append(BadSample(depth, "no image counterpart in val_selection_cropped/image/"))
@@ -128,4 +135,11 @@ def _test(selection):
     require_folder(os.path.join(folder, "image"), "kitti",
                    f"depth_selection/test_depth_prediction_anonymous/image/ ({_LAYOUT})")
     images = sorted(glob.glob(os.path.join(folder, "image", "*.png")))
-    return [Sample(os.path.basename(p)[:-4], p, None) for p in images], [], folder
+    return [Sample(os.path.basename(p)[:-4], p, None, focal_px=_selection_fx(folder, os.path.basename(p)))
+            for p in images], [], folder
+
+
+def _selection_fx(folder: str, image_name: str) -> float | None:
+    """fx from a depth-selection image's `intrinsics/<name>.txt`, None where the file is absent."""
+    path = os.path.join(folder, "intrinsics", image_name[:-4] + ".txt")
+    return intrinsics_fx(path) if os.path.isfile(path) else None

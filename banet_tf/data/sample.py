@@ -50,9 +50,9 @@ DIODE_FX, DIODE_FY, DIODE_CX, DIODE_CY = 886.81, 927.06, 512.0, 384.0
 DIODE_RANGE_M = {"indoors": 50.0, "outdoor": 300.0}
 
 
-def kitti_camera(camera_index: int, z: float) -> render.Camera:
+def kitti_camera(camera_index: int, z: float, fx: float = KITTI_FX) -> render.Camera:
     x = 0.0 if camera_index == 2 else KITTI_BASELINE_M
-    return render.Camera(KITTI_SIZE[1], KITTI_SIZE[0], KITTI_FX, KITTI_FX, KITTI_CX, KITTI_CY, (x, 0.0, z))
+    return render.Camera(KITTI_SIZE[1], KITTI_SIZE[0], fx, fx, KITTI_CX, KITTI_CY, (x, 0.0, z))
 
 
 def lidar_ground_truth(depth: np.ndarray, rng: np.random.Generator, fy: float, cy: float, cx: float,
@@ -110,6 +110,7 @@ class _FrameJob:
     drive_seed: int
     cameras_with_gt: tuple[int, ...]  # () for the frames without ground truth
     selection: bool
+    fx: float = KITTI_FX
 
 
 def _drive_name(drive: int) -> str:
@@ -128,13 +129,13 @@ def _render_kitti_frame(job: _FrameJob) -> list[float]:
     selection = os.path.join(job.root, "depth_selection", "val_selection_cropped")
     densities = []
     for camera_index in (2, 3):
-        camera = kitti_camera(camera_index, job.frame * KITTI_FRAME_STEP_M)
+        camera = kitti_camera(camera_index, job.frame * KITTI_FRAME_STEP_M, job.fx)
         rgb, depth = render.render(scene, camera, rng)
         folder = f"image_{camera_index:02d}"
         _write_png(os.path.join(raw, folder, "data", f"{job.frame:010d}.png"), rgb[..., ::-1])
         if camera_index not in job.cameras_with_gt:
             continue
-        gt = lidar_ground_truth(depth, rng, KITTI_FX, KITTI_CY, KITTI_CX)
+        gt = lidar_ground_truth(depth, rng, job.fx, KITTI_CY, KITTI_CX)
         densities.append(float((gt > 0).mean()))
         _write_png(os.path.join(annotated, folder, f"{job.frame:010d}.png"), depth_png16(gt))
         if job.selection and camera_index == 2:
@@ -144,11 +145,11 @@ def _render_kitti_frame(job: _FrameJob) -> list[float]:
             _write_png(os.path.join(selection, "image", stem.format("image") + ".png"), rgb[crop][..., ::-1])
             _write_png(os.path.join(selection, "groundtruth_depth", stem.format("groundtruth_depth") + ".png"),
                        depth_png16(gt[crop]))
-            sparse = lidar_ground_truth(depth, rng, KITTI_FX, KITTI_CY, KITTI_CX, line_rows=1, keep=0.3)
+            sparse = lidar_ground_truth(depth, rng, job.fx, KITTI_CY, KITTI_CX, line_rows=1, keep=0.3)
             _write_png(os.path.join(selection, "velodyne_raw", stem.format("velodyne_raw") + ".png"),
                        depth_png16(sparse[crop]))
             _write_intrinsics(os.path.join(selection, "intrinsics", stem.format("image") + ".txt"),
-                              KITTI_FX, KITTI_CX - left, KITTI_CY - top)
+                              job.fx, KITTI_CX - left, KITTI_CY - top)
     return densities
 
 
@@ -161,24 +162,24 @@ def _write_kitti_timestamps(root: str, drive: int, total: int) -> None:
 
 
 def _render_kitti_test(args) -> None:
-    root, index, seed = args
+    root, index, seed, fx = args
     rng = np.random.default_rng(seed)
     scene = render.street_scene(rng, length_m=80)
-    rgb, _ = render.render(scene, kitti_camera(2, 0.0), rng)
+    rgb, _ = render.render(scene, kitti_camera(2, 0.0, fx), rng)
     top, left = _crop_box(KITTI_SIZE, KITTI_CROP)
     folder = os.path.join(root, "depth_selection", "test_depth_prediction_anonymous")
     _write_png(os.path.join(folder, "image", f"{index:010d}.png"),
                rgb[top : top + KITTI_CROP[0], left : left + KITTI_CROP[1]][..., ::-1])
-    _write_intrinsics(os.path.join(folder, "intrinsics", f"{index:010d}.txt"), KITTI_FX, KITTI_CX - left,
+    _write_intrinsics(os.path.join(folder, "intrinsics", f"{index:010d}.txt"), fx, KITTI_CX - left,
                       KITTI_CY - top)
 
 
-def _write_kitti_calibration(root: str) -> None:
+def _write_kitti_calibration(root: str, fx: float = KITTI_FX) -> None:
     folder = os.path.join(root, KITTI_DATE)
-    rows = (f"0.000000e+00 {KITTI_FX:.6e} {KITTI_CY:.6e} 2.163791e-01 "
+    rows = (f"0.000000e+00 {fx:.6e} {KITTI_CY:.6e} 2.163791e-01 "
             "0.000000e+00 0.000000e+00 1.000000e+00 2.745884e-03")
-    p2 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} 4.485728e+01 {rows}"
-    p3 = f"{KITTI_FX:.6e} 0.000000e+00 {KITTI_CX:.6e} {-KITTI_FX * KITTI_BASELINE_M + 44.857:.6e} {rows}"
+    p2 = f"{fx:.6e} 0.000000e+00 {KITTI_CX:.6e} 4.485728e+01 {rows}"
+    p3 = f"{fx:.6e} 0.000000e+00 {KITTI_CX:.6e} {-fx * KITTI_BASELINE_M + 44.857:.6e} {rows}"
     fileio.write_text(os.path.join(folder, "calib_cam_to_cam.txt"),
                       f"calib_time: 09-Jan-2012 13:57:47\nS_rect_02: {KITTI_SIZE[1]:.6e} {KITTI_SIZE[0]:.6e}\n"
                       f"P_rect_02: {p2}\nS_rect_03: {KITTI_SIZE[1]:.6e} {KITTI_SIZE[0]:.6e}\nP_rect_03: {p3}\n")
@@ -200,8 +201,12 @@ def _map(function, jobs, workers):
 
 
 def write_kitti_sample(out: str, count: int = 200, seed: int = 0, workers: int | None = None,
-                       frames_per_drive: int = 40) -> dict:
+                       frames_per_drive: int = 40, focal_px: float = KITTI_FX) -> dict:
     """Writes `count` annotated KITTI samples (train + val, both cameras) under `out`.
+
+    `focal_px` is the cameras' focal length (KITTI's by default): the same
+    seed renders the same scenes through another lens, and the calibration
+    and intrinsics files record it.
 
     About 80 % of the drives go to train and the rest to val; the val drives'
     camera-02 frames also form `depth_selection/val_selection_cropped`, and
@@ -212,6 +217,8 @@ def write_kitti_sample(out: str, count: int = 200, seed: int = 0, workers: int |
     """
     if count < 2:
         raise ValueError(f"count must be >= 2 (one train and one val sample). Received: count={count}")
+    if not focal_px > 0:
+        raise ValueError(f"focal_px must be > 0. Received: focal_px={focal_px}")
     workers = workers or min(2, os.cpu_count() or 1)
     frames = math.ceil(count / 2)
     drives = max(2, math.ceil(frames / frames_per_drive))
@@ -229,12 +236,12 @@ def write_kitti_sample(out: str, count: int = 200, seed: int = 0, workers: int |
                 cameras = (2,)  # an odd count: the last annotated frame has the left camera only
             else:
                 cameras = (2, 3)
-            jobs.append(_FrameJob(out, split, drive, n, frame, seed * 1000 + d, cameras, split == "val"))
+            jobs.append(_FrameJob(out, split, drive, n, frame, seed * 1000 + d, cameras, split == "val", focal_px))
         _write_kitti_timestamps(out, drive, total)
     tests = max(1, count // 20)
     results = _map(_render_kitti_frame, jobs, workers)
-    _map(_render_kitti_test, [(out, i, seed * 1000 + 500 + i) for i in range(tests)], workers)
-    _write_kitti_calibration(out)
+    _map(_render_kitti_test, [(out, i, seed * 1000 + 500 + i, focal_px) for i in range(tests)], workers)
+    _write_kitti_calibration(out, focal_px)
     written = [(job, len(r)) for job, r in zip(jobs, results, strict=True)]
     return {
         "train": sum(n for job, n in written if job.split == "train"),
@@ -320,11 +327,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0,
                         help="random seed; the same seed writes the same files (default 0)")
     parser.add_argument("--workers", type=int, default=None, help="render processes (default: min(2, CPUs))")
+    parser.add_argument("--focal-px", type=float, default=KITTI_FX,
+                        help=f"kitti only: the cameras' focal length in pixels (default KITTI's, {KITTI_FX}); the "
+                             "same seed renders the same scenes through another lens")
     args = parser.parse_args(argv)
     start = time.perf_counter()
     try:
         if args.format == "kitti":
-            counts = write_kitti_sample(args.out, args.count or 200, args.seed, args.workers)
+            counts = write_kitti_sample(args.out, args.count or 200, args.seed, args.workers, focal_px=args.focal_px)
         elif args.format == "diode":
             counts = write_diode_sample(args.out, args.count or 40, args.seed, args.workers)
         else:

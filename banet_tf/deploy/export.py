@@ -162,12 +162,52 @@ def inspect_tflite(content: bytes) -> dict:
     dynamic = [t["name"] for t in interpreter.get_tensor_details()
                if -1 in tuple(t.get("shape_signature", t["shape"]))]
     inputs, outputs = interpreter.get_input_details(), interpreter.get_output_details()
+
+    def tensor(details):
+        scale, zero_point = details["quantization"]
+        return {"shape": [int(d) for d in details["shape"]], "dtype": np.dtype(details["dtype"]).name,
+                "scale": float(scale), "zero_point": int(zero_point)}
+
     return {
         "ops": dict(sorted(ops.items())),
         "flex_ops": sorted(name for name in ops if name.startswith("Flex")),
         "dynamic_tensors": dynamic,
-        "input": {"shape": [int(d) for d in inputs[0]["shape"]], "dtype": np.dtype(inputs[0]["dtype"]).name},
-        "output": {"shape": [int(d) for d in outputs[0]["shape"]], "dtype": np.dtype(outputs[0]["dtype"]).name},
+        "input": tensor(inputs[0]),
+        "output": tensor(outputs[0]),
+    }
+
+
+def model_description(model, fmt: str, content: bytes, training: dict, float_groups=()) -> dict:
+    """What a `.tflite` says of itself (`banet_tf.runtime.metadata`): model, input, output, training, float layers.
+
+    Args:
+        model: The `BanetDepthEstimator` it was converted from.
+        fmt: Its format (`FORMATS`, or `"qat_int8"`).
+        content: The `.tflite` itself (its input's dtype, scale and zero point are read from it).
+        training: `{"dataset", "split", "focal_px", ...}` of the data the model was trained on.
+        float_groups: For int8: the layer groups the float-layer selection kept float.
+    """
+    import banet_tf
+    from banet_tf.models.estimator import INT8_FLOAT_LAYERS
+
+    info = inspect_tflite(content)
+    if fmt in ("int8", "qat_int8"):
+        float_layers = {"always": list(INT8_FLOAT_LAYERS), "selected": list(float_groups)}
+    elif fmt == "dynamic":
+        float_layers = {"activations": "all (int8 weights, float activations)"}
+    else:
+        float_layers = {"all": fmt}
+    return {
+        "version": banet_tf.__version__,
+        "format": fmt,
+        "variant": model.variant,
+        "backbone": model.backbone_name,
+        "input": {"size": list(input_size_of(model)), "layout": "NHWC", "channels": "RGB", "range": [0, 255],
+                  "dtype": info["input"]["dtype"], "scale": info["input"]["scale"],
+                  "zero_point": info["input"]["zero_point"]},
+        "output": {"units": "m", "max_depth": float(model.max_depth_m), "dtype": info["output"]["dtype"]},
+        "training": dict(training),
+        "float_layers": float_layers,
     }
 
 

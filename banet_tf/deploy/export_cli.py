@@ -203,6 +203,21 @@ def _file_info(content: bytes) -> dict:
     return {**inspect_tflite(content), "gpu_delegate": gpu_compatibility(content), "size_bytes": len(content)}
 
 
+def training_description(data, train_split: str, model_path: str) -> dict:
+    """The training data a model's files name: dataset, split and the camera (`banet_tf.data.camera`).
+
+    The camera is the one training recorded beside the model (`camera.json`);
+    for a model without it, that of the training split's samples.
+    """
+    from banet_tf.data.camera import read_camera, training_camera
+    from banet_tf.data.registry import index_dataset
+
+    camera = read_camera(os.path.dirname(os.path.abspath(model_path)))
+    if camera is None:
+        camera = training_camera(index_dataset(data, train_split).samples, data.downsample)
+    return {"dataset": data.dataset, "split": train_split, **camera}
+
+
 def export_all(args, model, model_path, data, train_split, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
@@ -215,10 +230,12 @@ def export_all(args, model, model_path, data, train_split, loss, out):
         ExportError: a format that cannot be exported for a device, or QAT failed.
     """
     from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of
+    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
     from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.deploy.int8 import selected
+    from banet_tf.runtime import metadata
 
+    training = training_description(data, train_split, model_path)
     forms = choose_forms(model, args.threads)
     print(f"  head forms, {describe(forms)}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
@@ -237,6 +254,8 @@ def export_all(args, model, model_path, data, train_split, loss, out):
             float_content = content
         if fmt == "int8":
             print_selection(int8_report)
+        float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
+        content = metadata.embed(content, model_description(model, fmt, content, training, float_groups))
         files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
         fileio.write_bytes(files[fmt], content)
         info = report["files"][fmt] = _file_info(content)
@@ -251,7 +270,10 @@ def export_all(args, model, model_path, data, train_split, loss, out):
         if code:
             raise ExportError(f"QAT failed (exit {code}); see its output above")
         with open(path, "rb") as f:
-            report["files"]["qat_int8"] = _file_info(f.read())
+            content = f.read()
+        content = metadata.embed(content, model_description(model, "qat_int8", content, training, kept), path)
+        fileio.write_bytes(path, content)
+        report["files"]["qat_int8"] = _file_info(content)
         files["qat_int8"] = path
     all_int8 = None
     if int8_report:

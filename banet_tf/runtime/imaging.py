@@ -64,6 +64,39 @@ def restore_to_image(depth: np.ndarray, placement: Placement) -> np.ndarray:
     return cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
+def camera_matrix_fx(path: str) -> float:
+    """fx of a 3x3 camera matrix written row by row in a text file (KITTI's `intrinsics/*.txt`).
+
+    Raises:
+        ValueError: naming the file, when it is not nine numbers with fx > 0 (OSError when it cannot be read).
+    """
+    with open(path) as f:
+        values = f.read().split()
+    try:
+        numbers = [float(v) for v in values]
+    except ValueError:
+        numbers = []
+    if len(numbers) != 9 or not numbers[0] > 0:
+        raise ValueError(f"{path} is not a 3x3 camera matrix with fx > 0, row by row (got {values[:9]})")
+    return numbers[0]
+
+
+def focal_scale(focal_px: float, placement: Placement, training_focal_px: float) -> float:
+    """The factor that turns the network's depth of an image taken at `focal_px` into metres.
+
+    The network reads depth from apparent size as if its input had the
+    training camera's focal length `training_focal_px` (in input pixels,
+    `banet_tf.data.camera`). Fitted to the input, an image of focal length
+    `focal_px` has `focal_px * valid_w / w` there, and an object at depth Z
+    looks as one at `Z * training_focal_px / (that)` would: its true depth is
+    the prediction times `focal_px * valid_w / (w * training_focal_px)`.
+    """
+    for name, value in (("focal_px", focal_px), ("training_focal_px", training_focal_px)):
+        if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be a focal length in pixels > 0. Received: {name}={value!r}")
+    return float(focal_px) * placement.valid_size[1] / (placement.image_size[1] * float(training_focal_px))
+
+
 def depth_to_png16(depth_m: np.ndarray) -> np.ndarray:
     """Depth in metres to KITTI's uint16 encoding (x256, 0 = no depth)."""
     depth_m = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0, posinf=0.0, neginf=0.0)

@@ -1,6 +1,6 @@
 """`deploy/infer_tflite.py`: depth from images, folders or videos with a `.tflite` model, on the device.
 
-    python deploy/infer_tflite.py MODEL.tflite INPUT... --out DIR [--threads N] [--benchmark N]
+    python deploy/infer_tflite.py MODEL.tflite INPUT... --out DIR [--threads N] [--benchmark N] [--focal-px F]
 
 Runs under `ai_edge_litert` with numpy and OpenCV alone; TensorFlow is never
 imported. Each image is fitted to the model's input (aspect kept, zero
@@ -9,6 +9,12 @@ image `<stem>` it writes `<stem>_depth.png` (uint16, metres x 256: KITTI's
 convention), `<stem>_depth.npy` (float32 metres) and `<stem>_depth_color.png`
 (colour map with a legend in metres). A video `<stem>.mp4` gives
 `<stem>_depth.mp4`, the colour-mapped depth frame by frame.
+
+The model's metadata (`banet_tf.runtime.metadata`) says what it is and the
+focal length of its training camera. Depth from one image is metric for
+that camera; `--focal-px` (or `--intrinsics`) names the inputs' own, and the
+depth is rescaled to it (`imaging.focal_scale`). Without either, the
+training camera is assumed, and the run says so.
 """
 
 from __future__ import annotations
@@ -18,7 +24,9 @@ import os
 import sys
 import time
 
-from banet_tf.errors import InputError, run
+import numpy as np
+
+from banet_tf.errors import InputError, ModelFileError, run
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -55,15 +63,27 @@ def _unique_stems(inputs: list[tuple[str, str]]) -> list[str]:
     return stems
 
 
-def predict_image(model, image):
-    """Depth in metres at the image's own size."""
-    from banet_tf.runtime.imaging import fit_to_input, restore_to_image
+def predict_image(model, image, focal_px: float | None = None):
+    """Depth in metres at the image's own size.
+
+    `focal_px`: the image's focal length in pixels. The depth is rescaled
+    from the training camera's to it (`imaging.focal_scale`); None keeps the
+    network's own output, which is metric for the training camera.
+    """
+    from banet_tf.runtime.imaging import fit_to_input, focal_scale, restore_to_image
 
     network_input, placement = fit_to_input(image, model.input_size)
-    return restore_to_image(model.predict(network_input), placement)
+    depth = restore_to_image(model.predict(network_input), placement)
+    if focal_px is None:
+        return depth
+    if model.training_focal_px is None:
+        raise ModelFileError(f"{model.path} does not record the focal length of its training camera, so its depth "
+                             "cannot be rescaled for another camera: leave out --focal-px/--intrinsics")
+    return depth * np.float32(focal_scale(focal_px, placement, model.training_focal_px))
 
 
-def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=print) -> int:
+def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=print,
+              focal_px: float | None = None) -> int:
     """Writes the colour-mapped depth of every frame of `path` to `out_path`; returns the frame count."""
     import cv2
 
@@ -82,7 +102,7 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
                 ok, frame = capture.read()
                 if not ok:
                     break
-                depth = predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+                depth = predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB), focal_px)
                 if max_depth_m is None:
                     max_depth_m = colour_scale(depth)  # the first frame's, fixed for the video: no flicker
                 colored = colorize_depth(depth, max_depth_m)
@@ -120,6 +140,14 @@ def parse_args(argv=None):
                         help="also time N invocations and print the median and p90 latency")
     parser.add_argument("--max-depth", type=float, default=None,
                         help="top of the colour scale in metres (default: each image's 99th percentile)")
+    camera = parser.add_mutually_exclusive_group()
+    camera.add_argument("--focal-px", type=float, default=None, metavar="F",
+                        help="focal length fx of the inputs' camera, in pixels of the images as given: the depth is "
+                             "rescaled from the training camera's (recorded in the model) to it, the fitting to the "
+                             "model's input included (default: the training camera is assumed)")
+    camera.add_argument("--intrinsics", metavar="FILE",
+                        help="like --focal-px, fx read from a 3x3 camera matrix written row by row (KITTI's "
+                             "intrinsics/*.txt)")
     args = parser.parse_args(argv)
     if not args.inputs and not args.benchmark:
         parser.error("give at least one input (or --benchmark N to time the model alone)")
@@ -127,30 +155,61 @@ def parse_args(argv=None):
         parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.benchmark < 0:
         parser.error(f"--benchmark must be >= 0, got {args.benchmark}")
+    if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
+        parser.error(f"--focal-px must be a focal length in pixels > 0, got {args.focal_px}")
     return args
+
+
+def camera_message(model, focal_px: float | None) -> str:
+    """What the run says of the camera: the rescaling, or that the training camera is assumed."""
+    trained = model.training_focal_px
+    if focal_px is None:
+        at = f" (focal {trained:.1f} px at the model's input)" if trained else ""
+        return (f"camera: the training camera is assumed{at}; for another camera give --focal-px, or the depth "
+                "is scaled by the ratio of the two focal lengths")
+    return f"camera: fx {focal_px:.1f} px; depth rescaled from the training camera's {trained:.1f} px at the input"
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
     from banet_tf.runtime.litert import DepthModel
+    from banet_tf.runtime.metadata import summary
 
     inputs = collect_inputs(args.inputs)
     model = DepthModel(args.model, threads=args.threads)
+    focal_px = args.focal_px
+    if args.intrinsics:
+        from banet_tf.runtime.imaging import camera_matrix_fx
+
+        if not os.path.isfile(args.intrinsics):
+            raise InputError(f"--intrinsics: file not found: {args.intrinsics}")
+        try:
+            focal_px = camera_matrix_fx(args.intrinsics)
+        except ValueError as error:
+            raise InputError(f"--intrinsics: {error}") from error
+    if focal_px is not None and model.training_focal_px is None:
+        raise ModelFileError(f"{args.model} does not record the focal length of its training camera, so its depth "
+                             "cannot be rescaled for another camera: leave out --focal-px/--intrinsics")
     h, w = model.input_size
+    if model.description is None:
+        print(f"warning: {args.model}: {summary(None)}", file=sys.stderr)
+    else:
+        print(f"model: {summary(model.description)}")
     print(f"{args.model}: {h}x{w} {model.input_dtype.name} input, {args.threads} thread(s), "
           f"{len(inputs)} input(s)")
+    print(camera_message(model, focal_px))
     try:
         for (kind, path), stem in zip(inputs, _unique_stems(inputs), strict=True):
             start = time.perf_counter()
             if kind == "image":
-                depth = predict_image(model, read_rgb(path))
+                depth = predict_image(model, read_rgb(path), focal_px)
                 paths = write_depth_outputs(args.out, stem, depth, args.max_depth)
                 print(f"{path}: {1000 * (time.perf_counter() - start):.0f} ms, depth {depth.min():.2f}-"
                       f"{depth.max():.2f} m -> {paths['color']}")
             else:
                 out_path = os.path.join(args.out, f"{stem}_depth.mp4")
-                frames = run_video(model, path, out_path, args.max_depth)
+                frames = run_video(model, path, out_path, args.max_depth, focal_px=focal_px)
                 seconds = time.perf_counter() - start
                 print(f"{path}: {frames} frames, {frames / seconds:.1f} frames/s -> {out_path}")
     except (ValueError, OSError) as error:

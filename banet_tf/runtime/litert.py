@@ -14,6 +14,7 @@ import numpy as np
 
 from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
 from banet_tf.quiet import native_output
+from banet_tf.runtime import metadata
 
 
 def op_details(interpreter) -> list[dict]:
@@ -55,6 +56,10 @@ class DepthModel:
         path: The `.tflite` file.
         threads: CPU threads of the interpreter (XNNPACK).
 
+    Attributes:
+        description: The model's `banet_tf` metadata (`banet_tf.runtime.metadata`),
+            or None for a model converted elsewhere.
+
     Raises:
         ModelFileError: naming the file, when it is missing, corrupt, or its
             input is not one RGB image tensor of static size.
@@ -72,6 +77,8 @@ class DepthModel:
         except (ValueError, RuntimeError) as error:
             raise ModelFileError(f"{path} is not a loadable .tflite model: {error}") from error
         self.path, self.threads = path, threads
+        with open(path, "rb") as f:
+            self.description = metadata.read(f.read(), path)
         inputs, outputs = self.interpreter.get_input_details(), self.interpreter.get_output_details()
         if len(inputs) != 1 or len(outputs) != 1:
             raise ModelFileError(
@@ -91,6 +98,12 @@ class DepthModel:
         self.input_dtype = dtype
         self.input_scale, self.input_zero_point = self._input["quantization"]
         self.output_scale, self.output_zero_point = self._output["quantization"]
+
+    @property
+    def training_focal_px(self) -> float | None:
+        """The training camera's focal length in input pixels, from the metadata (None if not recorded)."""
+        focal = ((self.description or {}).get("training") or {}).get("focal_px")
+        return float(focal) if isinstance(focal, int | float) and not isinstance(focal, bool) and focal > 0 else None
 
     def _quantized_input(self, image: np.ndarray) -> np.ndarray:
         if self.input_dtype == np.float32:

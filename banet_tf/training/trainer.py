@@ -37,6 +37,7 @@ import tensorflow as tf
 
 from banet_tf import fileio
 from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+from banet_tf.data.camera import CAMERA_FILE, describe_camera, training_camera
 from banet_tf.data.pipeline import build_dataset
 from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
@@ -128,6 +129,10 @@ class Trainer:
                 path = os.path.join(self.run_dir, f"bad_samples_{index.split.replace('/', '_')}.jsonl")
                 index.write_bad_list(path)
                 self.log(f"  listed the {len(index.bad)} skipped sample(s) in {path}")
+        camera = training_camera(train_index.samples, self.data.downsample)
+        if self.chief:
+            fileio.write_json(os.path.join(self.run_dir, CAMERA_FILE), camera)
+        self.log(describe_camera(camera))
         return train_index, val_index.head(self.train_config.max_val_samples)
 
     def _build(self):

@@ -1,0 +1,125 @@
+"""The description a `.tflite` carries (banet_tf.runtime.metadata) and `python -m banet_tf.runtime.describe`."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture(scope="module")
+def tiny_tflite():
+    """A small float32 image model `.tflite` (a 3x3 convolution to one map) without metadata."""
+    import tensorflow as tf
+
+    kernel = tf.constant(np.random.default_rng(0).normal(size=(3, 3, 3, 1)).astype("float32"))
+
+    @tf.function(input_signature=[tf.TensorSpec((1, 8, 8, 3), tf.float32)])
+    def f(x):
+        return tf.nn.relu(tf.nn.conv2d(x, kernel, 1, "SAME"))
+
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([f.get_concrete_function()], f)
+    return converter.convert()
+
+
+def _outputs(content: bytes, x: np.ndarray) -> np.ndarray:
+    from banet_tf.runtime.litert import interpreter_of
+
+    interpreter = interpreter_of(model_content=content)
+    interpreter.allocate_tensors()
+    interpreter.set_tensor(interpreter.get_input_details()[0]["index"], x)
+    interpreter.invoke()
+    return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])
+
+
+def test_metadata_round_trip_keeps_the_graph(tiny_tflite):
+    from banet_tf.runtime import metadata
+
+    assert metadata.read(tiny_tflite) is None
+    description = {"variant": "full", "backbone": "mobilenet_v2", "input": {"size": [8, 8]},
+                   "training": {"focal_px": 360.77}}
+    content = metadata.embed(tiny_tflite, description)
+    assert metadata.read(content) == description
+    x = np.random.default_rng(1).uniform(0, 1, (1, 8, 8, 3)).astype("float32")
+    np.testing.assert_array_equal(_outputs(content, x), _outputs(tiny_tflite, x))
+    # The converter's own metadata (min_runtime_version) is kept; a second embed replaces ours.
+    from ai_edge_litert import schema_py_generated as schema
+
+    def names(c):
+        model = schema.Model.GetRootAs(c, 0)
+        return sorted(model.Metadata(i).Name().decode() for i in range(model.MetadataLength()))
+
+    again = metadata.embed(content, {"variant": "vanilla"})
+    assert metadata.read(again) == {"variant": "vanilla"}
+    assert names(again) == sorted({*names(tiny_tflite), metadata.METADATA_NAME})
+
+
+def test_metadata_refuses_what_is_not_a_model_or_not_its_json(tiny_tflite, tmp_path):
+    from banet_tf.errors import ModelFileError
+    from banet_tf.runtime import metadata
+
+    with pytest.raises(ModelFileError, match="notes.txt is not a .tflite"):
+        metadata.read(b"not a flatbuffer at all", "notes.txt")
+    content = metadata.embed(tiny_tflite, {"variant": "full"})
+    spoiled = content.replace(b'{"variant": "full"}', b'{"variant": "full"!')  # the same length: offsets hold
+    assert spoiled != content
+    with pytest.raises(ModelFileError, match="m.tflite: its banet_tf metadata is not JSON"):
+        metadata.read(spoiled, "m.tflite")
+    listed = content.replace(b'{"variant": "full"}', b'["variant", "full"]')
+    with pytest.raises(ModelFileError, match="not a JSON object"):
+        metadata.read(listed, "m.tflite")
+    with pytest.raises(ModelFileError, match="cut.tflite: not a readable .tflite flatbuffer"):
+        metadata.read(content[:64], "cut.tflite")
+
+
+def test_describe_prints_metadata_tensors_and_ops(tiny_tflite, tmp_path):
+    from banet_tf.runtime import metadata
+
+    bare = tmp_path / "bare.tflite"
+    bare.write_bytes(tiny_tflite)
+    described = tmp_path / "described.tflite"
+    described.write_bytes(metadata.embed(tiny_tflite, {"variant": "forward", "backbone": "mobilenet_v2",
+                                                        "format": "float32", "input": {"size": [8, 8]},
+                                                        "output": {"units": "m", "max_depth": 80.0}}))
+    command = [sys.executable, "-m", "banet_tf.runtime.describe"]
+    text = subprocess.run([*command, str(described)], capture_output=True, text=True, check=True)
+    # It runs on a device: TensorFlow is never imported.
+    driver = ("import sys\nfrom banet_tf.runtime.describe import main\nmain(sys.argv[1:])\n"
+              "print('TENSORFLOW', any(m.split('.')[0] == 'tensorflow' for m in sys.modules))")
+    no_tf = subprocess.run([sys.executable, "-c", driver, str(described)], capture_output=True, text=True,
+                           check=True, cwd=ROOT)
+    assert "TENSORFLOW False" in no_tf.stdout
+    assert "BANet-forward (mobilenet_v2), float32, 8x8 input, depth in m up to 80.0" in text.stdout
+    assert "input serving_default_x:0: 1x8x8x3 float32" in text.stdout or "1x8x8x3 float32" in text.stdout
+    assert "CONV_2D 1" in text.stdout
+    assert "warning" not in text.stderr
+    as_json = subprocess.run([*command, "--json", str(bare)], capture_output=True, text=True, check=True)
+    info = json.loads(as_json.stdout)
+    assert info["metadata"] is None and info["ops"] == {"CONV_2D": 1}
+    assert info["input"][0]["shape"] == [1, 8, 8, 3] and info["output"][0]["shape"] == [1, 8, 8, 1]
+    assert "bare.tflite has no banet_tf metadata" in as_json.stderr
+    missing = subprocess.run([*command, str(tmp_path / "none.tflite")], capture_output=True, text=True)
+    assert missing.returncode == 2 and "none.tflite" in missing.stderr
+
+
+def test_a_model_without_metadata_runs_with_a_warning_and_cannot_be_rescaled(tiny_tflite, tmp_path):
+    import cv2
+
+    model = tmp_path / "elsewhere.tflite"
+    model.write_bytes(tiny_tflite)
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.full((16, 16, 3), 100, np.uint8))
+    command = [sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--out", str(tmp_path / "out")]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert "elsewhere.tflite: no banet_tf metadata" in result.stderr
+    assert (tmp_path / "out" / "frame_depth.npy").is_file()
+    result = subprocess.run([*command, "--focal-px", "500"], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 2
+    assert "elsewhere.tflite does not record the focal length of its training camera" in result.stderr
