@@ -281,11 +281,11 @@ def test_infer_on_the_real_photo_without_tensorflow(exported, tmp_path):
     from banet_tf.runtime.metadata import read_file
 
     result, code, tf_imported = _infer(folder / "banet_int8.tflite", photo, "--out", tmp_path / "focal",
-                                       "--focal-px", "1000")
+                                       "--focal-px", "2000")
     assert code == 0 and tf_imported == "False", result.stdout + result.stderr
-    assert "camera: fx 1000.0 px; depth rescaled" in result.stdout
+    assert "camera: fx 2000.0 px; depth rescaled" in result.stdout
     trained = read_file(str(folder / "banet_int8.tflite"))["training"]["focal_px"]
-    factor = focal_scale(1000.0, fit_to_input(rgb, (96, 320))[1], trained)
+    factor = focal_scale(2000.0, fit_to_input(rgb, (96, 320))[1], trained)
     assert abs(factor - 1) > 0.1
     np.testing.assert_allclose(np.load(tmp_path / "focal" / "motorcycle_depth.npy"), depth * factor, rtol=1e-5)
 

@@ -29,13 +29,12 @@ import os
 import shutil
 import tempfile
 
-import numpy as np
 import tensorflow as tf
 
 from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
 from banet_tf.errors import BanetError, MissingFileError
 from banet_tf.quiet import native_output
-from banet_tf.runtime.litert import interpreter_of, op_details
+from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
 FORMATS = ("float32", "float16", "dynamic", "int8")
 
@@ -156,24 +155,15 @@ def check_deployable(content: bytes, fmt: str) -> bytes:
 def inspect_tflite(content: bytes) -> dict:
     """Ops by count, Flex ops, tensors with a dynamic dimension, and the input/output types."""
     interpreter = interpreter_of(model_content=content)
-    ops: dict[str, int] = {}
-    for op in op_details(interpreter):
-        ops[op["op_name"]] = ops.get(op["op_name"], 0) + 1
+    ops = op_counts(interpreter)
     dynamic = [t["name"] for t in interpreter.get_tensor_details()
                if -1 in tuple(t.get("shape_signature", t["shape"]))]
-    inputs, outputs = interpreter.get_input_details(), interpreter.get_output_details()
-
-    def tensor(details):
-        scale, zero_point = details["quantization"]
-        return {"shape": [int(d) for d in details["shape"]], "dtype": np.dtype(details["dtype"]).name,
-                "scale": float(scale), "zero_point": int(zero_point)}
-
     return {
         "ops": dict(sorted(ops.items())),
         "flex_ops": sorted(name for name in ops if name.startswith("Flex")),
         "dynamic_tensors": dynamic,
-        "input": tensor(inputs[0]),
-        "output": tensor(outputs[0]),
+        "input": tensor_summary(interpreter.get_input_details()[0]),
+        "output": tensor_summary(interpreter.get_output_details()[0]),
     }
 
 

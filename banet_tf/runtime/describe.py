@@ -22,10 +22,8 @@ def describe(path: str) -> dict:
     Raises:
         ModelFileError: naming the file, when it is missing or not a loadable `.tflite`.
     """
-    import numpy as np
-
     from banet_tf.runtime import metadata
-    from banet_tf.runtime.litert import interpreter_of, op_details
+    from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
     if not os.path.isfile(path):
         raise ModelFileError(f"model file not found: {path}")
@@ -36,18 +34,10 @@ def describe(path: str) -> dict:
         interpreter = interpreter_of(model_content=content)
     except (ValueError, RuntimeError) as error:
         raise ModelFileError(f"{path} is not a loadable .tflite model: {error}") from error
-    ops: dict[str, int] = {}
-    for op in op_details(interpreter):
-        ops[op["op_name"]] = ops.get(op["op_name"], 0) + 1
-
-    def tensor(details):
-        scale, zero_point = details["quantization"]
-        return {"name": details["name"], "shape": [int(d) for d in details["shape"]],
-                "dtype": np.dtype(details["dtype"]).name, "scale": float(scale), "zero_point": int(zero_point)}
-
+    ops = op_counts(interpreter)
     return {"path": path, "size_bytes": len(content), "metadata": description,
-            "input": [tensor(d) for d in interpreter.get_input_details()],
-            "output": [tensor(d) for d in interpreter.get_output_details()],
+            "input": [{"name": d["name"], **tensor_summary(d)} for d in interpreter.get_input_details()],
+            "output": [{"name": d["name"], **tensor_summary(d)} for d in interpreter.get_output_details()],
             "ops": dict(sorted(ops.items(), key=lambda item: (-item[1], item[0])))}
 
 

@@ -26,6 +26,21 @@ def op_details(interpreter) -> list[dict]:
     return interpreter._get_ops_details()
 
 
+def op_counts(interpreter) -> dict[str, int]:
+    """How many nodes of each operator the graph has, by name."""
+    counts: dict[str, int] = {}
+    for op in op_details(interpreter):
+        counts[op["op_name"]] = counts.get(op["op_name"], 0) + 1
+    return counts
+
+
+def tensor_summary(details: dict) -> dict:
+    """`{"shape", "dtype", "scale", "zero_point"}` of an interpreter's input or output details."""
+    scale, zero_point = details["quantization"]
+    return {"shape": [int(d) for d in details["shape"]], "dtype": np.dtype(details["dtype"]).name,
+            "scale": float(scale), "zero_point": int(zero_point)}
+
+
 def interpreter_of(threads: int | None = None, **model) -> object:
     """A LiteRT interpreter of `model_path=` or `model_content=`, its XNNPACK start-up notice kept quiet."""
     from ai_edge_litert.interpreter import Interpreter
