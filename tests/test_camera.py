@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -61,6 +63,35 @@ def test_csv_fx_column_and_its_bad_values(tmp_path):
     assert training_camera(index_csv(str(tmp_path / "none.csv"), progress=False).samples, 2)["focal_px"] is None
 
 
+def test_the_run_camera_file_and_its_log_line(tmp_path):
+    """`camera.json` as training writes it, read back; a corrupt or foreign one is an error naming it."""
+    import json
+
+    from banet_tf.data.camera import CAMERA_FILE, describe_camera, read_camera, training_camera
+    from banet_tf.data.index import DatasetError, Sample
+
+    samples = [Sample(f"s{i}", "a.png", "a_depth.png", focal_px=fx) for i, fx in enumerate((720.0, 721.0, 722.0))]
+    camera = training_camera(samples, 2)
+    assert camera["focal_px"] == pytest.approx(360.5) and camera["image_focal_px"] == pytest.approx(721.0)
+    assert camera["fx_range"] == [720.0, 722.0] and camera["samples_with_fx"] == 3 and camera["mixed"] is False
+    assert describe_camera(camera) == ("  camera: fx 721.0 px in the images, 360.5 px in the network's input "
+                                       "(half-sampled by 2)")
+    mixed = training_camera([*samples, Sample("s3", "b.png", "b_depth.png", focal_px=1500.0)], 4)
+    assert mixed["mixed"] is True and "(several cameras: their median)" in describe_camera(mixed)
+    unknown = training_camera([Sample("s", "a.png", "a_depth.png")], 2)
+    assert unknown["focal_px"] is None and "cannot be rescaled for another camera" in describe_camera(unknown)
+
+    assert read_camera(str(tmp_path)) is None
+    (tmp_path / CAMERA_FILE).write_text(json.dumps(camera))
+    assert read_camera(str(tmp_path)) == camera
+    (tmp_path / CAMERA_FILE).write_text('{"focal_px": 360.5')
+    with pytest.raises(DatasetError, match=rf"{CAMERA_FILE} is not JSON"):
+        read_camera(str(tmp_path))
+    (tmp_path / CAMERA_FILE).write_text('{"fx": 360.5}')
+    with pytest.raises(DatasetError, match=rf"{CAMERA_FILE} does not describe a camera \(no focal_px\)"):
+        read_camera(str(tmp_path))
+
+
 def test_diode_samples_have_the_published_focal_length(diode_root):
     from banet_tf.data.camera import DIODE_FX
     from banet_tf.data.diode import index_diode
@@ -91,3 +122,79 @@ def test_focal_scale_of_a_synthetic_pinhole_scene():
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="focal length in pixels > 0"):
             focal_scale(bad, placement, 360.0)
+
+
+@pytest.mark.slow
+def test_a_model_trained_on_one_camera_is_metric_on_another_with_its_focal_length(tmp_path):
+    """The same street scenes rendered through two lenses, fx 721 px and 1.5 times that: train on the first,
+    export, then infer on both with `deploy/infer_tflite.py`, with and without `--focal-px`.
+
+    Scored on each camera's `val_selection_cropped` (352x1216, KITTI's benchmark crop, the geometry the
+    network trained on), with each camera's own exact depth. A model that predicts the same depth
+    everywhere would pass the first camera and fail the second: the test needs a model that learned
+    depth from the image's geometry, and 120 steps of BANet-Vanilla give one (AbsRel about 27 %).
+    """
+    import subprocess
+    import sys
+
+    from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+    from banet_tf.data.index import read_depth
+    from banet_tf.data.kitti import index_kitti
+    from banet_tf.data.sample import KITTI_FX, write_kitti_sample
+    from banet_tf.metrics import average_metrics, compute_depth_metrics
+    from banet_tf.runtime.imaging import fit_to_input, focal_scale
+    from banet_tf.training.trainer import Trainer
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    ratio = 1.5
+    cameras = {"train": tmp_path / "camera_a", "other": tmp_path / "camera_b"}
+    write_kitti_sample(str(cameras["train"]), count=40, seed=7)
+    write_kitti_sample(str(cameras["other"]), count=40, seed=7, focal_px=ratio * KITTI_FX)
+
+    data = DataConfig(dataset="kitti", data_root=str(cameras["train"]), input_size=(96, 320), downsample=4,
+                      deterministic=True)
+    model = ModelConfig(variant="vanilla", backbone="mobilenet_v2", input_size=(96, 320))
+    train = TrainConfig(out_dir=str(tmp_path / "runs"), name="run", epochs=3, steps_per_epoch=40, batch_size=4,
+                        learning_rate=2e-3, loss="l1", val_split="val", batchnorm_momentum=0.9,
+                        plateau_patience=50)
+    Trainer(data, model, train, log=lambda *a: None).run()
+    run = tmp_path / "runs" / "run"
+    export = subprocess.run([sys.executable, "deploy/export_tflite.py", "--run", str(run), "--formats", "float32",
+                             "--no-parity"], capture_output=True, text=True, cwd=root, timeout=600)
+    assert export.returncode == 0, export.stderr[-3000:]
+    tflite = run / "export" / "banet_float32.tflite"
+
+    def scored(camera: str, *flags) -> dict:
+        index = index_kitti(str(cameras[camera]), "val_selection", validation="headers", progress=False)
+        out = tmp_path / "infer" / camera / (flags[-1] if flags else "plain")
+        images = os.path.dirname(index.samples[0].image)
+        result = subprocess.run([sys.executable, "deploy/infer_tflite.py", str(tflite), images, "--out", str(out),
+                                 *flags], capture_output=True, text=True, cwd=root, timeout=300)
+        assert result.returncode == 0, result.stderr[-3000:]
+        per_image, scales = [], []
+        for sample in index.samples:
+            stem = os.path.splitext(os.path.basename(sample.image))[0]
+            depth, truth = np.load(out / f"{stem}_depth.npy"), read_depth(sample)
+            per_image.append(compute_depth_metrics(depth, truth))
+            scales.append(np.median(truth[truth > 0] / depth[truth > 0]))
+        return {**average_metrics(per_image), "scale": float(np.median(scales)), "stdout": result.stdout,
+                "fx": {s.focal_px for s in index.samples}}
+
+    home = scored("train", "--focal-px", str(KITTI_FX))
+    other = scored("other", "--focal-px", str(ratio * KITTI_FX))
+    unscaled = scored("other")
+    assert sorted(other["fx"]) == [pytest.approx(ratio * KITTI_FX)]  # the second camera's intrinsics files say so
+    assert "depth rescaled from the training camera's 180.4 px" in other["stdout"]
+    assert "the training camera is assumed" in unscaled["stdout"]
+    summary = {name: (round(r["absrel"], 1), round(r["scale"], 3)) for name, r in
+               (("training camera", home), ("other, --focal-px", other), ("other, no flag", unscaled))}
+    # The model is metric on its own camera, and as metric on the other with its focal length...
+    assert home["absrel"] < 40.0 and 0.8 < home["scale"] < 1.25, summary
+    assert abs(other["absrel"] - home["absrel"]) < 0.3 * home["absrel"], summary
+    assert other["scale"] == pytest.approx(home["scale"], rel=0.15), summary
+    # ...and without it reads the longer lens's depth as 1 / 1.5 of the truth. (The training camera's own
+    # rescale is not 1: its 352x1216 crops fit the 96x320 input at 320/1216, not at the 1/4 it trained at.)
+    assert unscaled["absrel"] > other["absrel"] + 8.0, summary
+    home_factor = focal_scale(KITTI_FX, fit_to_input(np.zeros((352, 1216, 3), np.uint8), (96, 320))[1],
+                              KITTI_FX / 4)
+    assert unscaled["scale"] / home["scale"] == pytest.approx(ratio * home_factor, rel=0.15), summary

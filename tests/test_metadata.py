@@ -123,3 +123,47 @@ def test_a_model_without_metadata_runs_with_a_warning_and_cannot_be_rescaled(tin
     result = subprocess.run([*command, "--focal-px", "500"], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 2
     assert "elsewhere.tflite does not record the focal length of its training camera" in result.stderr
+
+
+def test_intrinsics_file_rescales_like_focal_px_and_bad_files_exit_2(tiny_tflite, tmp_path):
+    """`--intrinsics K.txt` reads fx from a KITTI-style camera matrix; a missing or malformed file is one error line."""
+    import cv2
+
+    from banet_tf.runtime.imaging import fit_to_input, focal_scale
+    from banet_tf.runtime.metadata import embed
+
+    model = tmp_path / "camera.tflite"
+    model.write_bytes(embed(tiny_tflite, {"format": "float32", "training": {"focal_px": 50.0}}))
+    rgb = np.random.default_rng(1).integers(0, 255, (16, 24, 3), dtype=np.uint8)
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    intrinsics = tmp_path / "K.txt"
+    intrinsics.write_text("7.215377e+02 0.000000e+00 6.095593e+02 0.000000e+00 7.215377e+02 1.728540e+02 "
+                          "0.000000e+00 0.000000e+00 1.000000e+00\n")
+
+    def infer(*flags, out):
+        command = [sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--out", str(tmp_path / out),
+                   *flags]
+        return subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+
+    plain, by_file, by_flag = infer(out="plain"), infer("--intrinsics", str(intrinsics), out="file"), \
+        infer("--focal-px", "721.5377", out="flag")
+    for result in (plain, by_file, by_flag):
+        assert result.returncode == 0, result.stderr
+    assert "the training camera is assumed (focal 50.0 px at the model's input)" in plain.stdout
+    assert "camera: fx 721.5 px; depth rescaled from the training camera's 50.0 px" in by_file.stdout
+    depth = {name: np.load(tmp_path / name / "frame_depth.npy") for name in ("plain", "file", "flag")}
+    np.testing.assert_array_equal(depth["file"], depth["flag"])
+    factor = focal_scale(721.5377, fit_to_input(rgb, (8, 8))[1], 50.0)
+    assert factor != pytest.approx(1.0, rel=0.1)
+    np.testing.assert_allclose(depth["file"], depth["plain"] * factor, rtol=1e-6)
+
+    missing = infer("--intrinsics", str(tmp_path / "none.txt"), out="missing")
+    assert missing.returncode == 2 and f"--intrinsics: file not found: {tmp_path / 'none.txt'}" in missing.stderr
+    for bad in ("721.5 0 609.5\n0 721.5\n", "fx 0 0 0 1 0 0 0 1\n", "-5 0 1 0 5 1 0 0 1\n"):
+        intrinsics.write_text(bad)
+        result = infer("--intrinsics", str(intrinsics), out="bad")
+        assert result.returncode == 2, (bad, result.stderr)
+        assert result.stderr.startswith(f"error: --intrinsics: {intrinsics}"), (bad, result.stderr)
+        assert "Traceback" not in result.stderr
+    assert not (tmp_path / "missing").exists() and not (tmp_path / "bad").exists()

@@ -47,18 +47,16 @@ def kitti_calibration_fx(path: str) -> dict[str, float]:
     """
     if not os.path.isfile(path):
         raise DatasetError(f"kitti: calibration file not found: {path} (KITTI raw ships one per date)")
+    from banet_tf.runtime.imaging import projection_fx
+
     with open(path) as f:
         entries = dict(line.split(":", 1) for line in f if ":" in line)
     found = {}
     for camera, key in KITTI_P_RECT.items():
         values = entries.get(key, "").split()
-        try:
-            numbers = [float(v) for v in values]
-        except ValueError:
-            numbers = []
-        if len(numbers) != 12 or not numbers[0] > 0:
+        found[camera] = projection_fx(values, 12)
+        if found[camera] is None:
             raise DatasetError(f"kitti: {path}: {key} is not 12 numbers with fx > 0 (got {values[:12]})")
-        found[camera] = numbers[0]
     return found
 
 

@@ -72,13 +72,19 @@ def camera_matrix_fx(path: str) -> float:
     """
     with open(path) as f:
         values = f.read().split()
+    fx = projection_fx(values, 9)
+    if fx is None:
+        raise ValueError(f"{path} is not a 3x3 camera matrix with fx > 0, row by row (got {values[:9]})")
+    return fx
+
+
+def projection_fx(values: list[str], count: int) -> float | None:
+    """fx, the first of `count` numbers of a camera matrix written row by row; None unless exactly that with fx > 0."""
     try:
         numbers = [float(v) for v in values]
     except ValueError:
-        numbers = []
-    if len(numbers) != 9 or not numbers[0] > 0:
-        raise ValueError(f"{path} is not a 3x3 camera matrix with fx > 0, row by row (got {values[:9]})")
-    return numbers[0]
+        return None
+    return numbers[0] if len(numbers) == count and np.isfinite(numbers).all() and numbers[0] > 0 else None
 
 
 def focal_scale(focal_px: float, placement: Placement, training_focal_px: float) -> float:

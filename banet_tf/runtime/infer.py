@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from banet_tf.errors import InputError, ModelFileError, run
+from banet_tf.errors import InputError, run
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -76,10 +76,7 @@ def predict_image(model, image, focal_px: float | None = None):
     depth = restore_to_image(model.predict(network_input), placement)
     if focal_px is None:
         return depth
-    if model.training_focal_px is None:
-        raise ModelFileError(f"{model.path} does not record the focal length of its training camera, so its depth "
-                             "cannot be rescaled for another camera: leave out --focal-px/--intrinsics")
-    return depth * np.float32(focal_scale(focal_px, placement, model.training_focal_px))
+    return depth * np.float32(focal_scale(focal_px, placement, model.require_training_focal_px()))
 
 
 def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=print,
@@ -188,9 +185,8 @@ def main(argv=None) -> int:
             focal_px = camera_matrix_fx(args.intrinsics)
         except ValueError as error:
             raise InputError(f"--intrinsics: {error}") from error
-    if focal_px is not None and model.training_focal_px is None:
-        raise ModelFileError(f"{args.model} does not record the focal length of its training camera, so its depth "
-                             "cannot be rescaled for another camera: leave out --focal-px/--intrinsics")
+    if focal_px is not None:
+        model.require_training_focal_px()  # before any output is written
     h, w = model.input_size
     if model.description is None:
         print(f"warning: {args.model}: {summary(None)}", file=sys.stderr)

@@ -120,6 +120,14 @@ class DepthModel:
         focal = ((self.description or {}).get("training") or {}).get("focal_px")
         return float(focal) if isinstance(focal, int | float) and not isinstance(focal, bool) and focal > 0 else None
 
+    def require_training_focal_px(self) -> float:
+        """`training_focal_px`, or a ModelFileError saying the depth cannot be rescaled for another camera."""
+        focal = self.training_focal_px
+        if focal is None:
+            raise ModelFileError(f"{self.path} does not record the focal length of its training camera, so its depth "
+                                 "cannot be rescaled for another camera: leave out --focal-px/--intrinsics")
+        return focal
+
     def _quantized_input(self, image: np.ndarray) -> np.ndarray:
         if self.input_dtype == np.float32:
             return image.astype(np.float32)
