@@ -18,6 +18,7 @@ only: the runtime imports this module on a device without TensorFlow.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib.abc
 import importlib.machinery
 import os
@@ -44,34 +45,63 @@ def verbose() -> bool:
     return os.environ.get(VERBOSE_ENV, "") not in ("", "0")
 
 
+def flush_all() -> None:
+    """Flushes Python's and C's standard streams: LiteRT logs through C's buffered stdout."""
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    ctypes.CDLL(None).fflush(None)
+
+
+@contextlib.contextmanager
+def _captured_fds():
+    """Points fds 1 and 2 at temporary files inside; yields `{fd: text}`, filled when the block exits."""
+    flush_all()
+    saved, files, texts = {}, {}, {}
+    try:
+        for fd in (1, 2):
+            files[fd] = tempfile.TemporaryFile()
+            saved[fd] = os.dup(fd)
+            os.dup2(files[fd].fileno(), fd)
+        yield texts
+    finally:
+        flush_all()
+        for fd, original in saved.items():
+            os.dup2(original, fd)
+            os.close(original)
+        for fd, file in files.items():
+            file.seek(0)
+            texts[fd] = file.read().decode("utf-8", "replace")
+            file.close()
+
+
 @contextlib.contextmanager
 def native_output():
     """Captures what C++ (and Python) write to fds 1 and 2 inside, and writes back all but the notices."""
     if verbose():
         yield
         return
-    for stream in (sys.stdout, sys.stderr):
-        stream.flush()
-    saved, captured = {}, {}
-    try:
-        for fd in (1, 2):
-            captured[fd] = tempfile.TemporaryFile()
-            saved[fd] = os.dup(fd)
-            os.dup2(captured[fd].fileno(), fd)
+    with _captured_fds() as texts:
         yield
-    finally:
-        for stream in (sys.stdout, sys.stderr):
-            stream.flush()
-        for fd, original in saved.items():
-            os.dup2(original, fd)
-            os.close(original)
-        for fd, file in captured.items():
-            file.seek(0)
-            kept = [line for line in file.read().decode("utf-8", "replace").splitlines(keepends=True)
-                    if not NOTICES.search(line.rstrip("\n"))]
-            file.close()
-            if kept:
-                os.write(fd, "".join(kept).encode())
+    for fd, text in texts.items():
+        kept = [line for line in text.splitlines(keepends=True) if not NOTICES.search(line.rstrip("\n"))]
+        if kept:
+            os.write(fd, "".join(kept).encode())
+
+
+@contextlib.contextmanager
+def captured_native_output():
+    """Yields a list that receives the lines written to fds 1 and 2 inside, which are not shown
+    (with BANET_VERBOSE=1 they are shown as well)."""
+    lines: list[str] = []
+    texts: dict[int, str] = {}
+    try:
+        with _captured_fds() as texts:
+            yield lines
+    finally:  # on an exception too: the lines say why
+        for fd, text in texts.items():
+            lines.extend(text.splitlines())
+            if verbose() and text:
+                os.write(fd, text.encode())
 
 
 @contextlib.contextmanager

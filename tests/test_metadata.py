@@ -167,3 +167,51 @@ def test_intrinsics_file_rescales_like_focal_px_and_bad_files_exit_2(tiny_tflite
         assert result.stderr.startswith(f"error: --intrinsics: {intrinsics}"), (bad, result.stderr)
         assert "Traceback" not in result.stderr
     assert not (tmp_path / "missing").exists() and not (tmp_path / "bad").exists()
+
+
+def test_accelerator_runs_compiled_model_with_cpu_fallback(tiny_tflite, tmp_path):
+    """`--accelerator`: LiteRT's CompiledModel; on a machine without the accelerator, the CPU, saying why.
+
+    The depth is the interpreter's, bit for bit, wherever the CPU runs it.
+    """
+    import cv2
+
+    from banet_tf.runtime.litert import DepthModel
+
+    model = tmp_path / "m.tflite"
+    model.write_bytes(tiny_tflite)
+    x = np.random.default_rng(2).uniform(0, 255, (8, 8, 3))
+    reference = DepthModel(str(model)).predict(x)
+    for accelerator in ("cpu", "gpu", "npu"):
+        with DepthModel(str(model), accelerator=accelerator) as compiled:
+            depth = compiled.predict(x)
+            assert compiled.benchmark(3)["runs"] == 3
+            engine = compiled.engine
+        if accelerator == "cpu" or engine.startswith("the CPU: no"):
+            assert engine == "LiteRT CompiledModel on the CPU (XNNPACK)" if accelerator == "cpu" else \
+                engine.startswith(f"the CPU: no usable {accelerator.upper()} here (") or \
+                engine.startswith(f"the CPU: no {accelerator.upper()} here ("), engine
+            np.testing.assert_array_equal(depth, reference)
+        else:  # a machine with that accelerator
+            assert engine.startswith(f"LiteRT CompiledModel on the {accelerator.upper()}"), engine
+            np.testing.assert_allclose(depth, reference, rtol=1e-2, atol=1e-2)
+    with pytest.raises(ValueError, match="Unknown accelerator 'tpu'"):
+        DepthModel(str(model), accelerator="tpu")
+
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.full((16, 16, 3), 90, np.uint8))
+    command = [sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--accelerator", "gpu"]
+    result = subprocess.run([*command, "--out", str(tmp_path / "gpu")], capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    assert "runs on the CPU: no usable GPU here (" in result.stdout or "runs on LiteRT CompiledModel on the GPU" \
+        in result.stdout, result.stdout
+    assert "INFO: [" not in result.stdout + result.stderr  # LiteRT's own log stays back
+    plain = subprocess.run([sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--out",
+                            str(tmp_path / "plain")], capture_output=True, text=True, cwd=ROOT)
+    assert "runs on LiteRT interpreter on the CPU (XNNPACK)" in plain.stdout
+    if "no usable GPU" in result.stdout:
+        np.testing.assert_array_equal(np.load(tmp_path / "gpu" / "frame_depth.npy"),
+                                      np.load(tmp_path / "plain" / "frame_depth.npy"))
+    bad = subprocess.run([*command[:-1], "tpu", "--out", str(tmp_path / "bad")], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert bad.returncode == 2 and "invalid choice: 'tpu'" in bad.stderr

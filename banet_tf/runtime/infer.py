@@ -1,6 +1,7 @@
 """`deploy/infer_tflite.py`: depth from images, folders or videos with a `.tflite` model, on the device.
 
     python deploy/infer_tflite.py MODEL.tflite INPUT... --out DIR [--threads N] [--benchmark N] [--focal-px F]
+        [--accelerator cpu|gpu|npu]
 
 Runs under `ai_edge_litert` with numpy and OpenCV alone; TensorFlow is never
 imported. Each image is fitted to the model's input (aspect kept, zero
@@ -15,6 +16,10 @@ focal length of its training camera. Depth from one image is metric for
 that camera; `--focal-px` (or `--intrinsics`) names the inputs' own, and the
 depth is rescaled to it (`imaging.focal_scale`). Without either, the
 training camera is assumed, and the run says so.
+
+`--accelerator` runs the model with LiteRT's `CompiledModel` on a GPU or NPU,
+the CPU taking the ops it cannot; where there is none, everything runs on
+the CPU, and the start-up line says which and why.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import time
 import numpy as np
 
 from banet_tf.errors import InputError, run
+from banet_tf.runtime.litert import ACCELERATORS
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -133,6 +139,11 @@ def parse_args(argv=None):
     parser.add_argument("inputs", nargs="*", help="image files, folders of images, or video files")
     parser.add_argument("--out", default=os.path.join("runs", "infer"), help="output folder (default runs/infer)")
     parser.add_argument("--threads", type=int, default=2, help="interpreter CPU threads (default 2)")
+    parser.add_argument("--accelerator", choices=ACCELERATORS, default=None,
+                        help="run the model with LiteRT's CompiledModel on this accelerator, the CPU taking the ops "
+                             "it cannot; without a GPU or NPU everything runs on the CPU and the run says why "
+                             "(default: the LiteRT interpreter on the CPU; on the CPU both give the same depth in "
+                             "the same time)")
     parser.add_argument("--benchmark", type=int, default=0, metavar="N",
                         help="also time N invocations and print the median and p90 latency")
     parser.add_argument("--max-depth", type=float, default=None,
@@ -169,12 +180,18 @@ def camera_message(model, focal_px: float | None) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
     from banet_tf.runtime.litert import DepthModel
-    from banet_tf.runtime.metadata import summary
 
     inputs = collect_inputs(args.inputs)
-    model = DepthModel(args.model, threads=args.threads)
+    model = DepthModel(args.model, threads=args.threads, accelerator=args.accelerator)
+    with model:  # a CompiledModel is released before the process ends, quietly
+        return _predict_all(args, model, inputs)
+
+
+def _predict_all(args, model, inputs) -> int:
+    from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
+    from banet_tf.runtime.metadata import summary
+
     focal_px = args.focal_px
     if args.intrinsics:
         from banet_tf.runtime.imaging import camera_matrix_fx
@@ -193,7 +210,7 @@ def main(argv=None) -> int:
     else:
         print(f"model: {summary(model.description)}")
     print(f"{args.model}: {h}x{w} {model.input_dtype.name} input, {args.threads} thread(s), "
-          f"{len(inputs)} input(s)")
+          f"{len(inputs)} input(s); runs on {model.engine}")
     print(camera_message(model, focal_px))
     try:
         for (kind, path), stem in zip(inputs, _unique_stems(inputs), strict=True):

@@ -1,14 +1,26 @@
-"""A BANet `.tflite` model under the LiteRT interpreter, without TensorFlow.
+"""A BANet `.tflite` model under LiteRT, without TensorFlow.
 
 numpy and `ai_edge_litert` only: this is what runs on the device. The input's
 size, dtype, scale and zero point are read from the interpreter, so one class
 serves the float32, float16, dynamic-range and int8 exports alike.
+
+Two engines run it. The default is the LiteRT interpreter with XNNPACK, which
+also gives the per-op view that the export's inspection and profiling use.
+With an `accelerator` (`ACCELERATORS`), LiteRT's `CompiledModel` runs it on
+that accelerator, with the CPU taking whatever the accelerator cannot: no
+GPU or NPU present means everything on the CPU, which the model says
+(`DepthModel.engine`). On the CPU both engines give the same outputs, bit
+for bit, in the same time (`benchmarks/README.md`).
 """
 
 from __future__ import annotations
 
+import atexit
+import gc
 import os
+import re
 import time
+import weakref
 
 import numpy as np
 
@@ -51,17 +63,143 @@ def interpreter_of(threads: int | None = None, **model) -> object:
 
 def invoke_times_ms(interpreter, runs: int, warmup: int = 2) -> list[float]:
     """`runs` timings in ms of the interpreter's `invoke` on the inputs already set, after `warmup` untimed calls."""
+    return call_times_ms(interpreter.invoke, runs, warmup)
+
+
+def call_times_ms(call, runs: int, warmup: int = 2) -> list[float]:
+    """`runs` timings in ms of `call()`, after `warmup` untimed calls."""
     for _ in range(warmup):
-        interpreter.invoke()
+        call()
     times = []
     for _ in range(runs):
         start = time.perf_counter()
-        interpreter.invoke()
+        call()
         times.append(1000.0 * (time.perf_counter() - start))
     return times
 
 
 _INTEGER_INPUTS = (np.uint8, np.int8)
+ACCELERATORS = ("cpu", "gpu", "npu")
+# What LiteRT logs when an accelerator is missing: the reason a run gives for running on the CPU instead.
+_ABSENT = {
+    "gpu": re.compile(r"(Failed to initialize WebGPU environment: .*|Couldn't load Vulkan: .*)$"),
+    "npu": re.compile(r"(NPU accelerator could not be loaded.*|No compiler plugin found.*)$"),
+}
+_OPEN: weakref.WeakSet = weakref.WeakSet()
+_STARTED: list[bool] = []  # non-empty once a CompiledRunner has been made
+
+
+class CompiledRunner:
+    """One `.tflite` under LiteRT's `CompiledModel` on `accelerator`, the CPU taking what it cannot.
+
+    Attributes:
+        engine: What runs the model, in words, for the run's start-up line:
+            the accelerator, or the CPU and why.
+        on_accelerator: False when everything runs on the CPU (also for "cpu").
+    """
+
+    def __init__(self, path: str, accelerator: str, threads: int):
+        from banet_tf.quiet import captured_native_output
+
+        if accelerator not in ACCELERATORS:
+            raise ValueError(f"Unknown accelerator {accelerator!r}. Valid accelerators: {', '.join(ACCELERATORS)}.")
+        self._model, self._log, self._ran = None, [], False
+        with captured_native_output():  # LiteRT logs its environment's set-up as the buffers are made
+            self._start(path, accelerator, threads)
+            gc.collect()  # a failed attempt's environment, held by its traceback, is let go (and logs it) here
+        _OPEN.add(self)
+        _STARTED.append(True)
+
+    def _start(self, path: str, accelerator: str, threads: int) -> None:
+        if accelerator == "cpu":
+            self._compile(path, "cpu", threads)
+            self.engine, self.on_accelerator = "LiteRT CompiledModel on the CPU (XNNPACK)", False
+        else:
+            name = accelerator.upper()
+            try:
+                self._compile(path, accelerator, threads)
+                reason = _absence(self._log, accelerator)
+            except RuntimeError as error:
+                reason = _absence(self._log, accelerator) or " ".join(str(error).split())
+                self._compile(path, "cpu", threads)
+                self.engine, self.on_accelerator = f"the CPU: no usable {name} here ({reason})", False
+            else:
+                if reason is not None:
+                    self.engine, self.on_accelerator = f"the CPU: no {name} here ({reason})", False
+                else:
+                    some = "" if self._model.is_fully_accelerated() else ", the ops it cannot run on the CPU"
+                    self.engine, self.on_accelerator = f"LiteRT CompiledModel on the {name}{some}", True
+        signature = self._model.get_signature_list()
+        key = next(iter(signature))
+        self._inputs = self._model.create_input_buffers(0)
+        self._outputs = self._model.create_output_buffers(0)
+        output = self._model.get_output_tensor_details(key)[signature[key]["outputs"][0]]
+        self._output_size = int(np.prod(output["shape"]))
+        self._output_dtype = np.dtype(output["dtype"])
+
+    def _compile(self, path: str, accelerator: str, threads: int) -> None:
+        """Compiles for `accelerator` (with the CPU beside it); LiteRT's log goes to `_log`, not the screen."""
+        from banet_tf.quiet import captured_native_output
+
+        with captured_native_output() as log:
+            try:
+                from ai_edge_litert.compiled_model import CompiledModel
+                from ai_edge_litert.cpu_options import CpuOptions
+                from ai_edge_litert.hardware_accelerator import HardwareAccelerator
+                from ai_edge_litert.options import Options
+
+                flags = HardwareAccelerator.CPU
+                if accelerator != "cpu":
+                    flags |= getattr(HardwareAccelerator, accelerator.upper())
+                self._model = CompiledModel.from_file(
+                    path, options=Options(hardware_accelerators=flags, cpu_options=CpuOptions(num_threads=threads)))
+            finally:
+                self._log = log
+
+    def run(self, network_input: np.ndarray) -> np.ndarray:
+        """The output tensor, flat, of one batch-of-one input already in the model's dtype."""
+        from banet_tf.quiet import captured_native_output
+
+        if not self._ran:
+            with captured_native_output():  # the first call sets up a LiteRT environment of its own, and logs it
+                self._ran = True
+                return self.run(network_input)
+        self._inputs[0].write(np.ascontiguousarray(network_input))
+        self._model.run_by_index(0, self._inputs, self._outputs)
+        return self._outputs[0].read(self._output_size, self._output_dtype)
+
+    def close(self) -> None:
+        """Releases the compiled model and its LiteRT environment, whose farewell log stays off the screen."""
+        from banet_tf.quiet import captured_native_output
+
+        if self._model is None:
+            return
+        with captured_native_output():
+            self._model = self._inputs = self._outputs = None
+            gc.collect()
+
+
+def _absence(log: list[str], accelerator: str) -> str | None:
+    """The line of LiteRT's log that says `accelerator` is absent, or None."""
+    for line in reversed(log):
+        found = _ABSENT[accelerator].search(line.strip())
+        if found:
+            return found.group(1)
+    return None
+
+
+@atexit.register
+def _close_open_runners() -> None:
+    """Closes what is still open, quietly; LiteRT's shared environment says goodbye on stderr after Python's
+    last word, so once a `CompiledModel` has run, stderr is shut first (BANET_VERBOSE=1 keeps it)."""
+    from banet_tf import quiet
+
+    for runner in list(_OPEN):
+        runner.close()
+    if _STARTED and not quiet.verbose():
+        quiet.flush_all()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 2)
 
 
 class DepthModel:
@@ -70,17 +208,22 @@ class DepthModel:
     Args:
         path: The `.tflite` file.
         threads: CPU threads of the interpreter (XNNPACK).
+        accelerator: None for the LiteRT interpreter (XNNPACK); `"cpu"`,
+            `"gpu"` or `"npu"` for LiteRT's `CompiledModel` on that
+            accelerator, the CPU running what it cannot (`CompiledRunner`).
 
     Attributes:
         description: The model's `banet_tf` metadata (`banet_tf.runtime.metadata`),
             or None for a model converted elsewhere.
+        engine: What runs the model, in words (the interpreter, or
+            `CompiledRunner.engine`).
 
     Raises:
         ModelFileError: naming the file, when it is missing, corrupt, or its
             input is not one RGB image tensor of static size.
     """
 
-    def __init__(self, path: str, threads: int = 2):
+    def __init__(self, path: str, threads: int = 2, accelerator: str | None = None):
         if not os.path.isfile(path):
             raise ModelFileError(f"model file not found: {path}")
         if not isinstance(threads, int) or threads < 1:
@@ -113,6 +256,26 @@ class DepthModel:
         self.input_dtype = dtype
         self.input_scale, self.input_zero_point = self._input["quantization"]
         self.output_scale, self.output_zero_point = self._output["quantization"]
+        self._compiled = None
+        self.engine = "LiteRT interpreter on the CPU (XNNPACK)"
+        if accelerator is not None:
+            try:
+                self._compiled = CompiledRunner(path, accelerator, threads)
+            except RuntimeError as error:
+                raise ModelFileError(f"{path}: LiteRT's CompiledModel cannot run it: "
+                                     f"{' '.join(str(error).split())}") from error
+            self.engine = self._compiled.engine
+
+    def close(self) -> None:
+        """Releases the `CompiledModel`, if one runs the model (the interpreter needs nothing)."""
+        if self._compiled is not None:
+            self._compiled.close()
+
+    def __enter__(self) -> DepthModel:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     @property
     def training_focal_px(self) -> float | None:
@@ -142,9 +305,13 @@ class DepthModel:
             raise ValueError(
                 f"{self.path} takes ({self.input_size[0]}, {self.input_size[1]}, 3) inputs. "
                 f"Received: shape={network_input.shape}")
-        self.interpreter.set_tensor(self._input["index"], self._quantized_input(network_input)[None])
-        self.interpreter.invoke()
-        out = self.interpreter.get_tensor(self._output["index"])
+        network_input = self._quantized_input(network_input)[None]
+        if self._compiled is not None:
+            out = self._compiled.run(network_input)
+        else:
+            self.interpreter.set_tensor(self._input["index"], network_input)
+            self.interpreter.invoke()
+            out = self.interpreter.get_tensor(self._output["index"])
         if np.dtype(out.dtype) != np.float32:
             out = (out.astype(np.float32) - self.output_zero_point) * self.output_scale
         return out.reshape(self.input_size).astype(np.float32)
@@ -153,9 +320,12 @@ class DepthModel:
         """Latency of `invoke` alone on a fixed input: median and p90 in ms over `runs`."""
         if runs < 1:
             raise ValueError(f"runs must be >= 1. Received: runs={runs!r}")
-        image = np.random.default_rng(0).uniform(0, 255, (*self.input_size, 3))
-        self.interpreter.set_tensor(self._input["index"], self._quantized_input(image)[None])
-        times = invoke_times_ms(self.interpreter, runs, warmup)
+        image = self._quantized_input(np.random.default_rng(0).uniform(0, 255, (*self.input_size, 3)))[None]
+        if self._compiled is not None:
+            times = call_times_ms(lambda: self._compiled.run(image), runs, warmup)
+        else:
+            self.interpreter.set_tensor(self._input["index"], image)
+            times = invoke_times_ms(self.interpreter, runs, warmup)
         return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)), "runs": runs,
                 "threads": self.threads}
 
