@@ -16,9 +16,22 @@ def test_fit_and_restore_geometry():
     assert placement.valid_size == (184, 608)
     assert np.all(network_input[184:] == 0)
     depth = np.where(np.arange(608) < 304, 10.0, 20.0)[None, :].repeat(192, 0)
+    depth[184:] = 99.0  # the padding rows: none of them may reach the image
     restored = imaging.restore_to_image(depth, placement)
     assert restored.shape == (375, 1242)
     assert restored[:, :600].max() == pytest.approx(10.0) and restored[:, 650:].min() == pytest.approx(20.0)
+    assert restored.max() == pytest.approx(20.0)
+    # A tall image pads on the right: its padding columns are cropped too, and each row keeps its depth.
+    tall = np.zeros((600, 200, 3), np.uint8)
+    network_input, placement = imaging.fit_to_input(tall, (192, 608))
+    assert placement.valid_size == (192, 64) and np.all(network_input[:, 64:] == 0)
+    depth = np.full((192, 608), 99.0)
+    depth[:, :64] = np.linspace(1.0, 5.0, 192)[:, None]
+    restored = imaging.restore_to_image(depth, placement)
+    assert restored.shape == (600, 200) and restored.max() <= 5.0 + 1e-5
+    np.testing.assert_allclose(restored[:, 100], cv2.resize(depth[:, :64].astype(np.float32), (200, 600),
+                                                            interpolation=cv2.INTER_LINEAR)[:, 100], rtol=1e-6)
+    assert restored[0, 0] < 1.1 and restored[-1, -1] > 4.9
 
 
 def test_png16_encoding_round_trip(tmp_path):

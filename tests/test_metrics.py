@@ -48,6 +48,17 @@ def test_scale_error_and_sqrel_divides_by_gt_squared():
     assert m["d25"] == 100.0
 
 
+def test_delta_thresholds_are_1_25_and_its_square_and_cube():
+    """Ratios just inside and just outside 1.25, 1.5625 and 1.953125, over and under the truth alike."""
+    gt = np.full(8, 10.0)
+    ratios = np.array([1.24, 1.26, 1.55, 1.57, 1.95, 1.96, 1 / 1.24, 1 / 1.96])
+    in_graph, _ = depth_metrics_tf((gt * ratios)[None, None].astype(np.float32), gt[None, None].astype(np.float32))
+    for name, metrics in (("numpy", compute_depth_metrics(gt * ratios, gt)),
+                          ("tf", {k: float(v[0]) for k, v in in_graph.items()})):
+        # Inside 1.25: 1.24 and 1/1.24. Inside 1.25^2: also 1.26 and 1.55. Inside 1.25^3: also 1.57 and 1.95.
+        assert (metrics["d25"], metrics["d56"], metrics["d95"]) == pytest.approx((25.0, 50.0, 75.0)), name
+
+
 def test_images_are_averaged_not_pixels():
     a = compute_depth_metrics(np.array([2.0]), np.array([1.0]))  # absrel 100
     b = compute_depth_metrics(np.full(9, 1.0), np.full(9, 1.0))  # absrel 0
