@@ -255,3 +255,36 @@ def test_check_cli(kitti_root, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "1 bad sample(s):" in out and "0000000005.png: 8-bit depth PNG" in out
     assert check.main(["--dataset", "diode", "--data-root", str(tmp_path / "missing")]) == 2
+
+
+def test_diode_missing_orphan_and_mismatched_files_are_named(tmp_path):
+    """A scan whose depth or mask is missing, a depth without its image, a mask of another size."""
+    from banet_tf.data.sample import write_diode_sample
+
+    root = tmp_path / "diode"
+    write_diode_sample(str(root), count=12, seed=1)
+    images = sorted((root / "train" / "indoors").glob("scene_*/scan_*/*.png"))
+    total = len(index_diode(str(root), "train", "indoors", progress=False))
+    assert len(images) == total >= 3
+    no_depth, no_mask, small_mask = (str(p)[:-4] for p in images[:3])
+    os.remove(no_depth + "_depth.npy")
+    os.remove(no_mask + "_depth_mask.npy")
+    mask = np.load(small_mask + "_depth_mask.npy")
+    np.save(small_mask + "_depth_mask.npy", mask[:-2])
+    orphan = os.path.join(os.path.dirname(no_depth), "99999_99999_indoors_999_999")
+    np.save(orphan + "_depth.npy", np.ones((8, 8, 1), np.float32))
+
+    with pytest.raises(DatasetError, match=rf"diode train/indoors: bad sample {no_depth}.png: no counterpart: "
+                       rf"{no_depth}_depth.npy missing \(3 more bad sample\(s\); pass --skip-bad"):
+        index_diode(str(root), "train", "indoors", progress=False)
+    index = index_diode(str(root), "train", "indoors", skip_bad=True, progress=False)
+    reasons = {os.path.basename(b.file): b.reason for b in index.bad}
+    assert len(index) == total - 3 and len(reasons) == 4, reasons
+    assert reasons[os.path.basename(no_depth) + ".png"] == f"no counterpart: {no_depth}_depth.npy missing"
+    assert reasons[os.path.basename(no_mask) + ".png"] == f"no counterpart: {no_mask}_depth_mask.npy missing"
+    assert reasons[os.path.basename(orphan) + "_depth.npy"] == f"no image counterpart: {orphan}.png is missing"
+    height, width = mask.shape[:2]
+    assert reasons[os.path.basename(small_mask) + "_depth_mask.npy"] == \
+        f"mask is {height - 2}x{width} but its image {small_mask}.png is {height}x{width}"
+    assert {s.name for s in index.samples}.isdisjoint({os.path.relpath(p, root / "train") for p in
+                                                      (no_depth, no_mask, small_mask)})
