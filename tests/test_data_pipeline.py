@@ -111,6 +111,38 @@ def test_flips_move_image_depth_and_mask_together(tmp_path):
     assert 0 < flipped < 16
 
 
+def test_random_crop_moves_and_keeps_image_depth_and_mask_aligned(tmp_path):
+    """Every pixel says where it came from: the image's red and green hold its row and column, the depth
+    both, and the mask a pattern of them. Each crop must show one offset in all three, and move."""
+    rows, cols = np.mgrid[0:48, 0:80]
+    image = np.stack([np.zeros_like(rows), cols, rows], -1).astype(np.uint8)  # BGR on disk: R = row, G = col
+    cv2.imwrite(str(tmp_path / "a.png"), image)
+    np.save(tmp_path / "a_depth.npy", (1000.0 + 100.0 * rows + cols).astype(np.float32))
+    cv2.imwrite(str(tmp_path / "a_mask.png"), (((rows + 2 * cols) % 5 != 0) * 255).astype(np.uint8))
+    (tmp_path / "train.csv").write_text("image,depth,mask\na.png,a_depth.npy,a_mask.png\n")
+    config = DataConfig(dataset="csv", data_root=str(tmp_path), input_size=(32, 64), crop_size=(24, 40),
+                        downsample=1, max_depth_m=1e5, flip=False, brightness=0.0, contrast=0.0, saturation=0.0,
+                        hue=0.0, deterministic=True, seed=3)
+    index = index_dataset(config, progress=False)
+    offsets = set()
+    for batch in _batches(build_dataset(index, config, "train", repeat=12)):
+        picture, depth, mask = batch["image"][0], batch["depth"][0, ..., 0], batch["mask"][0, ..., 0]
+        assert not picture[24:].any() and not picture[:, 40:].any() and not mask[24:].any()  # the padding
+        crop_rows, crop_cols = np.rint(picture[:24, :40, 0]), np.rint(picture[:24, :40, 1])
+        top, left = int(crop_rows[0, 0]), int(crop_cols[0, 0])
+        expected_rows, expected_cols = np.mgrid[top:top + 24, left:left + 40]
+        np.testing.assert_array_equal(crop_rows, expected_rows)
+        np.testing.assert_array_equal(crop_cols, expected_cols)
+        pattern = (expected_rows + 2 * expected_cols) % 5 != 0
+        np.testing.assert_array_equal(mask[:24, :40] > 0, pattern)
+        np.testing.assert_allclose(depth[:24, :40], np.where(pattern, 1000.0 + 100.0 * expected_rows
+                                                             + expected_cols, 0.0))
+        assert 0 <= top <= 48 - 24 and 0 <= left <= 80 - 40
+        offsets.add((top, left))
+    assert len(offsets) >= 6, offsets  # the crop moves, in both directions
+    assert len({t for t, _ in offsets}) > 1 and len({c for _, c in offsets}) > 1
+
+
 def test_colour_jitter_touches_the_image_only(tmp_path):
     _asymmetric_sample(tmp_path)
     config = DataConfig(dataset="csv", data_root=str(tmp_path), input_size=(32, 64), crop_size=None,
