@@ -233,6 +233,55 @@ def test_float32_tflite_matches_keras(exported, trained_run):
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
+def test_float16_and_dynamic_range_tflite_load_run_and_agree_with_float32(exported):
+    """The two formats the default export writes beside float32 and int8, from the same SavedModel."""
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.deploy.export import convert, inspect_tflite
+    from banet_tf.runtime.imaging import fit_to_input
+    from banet_tf.runtime.litert import DepthModel
+
+    folder, _ = exported
+    network_input, _ = fit_to_input(load_motorcycle()[0], (96, 320))
+    reference = DepthModel(str(folder / "banet_float32.tflite")).predict(network_input)
+    for fmt, tolerance in (("float16", 0.01), ("dynamic", 0.05)):
+        content = convert(str(folder / "saved_model"), fmt)
+        path = folder.parent / f"check_{fmt}.tflite"
+        path.write_bytes(content)
+        model = DepthModel(str(path))
+        assert model.input_dtype == np.float32 and model.input_size == (96, 320)
+        depth = model.predict(network_input)
+        relative = np.abs(depth - reference) / reference
+        assert np.median(relative) < tolerance, (fmt, float(np.median(relative)))
+        assert not np.array_equal(depth, reference), fmt  # it is another model, not float32 again
+        ops = inspect_tflite(content)["ops"]
+        if fmt == "float16":  # float16 weights, dequantized once at load
+            assert ops.get("DEQUANTIZE", 0) > 0, ops
+        assert len(content) < 0.6 * (folder / "banet_float32.tflite").stat().st_size, fmt
+
+
+def test_flex_ops_and_dynamic_shapes_are_refused():
+    import tensorflow as tf
+
+    from banet_tf.deploy.export import ExportError, check_deployable
+
+    def converted(function, signature, flex=False):
+        concrete = tf.function(function, input_signature=signature).get_concrete_function()
+        converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete])
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS] + (
+            [tf.lite.OpsSet.SELECT_TF_OPS] if flex else [])
+        return converter.convert()
+
+    static = converted(lambda x: tf.nn.relu(x) * 2.0, [tf.TensorSpec((1, 4, 4, 3), tf.float32)])
+    assert check_deployable(static, "float32") is static
+    dynamic = converted(lambda x: tf.nn.relu(x) * 2.0, [tf.TensorSpec((None, None, None, 3), tf.float32)])
+    with pytest.raises(ExportError, match="the float32 model has dynamic dimensions in"):
+        check_deployable(dynamic, "float32")
+    flex = converted(lambda x: tf.linalg.inv(x), [tf.TensorSpec((1, 3, 3), tf.float32)], flex=True)
+    with pytest.raises(ExportError, match=r"the int8 model needs Flex \(select TF\) ops \['FlexMatrixInverse'\]"):
+        check_deployable(flex, "int8")
+
+
 _NO_TF_DRIVER = """
 import runpy, sys
 sys.argv = [{script!r}, *sys.argv[1:]]
