@@ -529,3 +529,53 @@ def test_the_float_tail_and_the_candidates_are_found_by_layer_name():
     assert _of_layers(outputs, candidates["D2S map stacks"]) == outputs[2:6]
     assert _of_layers(outputs, candidates["feature 1x1 conv, stage 5"]) == [outputs[1]]
     assert _of_layers(outputs, candidates["feature 1x1 conv, stage 4"]) == []
+
+
+@pytest.mark.filterwarnings("ignore:Statistics for quantized inputs were expected")  # the calibration sets them
+@pytest.mark.parametrize("dtype", ["int8", "uint8"])
+def test_the_runtime_quantizes_integer_inputs_by_their_scale_and_zero_point(dtype, tmp_path):
+    """A model with a signed (or unsigned) int8 input: the runtime quantizes [0, 255] RGB with the input's
+    own scale and zero point, and dequantizes an integer output, as a float model of the same graph computes."""
+    import tensorflow as tf
+
+    from banet_tf.runtime.litert import DepthModel
+
+    kernel = tf.constant(np.random.default_rng(3).normal(0, 0.01, (3, 3, 3, 1)).astype("float32"))
+
+    @tf.function(input_signature=[tf.TensorSpec((1, 16, 16, 3), tf.float32)])
+    def f(x):
+        return tf.nn.sigmoid(tf.nn.conv2d(x, kernel, 1, "SAME")) * 10.0
+
+    def converter():
+        return tf.lite.TFLiteConverter.from_concrete_functions([f.get_concrete_function()], f)
+
+    float_path = tmp_path / "float.tflite"
+    float_path.write_bytes(converter().convert())
+    rng = np.random.default_rng(4)
+    quantized = converter()
+    quantized.optimizations = [tf.lite.Optimize.DEFAULT]
+    quantized.representative_dataset = lambda: ([rng.uniform(0, 255, (1, 16, 16, 3)).astype("float32")]
+                                                for _ in range(16))
+    quantized.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+    quantized.inference_input_type = quantized.inference_output_type = getattr(tf, dtype)
+    int_path = tmp_path / f"{dtype}.tflite"
+    int_path.write_bytes(quantized.convert())
+
+    model = DepthModel(str(int_path))
+    assert model.input_dtype == np.dtype(dtype)
+    scale, zero_point = model.input_scale, model.input_zero_point
+    assert scale > 0 and (zero_point == -128 if dtype == "int8" else zero_point == 0), (scale, zero_point)
+    image = rng.uniform(0, 255, (16, 16, 3))
+    image[0, 0] = (0.0, 255.0, 127.6)
+    quantized_input = model._quantized_input(image)
+    info = np.iinfo(dtype)
+    expected = np.clip(np.round(image / scale + zero_point), info.min, info.max).astype(dtype)
+    np.testing.assert_array_equal(quantized_input, expected)
+    assert quantized_input[0, 0, 0] == info.min and quantized_input[0, 0, 1] == info.max
+    depth = model.predict(image)
+    assert depth.dtype == np.float32 and depth.shape == (16, 16)
+    reference = DepthModel(str(float_path)).predict(image)
+    # The two agree to a few of the integer output's steps (int8 weights and activations add their own).
+    step = model.output_scale
+    assert 0 < step < 0.1
+    assert np.abs(depth - reference).max() < 12 * step and np.abs(depth - reference).mean() < 2 * step
