@@ -239,3 +239,35 @@ def test_samples_too_large_for_the_input_fail_before_training(kitti_root, tmp_pa
     index, kitti = _kitti(kitti_root[0], "val_selection", crop_size=(360, 1216))
     with pytest.raises(ValueError, match=r"is 352x1216, smaller than crop_size=\(360, 1216\)"):
         build_dataset(index, kitti, "eval")
+
+
+def test_evaluation_at_ground_truth_resolution_against_numpy_and_cv2(kitti_root):
+    """`evaluate_predictions` against an independent reckoning: KITTI's bottom-centred crop of the full
+    image and ground truth, block-mean half-sampling (cv2's area resize), the predictor's map cropped of its
+    padding and resized bilinearly (cv2) to the crop, and the metrics of each image averaged."""
+    from banet_tf.metrics import average_metrics, compute_depth_metrics
+    from banet_tf.training.evaluation import evaluate_predictions
+
+    index, config = _kitti(kitti_root[0], split="val", input_size=(96, 320), downsample=4)
+    rows = np.arange(96, dtype=np.float32)[:, None]
+
+    def predict(network_input):  # depends on the pixels it is given and on where they are
+        return 2.0 + network_input[..., 0] / 16.0 + 0.05 * rows + 0.01 * np.arange(320, dtype=np.float32)
+
+    result = evaluate_predictions(predict, build_dataset(index, config, "eval", batch_size=2))
+    per_image = []
+    for sample in index.samples:
+        image = cv2.cvtColor(cv2.imread(sample.image), cv2.COLOR_BGR2RGB).astype(np.float32)
+        depth = read_depth(sample)
+        h, w = depth.shape
+        top, left = h - 352, (w - 1216) // 2
+        image, depth = image[top:, left:left + 1216], depth[top:, left:left + 1216]
+        small = cv2.resize(image, (304, 88), interpolation=cv2.INTER_AREA)
+        network_input = np.zeros((96, 320, 3), np.float32)
+        network_input[:88, :304] = small
+        prediction = cv2.resize(predict(network_input)[:88, :304], (1216, 352), interpolation=cv2.INTER_LINEAR)
+        per_image.append(compute_depth_metrics(prediction, depth, (depth > 0) & (depth <= config.max_depth_m)))
+    expected = average_metrics(per_image)
+    assert result["images"] == len(index.samples) >= 2
+    for name, value in expected.items():
+        assert result["metrics"][name] == pytest.approx(value, rel=2e-3, abs=2e-3), name

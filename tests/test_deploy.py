@@ -322,7 +322,13 @@ def test_infer_on_the_real_photo_without_tensorflow(exported, tmp_path):
     png = cv2.imread(str(tmp_path / "out" / "motorcycle_depth.png"), cv2.IMREAD_UNCHANGED)
     depth = np.load(tmp_path / "out" / "motorcycle_depth.npy")
     assert png.dtype == np.uint16 and png.shape == depth.shape == rgb.shape[:2]
-    np.testing.assert_allclose(png / 256.0, depth, atol=1 / 256.0)
+    # What the CLI wrote is the runtime's own prediction of the photo, at the photo's size.
+    from banet_tf.runtime.infer import predict_image
+    from banet_tf.runtime.litert import DepthModel
+
+    expected = predict_image(DepthModel(str(folder / "banet_int8.tflite")), rgb)
+    np.testing.assert_array_equal(depth, expected)
+    np.testing.assert_array_equal(png, np.round(expected.astype(np.float64) * 256.0).astype(np.uint16))
     color = cv2.imread(str(tmp_path / "out" / "motorcycle_depth_color.png"))
     assert color.shape[0] == rgb.shape[0] and color.shape[1] > rgb.shape[1]  # the legend on the right
     # Another camera: the same prediction, rescaled by the focal lengths and the fitting to the input.
@@ -352,15 +358,37 @@ def test_infer_folders_and_videos(exported, tmp_path):
     for frame in frames:
         writer.write(frame)
     writer.release()
-    result, code, _ = _infer(folder / "banet_float32.tflite", images, video, "--out", tmp_path / "out")
+    result, code, _ = _infer(folder / "banet_float32.tflite", images, video, "--out", tmp_path / "out",
+                             "--max-depth", "40")
     assert code == 0, result.stdout + result.stderr
     assert sorted(p for p in os.listdir(tmp_path / "out") if p.endswith("_depth.png")) == [
         "f0_depth.png", "f1_depth.png", "f2_depth.png"]
+    from banet_tf.runtime.imaging import colorize_depth
+    from banet_tf.runtime.infer import predict_image
+    from banet_tf.runtime.litert import DepthModel
+
+    model = DepthModel(str(folder / "banet_float32.tflite"))
+    for i, frame in enumerate(frames):
+        expected = predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+        np.testing.assert_array_equal(np.load(tmp_path / "out" / f"f{i}_depth.npy"), expected)
+    # The video: each frame the colour map of that frame's depth on the fixed scale (mp4 is lossy).
     capture = cv2.VideoCapture(str(tmp_path / "out" / "clip_depth.mp4"))
-    count = 0
-    while capture.read()[0]:
-        count += 1
-    assert count == 3
+    decoded = []
+    while True:
+        ok, picture = capture.read()
+        if not ok:
+            break
+        decoded.append(picture.astype(np.float32))
+    assert len(decoded) == 3
+    for i, picture in enumerate(decoded):
+        source = cv2.VideoCapture(str(video))
+        for _ in range(i + 1):
+            ok, frame = source.read()
+        expected = colorize_depth(predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)), 40.0)
+        assert picture.shape == expected.shape
+        errors = [np.abs(picture - colorize_depth(predict_image(model, cv2.cvtColor(other, cv2.COLOR_BGR2RGB)),
+                                                   40.0)).mean() for other in frames]
+        assert np.abs(picture - expected).mean() < 12.0 and int(np.argmin(errors)) == i, errors
 
 
 @pytest.mark.slow
@@ -420,10 +448,16 @@ def test_kitti_submission_zip_without_tensorflow(exported, trained_run, tmp_path
 
     with zipfile.ZipFile(out) as archive:
         assert sorted(archive.namelist()) == names  # flat, the benchmark's names
+        from banet_tf.runtime.infer import predict_image
+        from banet_tf.runtime.litert import DepthModel
+
+        model = DepthModel(str(folder / "banet_int8.tflite"))
         for name in names:
             png = cv2.imdecode(np.frombuffer(archive.read(name), np.uint8), cv2.IMREAD_UNCHANGED)
             image = cv2.imread(os.path.join(images_dir, name))
-            assert png.dtype == np.uint16 and png.shape == image.shape[:2] and png.max() > 0
+            assert png.dtype == np.uint16 and png.shape == image.shape[:2]
+            expected = predict_image(model, cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+            np.testing.assert_allclose(png / 256.0, expected, atol=0.5 / 256 + 1e-6)
     # A data root without the test set: a clear error, and no zip left behind.
     result, code, _ = _infer(folder / "banet_int8.tflite", "--data-root", tmp_path, "--out", tmp_path / "none.zip",
                              script=os.path.join(ROOT, "deploy", "kitti_submission.py"))
