@@ -188,6 +188,10 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
+    # The fine-tune moved the weights (most of the kernels; the float layers' and constants' not at all).
+    changed = qat["weights_changed"]
+    assert changed["changed"] > 0.3 * changed["variables"] and 0 < changed["max_abs_change"] < 1.0, changed
+    assert qat["ranges_initialised"] > 20
     # The fine-tune stays only if it brought the model closer to the float model on held-out images.
     difference = qat["difference_from_float"]
     assert 0 < difference["before"] < 0.5 and 0 < difference["after"] < 0.5

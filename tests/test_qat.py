@@ -39,6 +39,22 @@ for layer in qat_model.layers:
         ranges = [v for v in layer.weights if v.name.split("/")[-1].startswith("depthwise_kernel_min")]
         if ranges:  # none for a layer kept float
             depthwise[inner.name] = [int(ranges[0].shape[0]), int(np.prod(inner.depthwise_kernel.shape[2:]))]
+# Every activation range is the float model's own min and max over the calibration images (0 included),
+# observed here on the Keras 3 model, independently of the tf_keras rebuild that set them.
+import keras
+range_variables = qat.tuning._activation_range_variables(qat_model)
+top = {layer.name for layer in model.layers}  # the head's layers (the backbone's sit inside its own model)
+observed = [n for n in range_variables if n in top and n != qat.tuning.PREPROCESSING]
+probe = keras.Model(model.inputs, [model.get_layer(n).output for n in observed])
+outputs = [probe(x, training=False) for x in images]
+range_errors = []
+for i, name in enumerate(observed):
+    low = min(0.0, min(float(np.min(o[i])) for o in outputs))
+    high = max(0.0, max(float(np.max(o[i])) for o in outputs))
+    for variable in range_variables[name]:
+        want = low if variable.name.split(":")[0].endswith("_min") else high
+        range_errors.append(float(np.max(np.abs(variable.numpy() - want))) / max(1.0, abs(want)))
+input_range = sorted(float(v.numpy().max()) for v in range_variables["__input__"])
 # Calibration images darker than 255 leave the input normalisation's range at all of [0, 255]'s.
 narrow = qat.quantize_model(tk_model, stacks)
 qat.initialise_ranges(tk_model, narrow, [0.5 * x for x in images])
@@ -66,7 +82,8 @@ for x in images:
     simulated = qat_model(x, training=False).numpy().reshape(-1)
     ratios.append(np.log(deployed / simulated))
 ratios = np.concatenate(ratios)
-print(json.dumps({"depthwise": depthwise, "attention_filters_constant": attention_filters,
+print(json.dumps({"range_errors": range_errors, "ranges_checked": len(observed), "input_range": input_range,
+                  "depthwise": depthwise, "attention_filters_constant": attention_filters,
                   "stack_concatenations": stack_concatenations, "preprocessing_range": sorted([low, high]),
                   "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
                   "bias": float(np.mean(ratios))}))
@@ -117,3 +134,11 @@ def test_the_input_normalisation_keeps_the_range_of_every_input_value(fidelity):
     # mobilenet_v2's normalisation maps [0, 255] to [-1, 1].
     assert fidelity["preprocessing_range"] == pytest.approx([-1.0, 1.0], abs=1e-6)
 
+
+
+@pytest.mark.slow
+def test_fake_quant_ranges_start_at_the_float_models_calibrated_ranges(fidelity):
+    # tfmot starts each at [-6, 6]; a PTQ-like start is the float model's range on the calibration images.
+    assert fidelity["ranges_checked"] >= 20  # the head's
+    assert max(fidelity["range_errors"]) < 1e-4, fidelity["range_errors"]
+    assert fidelity["input_range"] == [0.0, 255.0]

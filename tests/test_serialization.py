@@ -183,3 +183,36 @@ def test_a_mixed_precision_model_keeps_its_precision_through_a_file(tmp_path, rn
         keras.mixed_precision.set_global_policy("float32")
     with pytest.raises(ConfigError, match="Unknown precision 'float8'"):
         BanetDepthEstimator(backbone="mobilenet_v2", input_size=(64, 64), precision="float8")
+
+
+@pytest.mark.parametrize("variant", ["markov", "local"])
+def test_markov_and_local_run_and_learn_in_mixed_float16(variant, rng):
+    """The two variants whose attention is built differently (the Markov chain, the local windows): in
+    float16 they compute the float32 model's depth, and their loss-scaled gradients are finite and close."""
+    import tensorflow as tf
+
+    config = ModelConfig(variant, "mobilenet_v2", (64, 96))
+    full = build_banet_from_config(config)
+    half = build_banet_from_config(config, precision="mixed_float16")
+    weights = [w + rng.normal(0, 0.05, w.shape).astype(w.dtype) for w in full.get_weights()]  # not the init
+    full.set_weights(weights)
+    half.set_weights(weights)
+    assert half.get_layer("attention").compute_dtype == "float16" and half.output.dtype == "float32"
+    images = random_images(rng, size=(64, 96))
+    target = tf.constant(rng.uniform(5, 40, (2, 64, 96, 1)).astype("float32"))
+    expected = np.asarray(full(images, training=False))
+    got = np.asarray(half(images, training=False))
+    assert np.isfinite(got).all() and np.median(np.abs(got - expected) / expected) < 0.01
+    gradients, scale = {}, 2.0**12  # a loss scale, as LossScaleOptimizer applies: float16 gradients stay normal
+    for name, model in (("float32", full), ("mixed_float16", half)):
+        with tf.GradientTape() as tape:
+            loss = tf.reduce_mean(tf.abs(model(images, training=False) - target))
+            scaled = loss * scale if name == "mixed_float16" else loss
+        grads = tape.gradient(scaled, model.trainable_weights)
+        if name == "mixed_float16":
+            grads = [tf.cast(g, tf.float32) / scale for g in grads]
+        gradients[name] = np.concatenate([np.ravel(np.asarray(g, np.float32)) for g in grads])
+    assert np.isfinite(gradients["mixed_float16"]).all()
+    cosine = np.dot(gradients["float32"], gradients["mixed_float16"]) / (
+        np.linalg.norm(gradients["float32"]) * np.linalg.norm(gradients["mixed_float16"]))
+    assert cosine > 0.99, cosine

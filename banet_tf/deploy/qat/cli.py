@@ -88,6 +88,8 @@ def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
                        get_loss(args.loss, args.variance_focus), args.steps, args.learning_rate,
                        teacher=tk_model if args.target == "float" else None)
     train_s = time.perf_counter() - start
+    changes = [float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(start_weights, qat_model.get_weights(),
+                                                                        strict=True)]
     after = difference_from_float(qat_model, tk_model, held_out)
     kept = after <= before
     if not kept:
@@ -97,7 +99,9 @@ def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
           f"{100 * before:.2f} % before the fine-tune, {100 * after:.2f} % after; "
           f"{'the fine-tuned' if kept else 'the calibrated (not fine-tuned)'} model is converted", flush=True)
     return {"losses": losses, "train_s": round(train_s, 1), "held_out_images": len(held_out),
-            "difference_from_float": {"before": before, "after": after}, "fine_tune_kept": kept}
+            "difference_from_float": {"before": before, "after": after}, "fine_tune_kept": kept,
+            "weights_changed": {"variables": len(changes), "changed": sum(c > 0 for c in changes),
+                                "max_abs_change": max(changes, default=0.0)}}
 
 
 def main(argv=None) -> int:
