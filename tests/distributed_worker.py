@@ -36,7 +36,7 @@ def main():
     weights = [np.asarray(v.numpy()) for v in trainer.model.weights]
     digest = float(sum(np.sum(w.astype(np.float64) * (i + 1)) for i, w in enumerate(weights)))
     with open(out_json, "w") as f:
-        json.dump({"losses": trainer.losses, "weights_checksum": digest,
+        json.dump({"losses": trainer.losses, "weights_checksum": digest, "batch_names": trainer.batch_names,
                    "replicas": trainer.strategy.num_replicas_in_sync,
                    "synchronized_bn": sum(bool(getattr(layer, "synchronized", False))
                                           for layer in _layers(trainer.model))},

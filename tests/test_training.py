@@ -134,20 +134,31 @@ def test_run_folder_contents(reference_run):
     assert "absrel" in result.stdout and "baseline" in result.stdout
 
 
+# training/fit.py, killed with SIGKILL by the run itself once step 4 is logged and before its checkpoint: a kill
+# at a known step, which no machine can outrun.
+_KILL_AT_STEP_4 = """
+import os, runpy, signal, sys
+from banet_tf.training import trainer
+log_step = trainer.Trainer._log_step
+def killing(self, state, *args):
+    log_step(self, state, *args)
+    if state.value("step") == 4:
+        os.kill(os.getpid(), signal.SIGKILL)
+trainer.Trainer._log_step = killing
+sys.argv = [{fit!r}, *sys.argv[1:]]
+runpy.run_path({fit!r}, run_name="__main__")
+"""
+
+
 @pytest.mark.slow
 def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, tmp_path):
     args = _fit_args(kitti_root[0], tmp_path, "killed")
-    process = subprocess.Popen([sys.executable, FIT, *args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while time.time() < deadline and not any(s >= 2 for s in _checkpoint_steps(tmp_path / "killed")):
-        if process.poll() is not None:
-            pytest.fail("the run ended before it could be killed")
-        time.sleep(0.2)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
+    killed = subprocess.run([sys.executable, "-c", _KILL_AT_STEP_4.format(fit=FIT), *args], cwd=ROOT,
+                            capture_output=True, text=True, timeout=600)
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    assert _checkpoint_steps(tmp_path / "killed")[-1] == 3  # step 4 was done and logged, not saved
+    assert len((tmp_path / "killed" / "train_log.jsonl").read_text().splitlines()) == 4
     killed_at = max(_checkpoint_steps(tmp_path / "killed"))
-    assert killed_at < 6
     assert not (tmp_path / "killed" / "metrics.json").exists()
     # Without --resume the folder is not overwritten.
     refused = _run(args)
@@ -168,11 +179,27 @@ def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, t
             assert resumed_steps[entry["step"]] == pytest.approx(entry["loss"], rel=0.02)
 
 
-def test_resume_restores_state_and_data_order(kitti_root, tmp_path):
-    """Interrupted after 2 of 4 steps and resumed: the same batches, the restored optimizer and schedule."""
+def test_resume_restores_state_and_data_order(kitti_root, tmp_path, monkeypatch):
+    """Interrupted after 3 of 4 steps and resumed: the same batches, and the weights, every optimizer slot,
+    the learning rate and the plateau schedule exactly as the interrupted run held them."""
     import dataclasses
 
     from banet_tf.training.trainer import Trainer, TrainingInterrupted
+
+    held = {}  # each run's model, optimizer and state, as `_restore` leaves them
+    restore = Trainer._restore
+
+    def capturing(self, model, optimizer, state):
+        manager = restore(self, model, optimizer, state)
+        held[self.train_config.resume] = (model, optimizer, state)
+        if self.train_config.resume:  # what the resumed run starts from, before any step changes it
+            held["restored"] = ([w.numpy() for w in model.weights],
+                                {v.path: v.numpy() for v in optimizer.variables},
+                                {k: v.numpy() for k, v in state.variables().items()},
+                                float(np.asarray(optimizer.learning_rate)))
+        return manager
+
+    monkeypatch.setattr(Trainer, "_restore", capturing)
 
     data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(96, 320), downsample=4,
                       deterministic=True)
@@ -192,8 +219,21 @@ def test_resume_restores_state_and_data_order(kitti_root, tmp_path):
     interrupted.losses = StopAfter()
     with pytest.raises(TrainingInterrupted, match="interrupted at step 3"):
         interrupted.run()
+    cut_model, cut_optimizer, cut_state = held[False]
     resumed = Trainer(data, model, dataclasses.replace(base, name="cut", resume=True), log=lambda *a: None)
     resumed.run()
+    weights, slots, state, learning_rate = held["restored"]
+    for restored, live in zip(weights, cut_model.weights, strict=True):
+        np.testing.assert_array_equal(restored, live.numpy())
+    live_slots = {v.path: v.numpy() for v in cut_optimizer.variables}
+    assert set(slots) == set(live_slots) and len(slots) > 2 * len(cut_model.trainable_weights)  # Adam: m and v
+    for path, value in live_slots.items():
+        np.testing.assert_array_equal(slots[path], value, err_msg=path)
+    assert int(slots[cut_optimizer.iterations.path]) == 3
+    live_state = {k: v.numpy() for k, v in cut_state.variables().items()}
+    assert state == live_state and state["step"] == 3 and state["epoch"] == 1 and state["step_in_epoch"] == 1
+    assert np.isfinite(state["best_monitor"]) and np.isfinite(state["plateau_best"])  # epoch 1 was scored
+    assert learning_rate == pytest.approx(float(live_state["learning_rate"]), rel=1e-7)
     assert interrupted.batch_names + resumed.batch_names == reference.batch_names
     assert len(resumed.batch_names) == 1
     assert resumed.losses[0] == pytest.approx(reference.losses[3], rel=0.02)
@@ -262,6 +302,20 @@ def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
         assert worker.returncode == 0, output[-3000:]
     results = [json.loads((tmp_path / f"worker_{i}.json").read_text()) for i in range(2)]
     assert results[0]["replicas"] == results[1]["replicas"] == 2
+    # Each step, the two workers took the two halves of one global batch: different samples, which together
+    # are the batch a single process draws at that step (the same 6 steps of the same shuffled epoch).
+    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.registry import index_dataset
+
+    data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(96, 320), downsample=4,
+                      deterministic=True)
+    expected = [sorted(n.decode() for n in batch["name"].numpy()) for batch in
+                build_dataset(index_dataset(data, progress=False), data, "train", 2, repeat=None).take(6)]
+    first, second = (r["batch_names"] for r in results)
+    assert len(first) == len(second) == 6
+    for step, (mine, theirs) in enumerate(zip(first, second, strict=True)):
+        assert len(mine) == len(theirs) == 1 and sorted(mine + theirs) == expected[step], step
+    assert sum(a != b for a, b in zip(first, second, strict=True)) >= 5  # not the same shard on both
     assert results[0]["weights_checksum"] == results[1]["weights_checksum"]
     assert results[0]["losses"] == pytest.approx(results[1]["losses"])
     losses = results[0]["losses"]
