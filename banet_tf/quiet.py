@@ -80,12 +80,15 @@ def native_output():
     if verbose():
         yield
         return
-    with _captured_fds() as texts:
-        yield
-    for fd, text in texts.items():
-        kept = [line for line in text.splitlines(keepends=True) if not NOTICES.search(line.rstrip("\n"))]
-        if kept:
-            os.write(fd, "".join(kept).encode())
+    texts: dict[int, str] = {}
+    try:
+        with _captured_fds() as texts:
+            yield
+    finally:  # on an exception too: what was captured may say why
+        for fd, text in texts.items():
+            kept = [line for line in text.splitlines(keepends=True) if not NOTICES.search(line.rstrip("\n"))]
+            if kept:
+                os.write(fd, "".join(kept).encode())
 
 
 @contextlib.contextmanager
