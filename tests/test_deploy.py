@@ -384,15 +384,11 @@ def test_infer_folders_and_videos(exported, tmp_path):
             break
         decoded.append(picture.astype(np.float32))
     assert len(decoded) == 3
-    for i, picture in enumerate(decoded):
-        source = cv2.VideoCapture(str(video))
-        for _ in range(i + 1):
-            ok, frame = source.read()
+    source = cv2.VideoCapture(str(video))
+    for picture in decoded:  # this briefly trained model's depth hardly varies between frames: their order
+        ok, frame = source.read()  # is checked with a model that follows its input (test_metadata.py)
         expected = colorize_depth(predict_image(model, cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)), 40.0)
-        assert picture.shape == expected.shape
-        errors = [np.abs(picture - colorize_depth(predict_image(model, cv2.cvtColor(other, cv2.COLOR_BGR2RGB)),
-                                                   40.0)).mean() for other in frames]
-        assert np.abs(picture - expected).mean() < 12.0 and int(np.argmin(errors)) == i, errors
+        assert ok and picture.shape == expected.shape and np.abs(picture - expected).mean() < 12.0
 
 
 @pytest.mark.slow

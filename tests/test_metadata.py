@@ -215,3 +215,52 @@ def test_accelerator_runs_compiled_model_with_cpu_fallback(tiny_tflite, tmp_path
     bad = subprocess.run([*command[:-1], "tpu", "--out", str(tmp_path / "bad")], capture_output=True, text=True,
                          cwd=ROOT)
     assert bad.returncode == 2 and "invalid choice: 'tpu'" in bad.stderr
+
+
+def test_a_video_is_the_colour_map_of_each_frames_depth_in_order_and_rescaled(tmp_path):
+    """`run_video` on a model whose depth follows its input (1 m + brightness / 10): each frame of the mp4 is
+    the colour map of that frame's depth, in order, on the fixed scale; `--focal-px` rescales every frame."""
+    import cv2
+    import tensorflow as tf
+
+    from banet_tf.runtime.imaging import colorize_depth
+    from banet_tf.runtime.infer import predict_image, run_video
+    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.runtime.metadata import embed
+
+    @tf.function(input_signature=[tf.TensorSpec((1, 16, 16, 3), tf.float32)])
+    def brightness(x):
+        return 1.0 + tf.reduce_mean(x, axis=-1, keepdims=True) / 10.0
+
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([brightness.get_concrete_function()], brightness)
+    path = tmp_path / "bright.tflite"
+    path.write_bytes(embed(converter.convert(), {"format": "float32", "training": {"focal_px": 10.0}}))
+    model = DepthModel(str(path))
+    ramp = np.linspace(0, 1, 32)[None, :, None]
+    frames = [np.clip(ramp * level + offset, 0, 255).astype(np.uint8).repeat(32, 0).repeat(3, 2)
+              for level, offset in ((60, 0), (0, 250), (250, 0), (0, 5))]
+    video = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 5, (32, 32))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+
+    def decoded(path):
+        capture, pictures = cv2.VideoCapture(str(path)), []
+        while (read := capture.read())[0]:
+            pictures.append(read[1].astype(np.float32))
+        return pictures
+
+    sources = decoded(video)
+    # fx 40 px on these 32-pixel-wide frames, fitted to the 16-pixel input, against the training camera's
+    # 10 px there: depth x 40 * (16 / 32) / 10 = 2.
+    for name, focal, factor in (("plain", None, 1.0), ("focal", 40.0, 2.0)):
+        out = tmp_path / f"{name}.mp4"
+        assert run_video(model, str(video), str(out), 40.0, log=lambda *a: None, focal_px=focal) == len(frames)
+        pictures = decoded(out)
+        assert len(pictures) == len(frames)
+        expected = [colorize_depth(factor * predict_image(model, cv2.cvtColor(s.astype(np.uint8), cv2.COLOR_BGR2RGB)),
+                                   40.0).astype(np.float32) for s in sources]
+        for i, picture in enumerate(pictures):
+            errors = [float(np.abs(picture - e).mean()) for e in expected]
+            assert int(np.argmin(errors)) == i and errors[i] < 10.0, (name, i, errors)
