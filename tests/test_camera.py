@@ -198,3 +198,21 @@ def test_a_model_trained_on_one_camera_is_metric_on_another_with_its_focal_lengt
     home_factor = focal_scale(KITTI_FX, fit_to_input(np.zeros((352, 1216, 3), np.uint8), (96, 320))[1],
                               KITTI_FX / 4)
     assert unscaled["scale"] / home["scale"] == pytest.approx(ratio * home_factor, rel=0.15), summary
+
+
+def test_the_export_describes_the_training_camera_from_the_run_or_the_dataset(kitti_root, tmp_path):
+    """`camera.json` beside the model when training wrote one; for an older run, the training split's files."""
+    import json
+
+    from banet_tf.config import DataConfig
+    from banet_tf.data.camera import CAMERA_FILE
+    from banet_tf.data.sample import KITTI_FX
+    from banet_tf.deploy.export_cli import training_description
+
+    data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), downsample=4)
+    model_path = str(tmp_path / "best.keras")
+    older = training_description(data, "train", model_path)
+    assert older["dataset"] == "kitti" and older["split"] == "train"
+    assert older["focal_px"] == pytest.approx(KITTI_FX / 4) and older["image_focal_px"] == pytest.approx(KITTI_FX)
+    (tmp_path / CAMERA_FILE).write_text(json.dumps({**older, "focal_px": 123.0}))
+    assert training_description(data, "train", model_path)["focal_px"] == 123.0

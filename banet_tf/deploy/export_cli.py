@@ -19,6 +19,7 @@ threshold, 2 on bad input.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -213,8 +214,9 @@ def training_description(data, train_split: str, model_path: str) -> dict:
     from banet_tf.data.registry import index_dataset
 
     camera = read_camera(os.path.dirname(os.path.abspath(model_path)))
-    if camera is None:
-        camera = training_camera(index_dataset(data, train_split).samples, data.downsample)
+    if camera is None:  # a run from before camera.json: the focal lengths come from the files beside the images
+        headers = dataclasses.replace(data, validation="headers")
+        camera = training_camera(index_dataset(headers, train_split).samples, data.downsample)
     return {"dataset": data.dataset, "split": train_split, **camera}
 
 
