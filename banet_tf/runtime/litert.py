@@ -10,7 +10,7 @@ With an `accelerator` (`ACCELERATORS`), LiteRT's `CompiledModel` runs it on
 that accelerator, with the CPU taking whatever the accelerator cannot: no
 GPU or NPU present means everything on the CPU, which the model says
 (`DepthModel.engine`). On the CPU both engines give the same outputs, bit
-for bit, in the same time (`benchmarks/README.md`).
+for bit, in the same time (the README's "Accelerators" has the figures).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import weakref
 import numpy as np
 
 from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
-from banet_tf.quiet import native_output
+from banet_tf.quiet import captured_native_output, native_output
 from banet_tf.runtime import metadata
 
 
@@ -95,12 +95,9 @@ class CompiledRunner:
     Attributes:
         engine: What runs the model, in words, for the run's start-up line:
             the accelerator, or the CPU and why.
-        on_accelerator: False when everything runs on the CPU (also for "cpu").
     """
 
     def __init__(self, path: str, accelerator: str, threads: int):
-        from banet_tf.quiet import captured_native_output
-
         if accelerator not in ACCELERATORS:
             raise ValueError(f"Unknown accelerator {accelerator!r}. Valid accelerators: {', '.join(ACCELERATORS)}.")
         self._model, self._log, self._ran = None, [], False
@@ -113,7 +110,7 @@ class CompiledRunner:
     def _start(self, path: str, accelerator: str, threads: int) -> None:
         if accelerator == "cpu":
             self._compile(path, "cpu", threads)
-            self.engine, self.on_accelerator = "LiteRT CompiledModel on the CPU (XNNPACK)", False
+            self.engine = "LiteRT CompiledModel on the CPU (XNNPACK)"
         else:
             name = accelerator.upper()
             try:
@@ -122,13 +119,13 @@ class CompiledRunner:
             except RuntimeError as error:
                 reason = _absence(self._log, accelerator) or " ".join(str(error).split())
                 self._compile(path, "cpu", threads)
-                self.engine, self.on_accelerator = f"the CPU: no usable {name} here ({reason})", False
+                self.engine = f"the CPU: no usable {name} here ({reason})"
             else:
                 if reason is not None:
-                    self.engine, self.on_accelerator = f"the CPU: no {name} here ({reason})", False
+                    self.engine = f"the CPU: no {name} here ({reason})"
                 else:
                     some = "" if self._model.is_fully_accelerated() else ", the ops it cannot run on the CPU"
-                    self.engine, self.on_accelerator = f"LiteRT CompiledModel on the {name}{some}", True
+                    self.engine = f"LiteRT CompiledModel on the {name}{some}"
         signature = self._model.get_signature_list()
         key = next(iter(signature))
         self._inputs = self._model.create_input_buffers(0)
@@ -139,8 +136,6 @@ class CompiledRunner:
 
     def _compile(self, path: str, accelerator: str, threads: int) -> None:
         """Compiles for `accelerator` (with the CPU beside it); LiteRT's log goes to `_log`, not the screen."""
-        from banet_tf.quiet import captured_native_output
-
         with captured_native_output() as log:
             try:
                 from ai_edge_litert.compiled_model import CompiledModel
@@ -158,8 +153,6 @@ class CompiledRunner:
 
     def run(self, network_input: np.ndarray) -> np.ndarray:
         """The output tensor, flat, of one batch-of-one input already in the model's dtype."""
-        from banet_tf.quiet import captured_native_output
-
         if not self._ran:
             with captured_native_output():  # the first call sets up a LiteRT environment of its own, and logs it
                 self._ran = True
@@ -170,8 +163,6 @@ class CompiledRunner:
 
     def close(self) -> None:
         """Releases the compiled model and its LiteRT environment, whose farewell log stays off the screen."""
-        from banet_tf.quiet import captured_native_output
-
         if self._model is None:
             return
         with captured_native_output():
