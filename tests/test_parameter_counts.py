@@ -5,7 +5,6 @@ section 1): 26,472,000 in the backbone plus the head of the variant, whose
 global-context FC grows with the input size (so KITTI's and DIODE's rows differ).
 """
 
-import dataclasses
 import functools
 import glob
 import os
@@ -13,8 +12,9 @@ import os
 import keras
 import pytest
 
-from banet_tf.config import VARIANTS
-from banet_tf.models.estimator import build_banet_from_config
+from banet_tf.config import VARIANTS, ModelConfig
+from banet_tf.models.backbones import build_backbone
+from banet_tf.models.estimator import build_banet_from_config, build_banet_head
 from banet_tf.paper import TABLES
 from banet_tf.summary import summarize
 from banet_tf.training import options
@@ -49,26 +49,44 @@ def test_paper_config_builds_with_the_papers_parameter_count(key, variant):
     assert model_config.backbone_weights == "weights/densenet161_imagenet.weights.h5"
 
     # Built as configured, but from random weights: the converted ImageNet file is not in the repository.
-    trainable, weights, backbone = _counts(dataclasses.replace(model_config, backbone_weights=None, max_depth_m=1.0))
-    assert trainable == weights
+    # The backbone is built once per input size; each variant's head from the backbone's stage shapes.
+    backbone, stages = _backbone(model_config.input_size)
+    trainable = backbone + _head_count(variant, stages)
     # The construction reproduces the table to its two decimals.
     assert round(trainable / 1e6, 2) == table.rows[variant]["params_m"]
     # torchvision's DenseNet161 without its classifier: 26,472,000 parameters.
     assert backbone == 26_472_000
 
 
-@functools.cache
-def _counts(model_config):
-    """`(summarize's trainable count, the trainable weights' sizes summed, the backbone's)` of one build.
-
-    Called with the max depth set to 1: it only scales the output and holds no parameter, so DIODE's
-    three tables, which share an input size, build each variant once.
-    """
+@pytest.mark.slow
+@pytest.mark.parametrize("input_size", sorted({table.input_size for table in TABLES.values()}))
+def test_a_whole_model_counts_its_backbone_and_head(input_size):
+    """One whole BANet-Full per paper input size: `summarize` counts what its weights hold, and that is the
+    backbone's count plus the head's alone, as the per-variant rows above add them."""
     keras.backend.clear_session()
-    model = build_banet_from_config(model_config)
+    model = build_banet_from_config(ModelConfig("full", "densenet161", input_size, max_depth_m=1.0))
     summary = summarize(model)
-    return (summary["parameters"]["trainable"], sum(int(w.numpy().size) for w in model.trainable_weights),
-            summary["parameters"]["by_part"]["backbone"]["trainable"])
+    trainable = summary["parameters"]["trainable"]
+    assert trainable == sum(int(w.numpy().size) for w in model.trainable_weights)
+    backbone, stages = _backbone(input_size)
+    assert summary["parameters"]["by_part"]["backbone"]["trainable"] == backbone
+    assert stages == tuple(tuple(int(d) for d in output.shape[1:]) for output in model.backbone.outputs)
+    assert trainable == backbone + _head_count("full", stages)
+
+
+@functools.cache
+def _backbone(input_size):
+    """`(trainable parameters, the five stage shapes)` of DenseNet161 at `input_size`, built once per size."""
+    keras.backend.clear_session()
+    backbone = build_backbone("densenet161", input_size)
+    count = sum(int(w.numpy().size) for w in backbone.trainable_weights)
+    return count, tuple(tuple(int(d) for d in output.shape[1:]) for output in backbone.outputs)
+
+
+@functools.cache
+def _head_count(variant, stages):
+    """The trainable parameters of a variant's head alone on those stages."""
+    return sum(int(w.numpy().size) for w in build_banet_head(variant, stages).trainable_weights)
 
 
 def test_a_config_without_a_data_root_is_refused(capsys):
