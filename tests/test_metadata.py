@@ -188,12 +188,12 @@ def test_accelerator_runs_compiled_model_with_cpu_fallback(tiny_tflite, tmp_path
             assert compiled.benchmark(3)["runs"] == 3
             engine = compiled.engine
         if accelerator == "cpu" or engine.startswith("the CPU: no"):
-            assert engine == "LiteRT CompiledModel on the CPU (XNNPACK)" if accelerator == "cpu" else \
+            assert engine == "LiteRT's CompiledModel on the CPU (XNNPACK)" if accelerator == "cpu" else \
                 engine.startswith(f"the CPU: no usable {accelerator.upper()} here (") or \
                 engine.startswith(f"the CPU: no {accelerator.upper()} here ("), engine
             np.testing.assert_array_equal(depth, reference)
         else:  # a machine with that accelerator
-            assert engine.startswith(f"LiteRT CompiledModel on the {accelerator.upper()}"), engine
+            assert engine.startswith(f"LiteRT's CompiledModel on the {accelerator.upper()}"), engine
             np.testing.assert_allclose(depth, reference, rtol=1e-2, atol=1e-2)
     with pytest.raises(ValueError, match="Unknown accelerator 'tpu'"):
         DepthModel(str(model), accelerator="tpu")
@@ -203,12 +203,12 @@ def test_accelerator_runs_compiled_model_with_cpu_fallback(tiny_tflite, tmp_path
     command = [sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--accelerator", "gpu"]
     result = subprocess.run([*command, "--out", str(tmp_path / "gpu")], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
-    assert "runs on the CPU: no usable GPU here (" in result.stdout or "runs on LiteRT CompiledModel on the GPU" \
+    assert "runs on the CPU: no usable GPU here (" in result.stdout or "runs on LiteRT's CompiledModel on the GPU" \
         in result.stdout, result.stdout
     assert "INFO: [" not in result.stdout + result.stderr  # LiteRT's own log stays back
     plain = subprocess.run([sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--out",
                             str(tmp_path / "plain")], capture_output=True, text=True, cwd=ROOT)
-    assert "runs on LiteRT interpreter on the CPU (XNNPACK)" in plain.stdout
+    assert "runs on the LiteRT interpreter on the CPU (XNNPACK)" in plain.stdout
     if "no usable GPU" in result.stdout:
         np.testing.assert_array_equal(np.load(tmp_path / "gpu" / "frame_depth.npy"),
                                       np.load(tmp_path / "plain" / "frame_depth.npy"))

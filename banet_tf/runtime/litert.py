@@ -110,7 +110,7 @@ class CompiledRunner:
     def _start(self, path: str, accelerator: str, threads: int) -> None:
         if accelerator == "cpu":
             self._compile(path, "cpu", threads)
-            self.engine = "LiteRT CompiledModel on the CPU (XNNPACK)"
+            self.engine = "LiteRT's CompiledModel on the CPU (XNNPACK)"
         else:
             name = accelerator.upper()
             try:
@@ -125,7 +125,7 @@ class CompiledRunner:
                     self.engine = f"the CPU: no {name} here ({reason})"
                 else:
                     some = "" if self._model.is_fully_accelerated() else ", the ops it cannot run on the CPU"
-                    self.engine = f"LiteRT CompiledModel on the {name}{some}"
+                    self.engine = f"LiteRT's CompiledModel on the {name}{some}"
         signature = self._model.get_signature_list()
         key = next(iter(signature))
         self._inputs = self._model.create_input_buffers(0)
@@ -248,7 +248,7 @@ class DepthModel:
         self.input_scale, self.input_zero_point = self._input["quantization"]
         self.output_scale, self.output_zero_point = self._output["quantization"]
         self._compiled = None
-        self.engine = "LiteRT interpreter on the CPU (XNNPACK)"
+        self.engine = "the LiteRT interpreter on the CPU (XNNPACK)"
         if accelerator is not None:
             try:
                 self._compiled = CompiledRunner(path, accelerator, threads)
