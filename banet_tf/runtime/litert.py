@@ -25,7 +25,7 @@ import weakref
 import numpy as np
 
 from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
-from banet_tf.quiet import captured_native_output, native_output
+from banet_tf.quiet import captured_native_output, flush_all, native_output, verbose
 from banet_tf.runtime import metadata
 
 
@@ -86,7 +86,7 @@ _ABSENT = {
     "npu": re.compile(r"(NPU accelerator could not be loaded.*|No compiler plugin found.*)$"),
 }
 _OPEN: weakref.WeakSet = weakref.WeakSet()
-_STARTED: list[bool] = []  # non-empty once a CompiledRunner has been made
+_started = False  # once a CompiledRunner has been made, LiteRT's shared environment lives to the process's end
 
 
 class CompiledRunner:
@@ -100,12 +100,15 @@ class CompiledRunner:
     def __init__(self, path: str, accelerator: str, threads: int):
         if accelerator not in ACCELERATORS:
             raise ValueError(f"Unknown accelerator {accelerator!r}. Valid accelerators: {', '.join(ACCELERATORS)}.")
-        self._model, self._log, self._ran = None, [], False
-        with captured_native_output():  # LiteRT logs its environment's set-up as the buffers are made
+        global _started
+        self._model, self._log = None, []
+        # LiteRT logs the set-up of the environments it makes: for the compile, the buffers, and the first run.
+        with captured_native_output():
             self._start(path, accelerator, threads)
+            self.run(np.zeros(self._input_shape, self._input_dtype))  # a warm-up run, out of sight
             gc.collect()  # a failed attempt's environment, held by its traceback, is let go (and logs it) here
         _OPEN.add(self)
-        _STARTED.append(True)
+        _started = True
 
     def _start(self, path: str, accelerator: str, threads: int) -> None:
         if accelerator == "cpu":
@@ -130,6 +133,8 @@ class CompiledRunner:
         key = next(iter(signature))
         self._inputs = self._model.create_input_buffers(0)
         self._outputs = self._model.create_output_buffers(0)
+        model_input = self._model.get_input_tensor_details(key)[signature[key]["inputs"][0]]
+        self._input_shape, self._input_dtype = tuple(model_input["shape"]), np.dtype(model_input["dtype"])
         output = self._model.get_output_tensor_details(key)[signature[key]["outputs"][0]]
         self._output_size = int(np.prod(output["shape"]))
         self._output_dtype = np.dtype(output["dtype"])
@@ -153,10 +158,6 @@ class CompiledRunner:
 
     def run(self, network_input: np.ndarray) -> np.ndarray:
         """The output tensor, flat, of one batch-of-one input already in the model's dtype."""
-        if not self._ran:
-            with captured_native_output():  # the first call sets up a LiteRT environment of its own, and logs it
-                self._ran = True
-                return self.run(network_input)
         self._inputs[0].write(np.ascontiguousarray(network_input))
         self._model.run_by_index(0, self._inputs, self._outputs)
         return self._outputs[0].read(self._output_size, self._output_dtype)
@@ -183,12 +184,10 @@ def _absence(log: list[str], accelerator: str) -> str | None:
 def _close_open_runners() -> None:
     """Closes what is still open, quietly; LiteRT's shared environment says goodbye on stderr after Python's
     last word, so once a `CompiledModel` has run, stderr is shut first (BANET_VERBOSE=1 keeps it)."""
-    from banet_tf import quiet
-
     for runner in list(_OPEN):
         runner.close()
-    if _STARTED and not quiet.verbose():
-        quiet.flush_all()
+    if _started and not verbose():
+        flush_all()
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, 2)
 
