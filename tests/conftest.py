@@ -47,3 +47,44 @@ def copy_tree(source, destination):
 
     shutil.copytree(source, destination)
     return destination
+
+
+
+def pytest_collection_modifyitems(config, items):
+    """Work units for the processes the suite runs on (pytest-xdist, `--dist loadgroup`), heaviest first.
+
+    A test module is one unit, so that its module-scoped fixtures and cached builds are made once, on one
+    process. A slow test that shares nothing with its module (no module-scoped fixture) is a unit of its own,
+    so that one module's long tests can run side by side. Units are queued heaviest first (pyproject.toml
+    keeps xdist from reordering them): the modules whose slow tests share a fixture (a trained run, an
+    export), then the other modules with slow tests, then the stand-alone slow tests, then the rest, so
+    that the longest work starts first and short tests fill the other processes at the end.
+    """
+    def shares_module_state(item):
+        info = getattr(item, "_fixtureinfo", None)
+        return info is not None and any(
+            d.scope in ("module", "class", "package") for name in info.names_closure
+            for d in info.name2fixturedefs.get(name, ()))
+
+    def group_of(item):
+        mark = item.get_closest_marker("xdist_group")
+        return None if mark is None else (mark.args[0] if mark.args else mark.kwargs.get("name"))
+
+    # Per group, negated for an ascending sort: its slow tests that share a module-scoped fixture, all its slow tests.
+    slow_in_group: dict[str, list[int]] = {}
+    for item in items:
+        slow, shared = item.get_closest_marker("slow") is not None, shares_module_state(item)
+        if group_of(item) is None and not (slow and not shared):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+        if group_of(item) is not None:
+            counts = slow_in_group.setdefault(group_of(item), [0, 0])
+            counts[0] -= slow and shared
+            counts[1] -= slow
+
+    def weight(item):
+        if group_of(item) is None:
+            return (1, 0, 0)
+        counts = slow_in_group[group_of(item)]
+        return (0, *counts) if counts[1] else (2, 0, 0)
+
+    items.sort(key=weight)  # stable: a unit's tests keep their order

@@ -19,6 +19,9 @@ from banet_tf.paper import TABLES
 from banet_tf.summary import summarize
 from banet_tf.training import options
 
+# One work unit of the parallel suite (tests/conftest.py): the backbones built once below serve every test.
+pytestmark = pytest.mark.xdist_group("parameter_counts")
+
 CONFIGS = os.path.join(os.path.dirname(__file__), "..", "configs")
 CASES = [(key, variant) for key in TABLES for variant in VARIANTS]
 

@@ -179,6 +179,7 @@ def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, t
             assert resumed_steps[entry["step"]] == pytest.approx(entry["loss"], rel=0.02)
 
 
+@pytest.mark.slow
 def test_resume_restores_state_and_data_order(kitti_root, tmp_path, monkeypatch):
     """Interrupted after 3 of 4 steps and resumed: the same batches, and the weights, every optimizer slot,
     the learning rate and the plateau schedule exactly as the interrupted run held them."""
@@ -396,8 +397,10 @@ def test_mixed_float16_trains_with_loss_scaling_and_a_float32_output(kitti_root,
 
     from banet_tf.training.trainer import Trainer
 
-    data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(96, 320), downsample=4)
-    model = ModelConfig(backbone="mobilenet_v2", input_size=(96, 320))
+    # A 256x384 crop at a quarter (64x96): float16 convolutions are emulated on a CPU, and slow.
+    data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(64, 96), crop_size=(256, 384),
+                      downsample=4)
+    model = ModelConfig(backbone="mobilenet_v2", input_size=(64, 96))
     train = TrainConfig(out_dir=str(tmp_path), name="fp16", epochs=1, steps_per_epoch=4, batch_size=2,
                         val_split="val", max_val_samples=2, mixed_precision="mixed_float16")
     trainer = Trainer(data, model, train, log=lambda *a: None)
