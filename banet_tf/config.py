@@ -152,7 +152,9 @@ class DataConfig:
         cache: Keep decoded samples in memory after the first epoch.
         deterministic: Keep element order fixed under parallel decoding.
         seed: Seed of shuffling and augmentation.
-        validation: `"full"` or `"headers"` (see `banet_tf.data.index`).
+        validation: `"headers"` (headers, trailers and raw depth arrays: seconds
+            for a KITTI-size split) or `"full"` (every file decoded); see
+            `banet_tf.data.index`.
         skip_bad: Skip bad samples (listed) instead of failing.
         raw_root, annotated_root, selection_root: KITTI parts stored elsewhere.
     """
@@ -174,7 +176,7 @@ class DataConfig:
     cache: bool = False
     deterministic: bool = False
     seed: int = 0
-    validation: str = "full"
+    validation: str = "headers"
     skip_bad: bool = False
     raw_root: str | None = None
     annotated_root: str | None = None

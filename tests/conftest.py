@@ -23,6 +23,19 @@ def random_images(rng, size=TINY_INPUT, batch=2):
     return rng.uniform(0, 255, size=(batch, *size, 3)).astype("float32")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def index_cache_folder(tmp_path_factory):
+    """The index cache (`banet_tf.data.index_cache`) of this session, and of the processes its tests start."""
+    folder = tmp_path_factory.mktemp("cache")
+    previous = os.environ.get("BANET_CACHE_DIR")
+    os.environ["BANET_CACHE_DIR"] = str(folder)
+    yield folder
+    if previous is None:
+        os.environ.pop("BANET_CACHE_DIR", None)
+    else:
+        os.environ["BANET_CACHE_DIR"] = previous
+
+
 @pytest.fixture(scope="session")
 def kitti_root(tmp_path_factory):
     """A small KITTI-layout sample: 8 annotated samples (2 drives), written once per session."""

@@ -288,3 +288,99 @@ def test_diode_missing_orphan_and_mismatched_files_are_named(tmp_path):
         f"mask is {height - 2}x{width} but its image {small_mask}.png is {height}x{width}"
     assert {s.name for s in index.samples}.isdisjoint({os.path.relpath(p, root / "train") for p in
                                                       (no_depth, no_mask, small_mask)})
+
+
+# --- the index cache -------------------------------------------------------------------------------
+
+
+def _age(root, seconds=600):
+    """Back-dates every file, so that the cache trusts them (it re-checks files changed just before it was written)."""
+    then = os.stat(root).st_mtime - seconds
+    for folder, _, files in os.walk(root):
+        for name in files:
+            os.utime(os.path.join(folder, name), (then, then))
+
+
+def _counting_inspections(monkeypatch):
+    from banet_tf.data import index as index_module
+
+    inspected = []
+    inspect = index_module.inspect_sample
+
+    def counting(sample, full=True):
+        inspected.append(sample.name)
+        return inspect(sample, full)
+
+    monkeypatch.setattr(index_module, "inspect_sample", counting)
+    return inspected
+
+
+def test_a_second_look_checks_only_what_changed(kitti_root, tmp_path, monkeypatch, capsys):
+    from banet_tf.data import index_cache
+
+    monkeypatch.setenv("BANET_CACHE_DIR", str(tmp_path / "cache"))
+    root = copy_tree(kitti_root[0], tmp_path / "kitti")
+    _age(root)
+    inspected = _counting_inspections(monkeypatch)
+    first = index_kitti(str(root), "train")
+    assert len(inspected) == len(first) == kitti_root[1]["train"]
+    [cache_file] = os.listdir(tmp_path / "cache" / "index")
+    inspected.clear()
+    second = index_kitti(str(root), "train")
+    assert inspected == [] and second.samples == first.samples and second.stats == first.stats
+    # A changed depth map (size and mtime) is checked again, and only it; so is an added drive's sample.
+    gt_folder = root / "data_depth_annotated/train/2011_09_26_drive_0001_sync/proj_depth/groundtruth/image_02"
+    gt = gt_folder / "0000000005.png"
+    depth = cv2.imread(str(gt), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(gt), (depth // 256).astype(np.uint8))
+    _age(root)
+    with pytest.raises(DatasetError, match=r"0000000005.png: 8-bit depth PNG"):
+        index_kitti(str(root), "train")
+    assert inspected == ["2011_09_26_drive_0001_sync/image_02/0000000005"]
+    # The bad result is cached too: the same error, with nothing decoded.
+    inspected.clear()
+    with pytest.raises(DatasetError, match=r"0000000005.png: 8-bit depth PNG"):
+        index_kitti(str(root), "train")
+    assert inspected == []
+    cv2.imwrite(str(gt), depth)  # mended: now, so within the racy window; checked again on each look
+    for _ in range(2):
+        inspected.clear()
+        assert index_kitti(str(root), "train").samples == first.samples
+        assert inspected == ["2011_09_26_drive_0001_sync/image_02/0000000005"]
+    # A removed sample is gone from the index, without a check of the others.
+    removed = sorted(gt_folder.iterdir())[-1]
+    removed.unlink()
+    _age(root)
+    inspected.clear()
+    third = index_kitti(str(root), "train")
+    assert len(third) == len(first) - 1 and removed.name[:-4] not in {s.name[-10:] for s in third.samples
+                                                                       if "0001_sync/image_02" in s.name}
+    assert inspected == ["2011_09_26_drive_0001_sync/image_02/0000000005"] or inspected == []
+    # A cache that is corrupt, or from another version, is ignored with one line, and rewritten.
+    path = tmp_path / "cache" / "index" / cache_file
+    for spoil, why in ((lambda text: text[: len(text) // 2], "unreadable"),
+                       (lambda text: text.replace(f'"version":{index_cache.VERSION}', '"version":0', 1),
+                        "written by index cache version 0")):
+        path.write_text(spoil(path.read_text()))
+        capsys.readouterr()
+        inspected.clear()
+        assert index_kitti(str(root), "train").samples == third.samples
+        warning = capsys.readouterr().err.strip().splitlines()
+        assert len(warning) == 1 and warning[0].startswith(f"warning: ignoring the index cache {path}: {why}")
+        assert len(inspected) == len(third)
+        inspected.clear()
+        index_kitti(str(root), "train")
+        assert inspected == []
+
+
+def test_only_a_writer_writes_the_cache_and_it_can_be_turned_off(kitti_root, tmp_path, monkeypatch):
+    monkeypatch.setenv("BANET_CACHE_DIR", str(tmp_path / "cache"))
+    root = copy_tree(kitti_root[0], tmp_path / "kitti")
+    _age(root)
+    index_kitti(str(root), "val", write_cache=False)  # a worker of a multi-worker run but its chief
+    assert not (tmp_path / "cache").exists()
+    monkeypatch.setenv("BANET_INDEX_CACHE", "0")
+    inspected = _counting_inspections(monkeypatch)
+    for _ in range(2):
+        index_kitti(str(root), "val")
+    assert not (tmp_path / "cache").exists() and len(inspected) == 2 * kitti_root[1]["val"]

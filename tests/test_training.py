@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import cv2
 import keras
 import numpy as np
 import pytest
@@ -293,7 +294,8 @@ def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
     cluster = {"worker": [f"127.0.0.1:{p}" for p in ports]}
     workers = []
     for index in range(2):
-        env = {**os.environ, "TF_CONFIG": json.dumps({"cluster": cluster, "task": {"type": "worker", "index": index}})}
+        env = {**os.environ, "TF_CONFIG": json.dumps({"cluster": cluster, "task": {"type": "worker", "index": index}}),
+               "BANET_CACHE_DIR": str(tmp_path / f"cache_{index}")}
         workers.append(subprocess.Popen(
             [sys.executable, os.path.join(ROOT, "tests", "distributed_worker.py"), str(tmp_path / "run"),
              str(kitti_root[0]), str(tmp_path / f"worker_{index}.json")],
@@ -303,6 +305,8 @@ def test_two_workers_on_localhost_train_in_lockstep(kitti_root, tmp_path):
         assert worker.returncode == 0, output[-3000:]
     results = [json.loads((tmp_path / f"worker_{i}.json").read_text()) for i in range(2)]
     assert results[0]["replicas"] == results[1]["replicas"] == 2
+    # Both indexed the data; only the chief wrote the index cache (train and val).
+    assert len(os.listdir(tmp_path / "cache_0" / "index")) == 2 and not (tmp_path / "cache_1").exists()
     # Each step, the two workers took the two halves of one global batch: different samples, which together
     # are the batch a single process draws at that step (the same 6 steps of the same shuffled epoch).
     from banet_tf.data.pipeline import build_dataset
@@ -468,3 +472,36 @@ def test_a_bare_model_file_implies_its_own_size_range_and_downsample():
     assert (kitti.crop_size, kitti.downsample) == ((352, 1216), 13) and default_eval_split("kitti") == "val_selection"
     assert data_config_for_model(model, "csv", "/c").downsample == 2
     assert data_config_for_model(model, "kitti", "/k", downsample=4).downsample == 4
+
+
+def test_a_png_corrupt_inside_its_data_stops_training_naming_the_file(kitti_root, tmp_path):
+    # Its signature, header and IEND trailer are whole, so the index's header checks pass it;
+    # the decode in the input pipeline fails, and the trainer names the file.
+    from conftest import copy_tree
+
+    from banet_tf.data.index import DatasetError
+    from banet_tf.data.registry import index_dataset
+    from banet_tf.training.evaluation import median_depth
+    from banet_tf.training.trainer import Trainer
+
+    def spoil(path):
+        content = bytearray(path.read_bytes())
+        content[100:-40] = bytes((b * 7 + 3) % 256 for b in content[100:-40])
+        path.write_bytes(bytes(content))
+        assert cv2.imread(str(path), cv2.IMREAD_UNCHANGED) is None
+
+    root = copy_tree(kitti_root[0], tmp_path / "kitti")
+    image = root / "2011_09_26/2011_09_26_drive_0001_sync/image_02/data/0000000005.png"
+    spoil(image)
+    data = DataConfig(dataset="kitti", data_root=str(root), input_size=(96, 320), downsample=4, deterministic=True)
+    model = ModelConfig(variant="vanilla", backbone="mobilenet_v2", input_size=(96, 320))
+    steps = kitti_root[1]["train"] // 2  # the whole epoch: the corrupt file is in one of its batches
+    train = TrainConfig(out_dir=str(tmp_path / "runs"), name="corrupt", epochs=1, steps_per_epoch=steps,
+                        batch_size=2, val_split="val", max_val_samples=2)
+    with pytest.raises(DatasetError, match=rf"kitti train: bad sample {image}: cannot be decoded \(corrupt data"):
+        Trainer(data, model, train, log=lambda *a: None).run()
+    # A depth map is read before the first step, for the constant baseline: named there.
+    gt = root / "data_depth_annotated/train/2011_09_26_drive_0001_sync/proj_depth/groundtruth/image_02/0000000005.png"
+    spoil(gt)
+    with pytest.raises(DatasetError, match=rf"kitti train: bad sample {gt}: depth PNG cannot be decoded"):
+        median_depth(index_dataset(data, progress=False))

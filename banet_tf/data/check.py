@@ -112,7 +112,8 @@ def main(argv=None) -> int:
     parser.add_argument("--max-depth", type=float, default=80.0,
                         help="ground truth beyond this many metres is invalid (kitti, csv; default 80)")
     parser.add_argument("--validation", default="full", choices=("full", "headers"),
-                        help="full: decode every file (default); headers: read only file headers, much faster")
+                        help="full: decode every file and measure the depth (default); headers: what training checks "
+                             "(PNG headers and trailers, raw .npy depth), much faster")
     parser.add_argument("--raw-root", help="KITTI raw drives, if not under --data-root")
     parser.add_argument("--annotated-root", help="KITTI data_depth_annotated, if not under --data-root")
     parser.add_argument("--selection-root", help="KITTI depth_selection, if not under --data-root")

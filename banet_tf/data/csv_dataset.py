@@ -38,8 +38,9 @@ def csv_path(data_root: str, split: str | None) -> str:
     return path
 
 
-def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.0, validation: str = "full",
-              skip_bad: bool = False, progress: bool = True) -> DatasetIndex:
+def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.0, validation: str = "headers",
+              skip_bad: bool = False, progress: bool = True,
+                write_cache: bool = True) -> DatasetIndex:
     """Indexes the samples listed in a CSV file.
 
     Raises:
@@ -76,4 +77,5 @@ def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.
             missing.append(BadSample(absent[0], f"listed in {path} row {n} but does not exist"))
             continue
         candidates.append(Sample(f"row{n}", image, depth, mask, max_depth_m=max_depth_m, focal_px=fx))
-    return validate("csv", split, path, candidates, missing, validation, skip_bad, progress=progress)
+    return validate("csv", split, path, candidates, missing, validation, skip_bad, progress=progress,
+                    write_cache=write_cache)

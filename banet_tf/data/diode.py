@@ -25,8 +25,9 @@ MAX_DEPTH_M = {"indoors": 50.0, "outdoor": 300.0}
 _LAYOUT = "{train,val}/{indoors,outdoor}/scene_*/scan_*/ with <id>.png, <id>_depth.npy, <id>_depth_mask.npy"
 
 
-def index_diode(data_root: str, split: str = "train", scene_type: str = "all", validation: str = "full",
-                skip_bad: bool = False, progress: bool = True) -> DatasetIndex:
+def index_diode(data_root: str, split: str = "train", scene_type: str = "all", validation: str = "headers",
+                skip_bad: bool = False, progress: bool = True,
+                write_cache: bool = True) -> DatasetIndex:
     """Indexes one DIODE split of one scene type (or both, `"all"`).
 
     Raises:
@@ -67,4 +68,5 @@ def index_diode(data_root: str, split: str = "train", scene_type: str = "all", v
     if not candidates and not missing:
         raise DatasetError(f"diode {split}/{scene_type}: no samples found under {split_dir} (expected {_LAYOUT})")
     return validate("diode", f"{split}/{scene_type}", split_dir, candidates, missing, validation, skip_bad,
-                    progress=progress)
+                    progress=progress,
+                    write_cache=write_cache)

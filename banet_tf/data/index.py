@@ -7,12 +7,20 @@ the index (`banet_tf.data.pipeline`).
 
 Two levels of validation:
 
-- `"headers"` reads only what identifies a file: the PNG header and trailer
-  (size, bit depth, truncation) and the `.npy` header (dtype, shape, size).
-  It catches missing counterparts, truncated PNGs, 8-bit depth PNGs, size
-  mismatches and pickled arrays while reading a few hundred bytes per file.
-- `"full"` also decodes every file and checks the depth values (NaN, inf,
-  negative). This is the default and what `python -m banet_tf.data.check` runs.
+- `"headers"` reads what identifies a file: the PNG header and trailer
+  (size, bit depth, truncation) and the `.npy` header (dtype, shape, size),
+  and the values of a `.npy`/`.npz` depth array (NaN, inf, negative), which
+  are a raw read with no decoding. It catches missing counterparts,
+  truncated PNGs, 8-bit depth PNGs, size mismatches, pickled arrays and bad
+  depth arrays while reading a few hundred bytes per PNG. This is the default
+  for training, evaluation and export: an 86,000-sample KITTI split is
+  checked in seconds. What it cannot see, a PNG corrupt inside its data,
+  stops the input pipeline (`banet_tf.data.pipeline`).
+- `"full"` also decodes every file and measures the depth (density, range),
+  as `python -m banet_tf.data.check` does.
+
+Either way the result is cached per file (`banet_tf.data.index_cache`): a
+second look re-checks only the files whose size or mtime changed.
 
 numpy, cv2 and the standard library only: no TensorFlow.
 """
@@ -30,6 +38,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
+from banet_tf.data import index_cache
 from banet_tf.data.headers import ArrayFile, array_file, load_array, png_header
 from banet_tf.errors import BanetError
 
@@ -151,6 +160,8 @@ def read_depth(sample: Sample) -> np.ndarray:
     if sample.depth_array is not None:
         return load_array(sample.depth_array).astype(np.float32)
     depth = cv2.imread(sample.depth, cv2.IMREAD_UNCHANGED)
+    if depth is None:
+        raise ValueError("depth PNG cannot be decoded (corrupt data)")
     return depth.astype(np.float32) / 256.0
 
 
@@ -160,6 +171,8 @@ def read_mask(sample: Sample) -> np.ndarray | None:
     if sample.mask_array is not None:
         return load_array(sample.mask_array) != 0
     mask = cv2.imread(sample.mask, cv2.IMREAD_UNCHANGED)
+    if mask is None:
+        raise ValueError("mask PNG cannot be decoded (corrupt data)")
     return (mask if mask.ndim == 2 else mask[..., 0]) != 0
 
 
@@ -214,6 +227,9 @@ def inspect_sample(sample: Sample, full: bool = True) -> tuple[Sample, SampleSta
             current = sample.mask
             _, mask_array = _map_file(sample.mask, "mask", sample.image, stats.image_size)
         sample = dataclasses.replace(sample, depth_array=depth_array, mask_array=mask_array)
+        if not full and depth_array is not None:  # a raw read: the values are checked without a decode
+            current = sample.depth
+            _check_depth_values(load_array(depth_array))
         if full:
             current = sample.depth
             valid, depth = _valid_depth(sample, stats.depth_size)
@@ -233,12 +249,16 @@ def _valid_depth(sample: Sample, depth_size: tuple[int, int]):
     depth = read_depth(sample)
     if depth.shape != depth_size:
         raise ValueError("depth PNG cannot be decoded (corrupt data)")
+    _check_depth_values(depth)
+    return (depth > 0) & (depth <= sample.max_depth_m), depth
+
+
+def _check_depth_values(depth: np.ndarray) -> None:
     finite = np.isfinite(depth)
     if not finite.all():
         raise ValueError(f"depth has {int((~finite).sum())} NaN/inf value(s)")
     if (depth < 0).any():
         raise ValueError(f"depth has {int((depth < 0).sum())} negative value(s) (min {depth.min():.3f} m)")
-    return (depth > 0) & (depth <= sample.max_depth_m), depth
 
 
 class Progress:
@@ -262,18 +282,45 @@ class Progress:
                   end="\n" if self.done == self.total else "", file=self.stream, flush=True)
 
 
+def _from_cache(candidate: Sample, entry: dict):
+    """The cached validation result of an unchanged sample."""
+    if entry["bad"] is not None:
+        return candidate, None, BadSample(**entry["bad"])
+    arrays = {}
+    for field in ("depth_array", "mask_array"):
+        value = entry["arrays"][field]
+        arrays[field] = None if value is None else ArrayFile(**{**value, "shape": tuple(value["shape"])})
+    stats = entry["stats"]
+    for field in ("image_size", "depth_size"):
+        if stats[field] is not None:
+            stats = {**stats, field: tuple(stats[field])}
+    return dataclasses.replace(candidate, **arrays), SampleStats(**stats), None
+
+
+def _cache_entry(identity: list, files: list, result) -> dict:
+    sample, stats, problem = result
+    return {"candidate": identity, "files": files, "bad": index_cache.as_json(problem),
+            "stats": index_cache.as_json(stats),
+            "arrays": None if problem else {"depth_array": index_cache.as_json(sample.depth_array),
+                                            "mask_array": index_cache.as_json(sample.mask_array)}}
+
+
 def validate(dataset: str, split: str, root: str, candidates: list[Sample], missing: list[BadSample],
-             level: str = "full", skip_bad: bool = False, workers: int | None = None,
-             progress: bool = True) -> DatasetIndex:
+             level: str = "headers", skip_bad: bool = False, workers: int | None = None,
+             progress: bool = True, cache: bool = True, write_cache: bool = True) -> DatasetIndex:
     """Validates candidate samples and builds the index.
 
     Args:
         dataset, split, root: What is indexed, for messages.
         candidates: Samples whose files were found by the layout's rules.
         missing: Samples already known to be bad (e.g. a missing counterpart).
-        level: `"full"` or `"headers"` (see the module docstring).
+        level: `"headers"` or `"full"` (see the module docstring).
         skip_bad: Leave bad samples out (they are listed in `index.bad`)
             instead of raising.
+        cache: Take unchanged samples from the index cache
+            (`banet_tf.data.index_cache`; also off with `BANET_INDEX_CACHE=0`).
+        write_cache: Write the cache back when something changed (False on
+            the workers of a multi-worker run but its chief).
 
     Raises:
         DatasetError: a bad sample when `skip_bad` is False (naming its file
@@ -283,17 +330,46 @@ def validate(dataset: str, split: str, root: str, candidates: list[Sample], miss
         raise ValueError(f"Unknown validation level {level!r}. Valid levels: {', '.join(VALIDATION_LEVELS)}.")
     workers = workers or min(8, 2 * (os.cpu_count() or 1))
     full = level == "full"
-    tracker = Progress(f"validating {dataset} {split}", len(candidates)) if progress and len(candidates) > 200 else None
-    samples, stats, bad = [], [], list(missing)
+    use_cache = cache and index_cache.enabled()
+    key = {"dataset": dataset, "split": split, "root": os.path.abspath(root), "level": level}
+    cache_file = index_cache.cache_path(key) if use_cache else None
+    cached, written_ns = index_cache.load(cache_file, key) if use_cache else ({}, 0)
+    # Each candidate's identity and files' (size, mtime) are taken before any check, so that a file
+    # changed while it is read is checked again next time.
+    identities = [[c.image, c.depth, c.mask, c.max_depth_m, c.focal_px] for c in candidates]
+    files = [index_cache.signature((c.image, c.depth, c.mask)) if use_cache else None for c in candidates]
+    results: list = [None] * len(candidates)
+    todo = []
+    for i, candidate in enumerate(candidates):
+        entry = cached.get(candidate.name)
+        if files[i] is not None and entry is not None and entry.get("files") == files[i] \
+                and entry.get("candidate") == identities[i] and index_cache.trusted(files[i], written_ns):
+            try:
+                results[i] = _from_cache(candidate, entry)
+                continue
+            except (KeyError, TypeError, AttributeError):  # a malformed entry: checked again
+                pass
+        todo.append(i)
+    tracker = Progress(f"validating {dataset} {split}", len(todo)) if progress and len(todo) > 200 else None
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-        for sample, sample_stats, problem in pool.map(lambda s: inspect_sample(s, full), candidates):
+        for i, result in zip(todo, pool.map(lambda i: inspect_sample(candidates[i], full), todo), strict=True):
+            results[i] = result
             if tracker:
                 tracker.update()
-            if problem is None:
-                samples.append(sample)
-                stats.append(sample_stats)
-            else:
-                bad.append(problem)
+    if use_cache and write_cache and (todo or len(cached) != len(candidates)):
+        entries = {c.name: _cache_entry(identities[i], files[i], results[i])
+                   for i, c in enumerate(candidates) if files[i] is not None}
+        try:
+            index_cache.save(cache_file, key, entries)
+        except OSError as error:
+            print(f"warning: cannot write the index cache {cache_file}: {error}", file=sys.stderr, flush=True)
+    samples, stats, bad = [], [], list(missing)
+    for sample, sample_stats, problem in results:
+        if problem is None:
+            samples.append(sample)
+            stats.append(sample_stats)
+        else:
+            bad.append(problem)
     bad.sort(key=lambda b: b.file)
     if bad and not skip_bad:
         first = bad[0]

@@ -48,8 +48,9 @@ def _roots(data_root, raw_root, annotated_root, selection_root):
 
 def index_kitti(data_root: str, split: str = "train", raw_root: str | None = None,
                 annotated_root: str | None = None, selection_root: str | None = None,
-                cameras=CAMERAS, validation: str = "full", skip_bad: bool = False,
-                max_depth_m: float = MAX_DEPTH_M, progress: bool = True) -> DatasetIndex:
+                cameras=CAMERAS, validation: str = "headers", skip_bad: bool = False,
+                max_depth_m: float = MAX_DEPTH_M, progress: bool = True,
+                write_cache: bool = True) -> DatasetIndex:
     """Indexes one KITTI split.
 
     Args:
@@ -58,7 +59,7 @@ def index_kitti(data_root: str, split: str = "train", raw_root: str | None = Non
         raw_root, annotated_root, selection_root: Override where KITTI raw,
             `data_depth_annotated` and `depth_selection` are.
         cameras: Which cameras of train/val to use.
-        validation, skip_bad: See `banet_tf.data.index.validate`.
+        validation, skip_bad, write_cache: See `banet_tf.data.index.validate`.
         max_depth_m: Ground truth beyond this is invalid.
 
     Raises:
@@ -81,7 +82,8 @@ def index_kitti(data_root: str, split: str = "train", raw_root: str | None = Non
         candidates, missing, root = _test(selection)
     if not candidates and not missing:
         raise DatasetError(f"kitti {split}: no samples found under {root} (expected {_LAYOUT})")
-    return validate("kitti", split, root, candidates, missing, validation, skip_bad, progress=progress)
+    return validate("kitti", split, root, candidates, missing, validation, skip_bad, progress=progress,
+                    write_cache=write_cache)
 
 
 def _annotated(raw, annotated, split, cameras, max_depth_m):

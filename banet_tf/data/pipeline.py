@@ -5,6 +5,10 @@ run per sample (no `py_function`): PNGs decode with `tf.io.decode_png` (16-bit
 depth as uint16), `.npy`/`.npz` arrays with `tf.io.decode_raw` at the data
 offset the index found.
 
+A file that the index's header checks passed but that cannot be decoded (a
+PNG corrupt inside its data) stops the pipeline with TensorFlow's error,
+which gives the file's size only; `explain_decode_error` finds the file.
+
 Every element is a dict (after batching, each entry gains a leading batch axis):
 
 - `"image"`: (H, W, 3) float32 RGB in [0, 255], the network input:
@@ -33,7 +37,10 @@ colour jitter, KITTI's random 352x1216 crop; inputs half-sampled).
 from __future__ import annotations
 
 import math
+import os
+import re
 
+import cv2
 import numpy as np
 import tensorflow as tf
 
@@ -291,6 +298,39 @@ def _parsed(ds: tf.data.Dataset, config: DataConfig, mode: str, has_depth: bool,
         if mode == "calibration":
             ds = ds.map(lambda s: {"name": s["name"], "image": s["image"]})
     return ds
+
+
+# TensorFlow's decoders name the data's size, not its file.
+_DECODE_ERROR = re.compile(r"Invalid (?:PNG|JPEG) data(?: or crop window)?, (?:data )?size (\d+)")
+
+
+def explain_decode_error(error: Exception, *indexes: DatasetIndex) -> DatasetError | None:
+    """The error of a file that a pipeline could not decode, naming it; None for another error.
+
+    The decoder's message gives the size of the bad file: the indexes' image,
+    depth and mask files of that size are decoded with cv2 to find it.
+    """
+    match = _DECODE_ERROR.search(str(error))
+    if match is None:
+        return None
+    size = int(match.group(1))
+    for index in indexes:
+        for sample in index.samples:
+            for path in (sample.image, sample.depth, sample.mask):
+                if not path or not path.lower().endswith((".png", ".jpg", ".jpeg")):
+                    continue
+                try:
+                    if os.path.getsize(path) != size:
+                        continue
+                except OSError:
+                    continue
+                if cv2.imread(path, cv2.IMREAD_UNCHANGED) is None:
+                    return DatasetError(
+                        f"{index.dataset} {index.split}: bad sample {path}: cannot be decoded (corrupt data; its "
+                        "header and trailer are whole); `python -m banet_tf.data.check` decodes every file")
+    names = ", ".join(f"{index.dataset} {index.split}" for index in indexes)
+    return DatasetError(f"{names}: a file of {size} bytes cannot be decoded ({match.group(0)}), and no indexed file "
+                        "of that size fails to decode now; `python -m banet_tf.data.check` decodes every file")
 
 
 def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", batch_size: int = 1,

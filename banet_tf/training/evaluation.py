@@ -13,7 +13,7 @@ import time
 import numpy as np
 import tensorflow as tf
 
-from banet_tf.data.index import DatasetIndex, read_depth, read_mask
+from banet_tf.data.index import DatasetError, DatasetIndex, read_depth, read_mask
 from banet_tf.metrics import MetricAccumulator, depth_metrics_tf
 
 
@@ -127,6 +127,13 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> 
     }
 
 
+def _read(reader, sample, path: str, index: DatasetIndex):
+    try:
+        return reader(sample)
+    except ValueError as error:
+        raise DatasetError(f"{index.dataset} {index.split}: bad sample {path}: {error}") from None
+
+
 def median_depth(index: DatasetIndex, max_samples: int = 500, seed: int = 0) -> float:
     """Median of the valid ground truth over (a fixed random subset of) a training split."""
     rng = np.random.default_rng(seed)
@@ -135,9 +142,10 @@ def median_depth(index: DatasetIndex, max_samples: int = 500, seed: int = 0) -> 
         samples = [samples[i] for i in sorted(rng.choice(len(samples), max_samples, replace=False))]
     values = []
     for sample in samples:
-        depth = read_depth(sample)
+        # Files that the index's header checks passed, and that may still be corrupt inside.
+        depth = _read(read_depth, sample, sample.depth, index)
+        mask = _read(read_mask, sample, sample.mask, index)
         valid = np.isfinite(depth) & (depth > 0) & (depth <= sample.max_depth_m)
-        mask = read_mask(sample)
         if mask is not None:
             valid &= mask
         values.append(depth[valid])

@@ -40,7 +40,9 @@ FLAGS = (
     ("--skip-bad", "data", "skip_bad", "flag", "skip bad samples (listed in the run folder) instead of failing"),
     ("--deterministic", "data", "deterministic", "flag",
      "reproducible runs: fixed element order and deterministic ops (slower; on for the sample)"),
-    ("--validation", "data", "validation", str, "dataset validation: full (decode every file) or headers"),
+    ("--validation", "data", "validation", str,
+     "dataset validation: headers (PNG headers and trailers, raw .npy depth; the default, seconds for a "
+     "KITTI-size split) or full (decode every file)"),
     ("--raw-root", "data", "raw_root", str, "KITTI raw drives, if not under --data-root"),
     ("--annotated-root", "data", "annotated_root", str, "KITTI data_depth_annotated, if not under --data-root"),
     ("--crop-size", "data", "crop_size", "size", "full-resolution random crop HxW, or 'none' (KITTI 352x1216)"),

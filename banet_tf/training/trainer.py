@@ -38,7 +38,7 @@ import tensorflow as tf
 from banet_tf import fileio
 from banet_tf.config import DataConfig, ModelConfig, TrainConfig
 from banet_tf.data.camera import CAMERA_FILE, describe_camera, training_camera
-from banet_tf.data.pipeline import build_dataset
+from banet_tf.data.pipeline import build_dataset, explain_decode_error
 from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
@@ -121,8 +121,9 @@ class Trainer:
             fileio.write_json(config_path, current)
 
     def _indexes(self):
-        train_index = index_dataset(self.data, self.data.split)
-        val_index = index_dataset(self.data, self.train_config.val_split)
+        # Every worker indexes (each reads its shard of the same index); only the chief writes the cache.
+        train_index = index_dataset(self.data, self.data.split, write_cache=self.chief)
+        val_index = index_dataset(self.data, self.train_config.val_split, write_cache=self.chief)
         for index in (train_index, val_index):
             self.log(index.describe())
             if index.bad and self.chief:
@@ -238,6 +239,11 @@ class Trainer:
                 state.epoch.assign_add(1)
                 state.step_in_epoch.assign(0)
                 manager.save(checkpoint_number=state.value("step"))
+        except tf.errors.InvalidArgumentError as error:  # a file the header checks passed and that cannot be decoded
+            explained = explain_decode_error(error, train_index, val_index)
+            if explained is None:
+                raise
+            raise explained from error
         finally:
             signal.signal(signal.SIGINT, previous_handler)
             if log_file:
