@@ -8,7 +8,9 @@ folder (deleted afterwards, never committed): the sample dataset's RGB and
 layout's names, in drives of `--frames-per-drive` frames on both cameras,
 with each date's `calib_cam_to_cam.txt`. Then it times `index_dataset` on
 the train split twice, with an empty index cache and with the cache the first
-look wrote, and writes both rates. With `--full-samples N` it also times the
+look wrote, and writes both rates, and the time from a cached index's
+start to the first training batch (the index, the constant baseline's median,
+the `tf.data` pipeline). With `--full-samples N` it also times the
 full decode (`--validation full`) on the first N samples, for comparison.
 The files were just written, so they are in the page cache: on a cold disk
 the first look also waits for the disk. A benchmark, not a test: nothing is
@@ -112,6 +114,16 @@ def main(argv=None) -> int:
         config = DataConfig(dataset="kitti", data_root=tree, split="train")
         first_s, count = timed_index(config)
         second_s, _ = timed_index(config)
+        # What a run does with the data before its first step: the index (cached now), the constant
+        # baseline's median over 500 depth maps, the pipeline and its first batch.
+        from banet_tf.data.pipeline import build_dataset
+        from banet_tf.training.evaluation import median_depth
+
+        start = time.perf_counter()
+        index = index_dataset(config, progress=False)
+        median_depth(index)
+        next(iter(build_dataset(index, config, "train", batch_size=4)))
+        to_first_batch_s = time.perf_counter() - start
         result = {
             "samples": count,
             "validation": config.validation,
@@ -119,6 +131,7 @@ def main(argv=None) -> int:
             "first_samples_per_s": round(count / first_s, 1),
             "second_index_s": round(second_s, 2),
             "second_samples_per_s": round(count / second_s, 1),
+            "cached_index_to_first_batch_s": round(to_first_batch_s, 2),
             "cpus": os.cpu_count(),
             "machine": platform.processor() or platform.machine(),
         }
