@@ -353,9 +353,10 @@ def test_a_second_look_checks_only_what_changed(kitti_root, tmp_path, monkeypatc
     _age(root)
     inspected.clear()
     third = index_kitti(str(root), "train")
-    assert len(third) == len(first) - 1 and removed.name[:-4] not in {s.name[-10:] for s in third.samples
-                                                                       if "0001_sync/image_02" in s.name}
-    assert inspected == ["2011_09_26_drive_0001_sync/image_02/0000000005"] or inspected == []
+    removed_name = f"2011_09_26_drive_0001_sync/image_02/{removed.name[:-4]}"
+    assert len(third) == len(first) - 1 and removed_name not in {s.name for s in third.samples}
+    # Only the mended sample (back-dated since the cache saw it) is checked, unless it was the one removed.
+    assert set(inspected) == {"2011_09_26_drive_0001_sync/image_02/0000000005"} - {removed_name}
     # A cache that is corrupt, or from another version, is ignored with one line, and rewritten.
     path = tmp_path / "cache" / "index" / cache_file
     for spoil, why in ((lambda text: text[: len(text) // 2], "unreadable"),

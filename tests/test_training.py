@@ -505,3 +505,21 @@ def test_a_png_corrupt_inside_its_data_stops_training_naming_the_file(kitti_root
     spoil(gt)
     with pytest.raises(DatasetError, match=rf"kitti train: bad sample {gt}: depth PNG cannot be decoded"):
         median_depth(index_dataset(data, progress=False))
+
+
+def test_resume_refuses_another_configuration_but_not_another_validation_level(tmp_path):
+    import dataclasses
+
+    from banet_tf import fileio
+    from banet_tf.errors import ConfigError
+    from banet_tf.training.run_folder import check_resume_config, config_dict
+
+    data = DataConfig(dataset="kitti", data_root="/d", validation="full")
+    model, train = ModelConfig(backbone="mobilenet_v2"), TrainConfig(learning_rate=1e-3)
+    fileio.write_json(str(tmp_path / "config.json"), config_dict(data, model, train))
+    # How the files are checked does not change what is trained on (the default changed to headers).
+    check_resume_config(str(tmp_path / "config.json"),
+                        config_dict(dataclasses.replace(data, validation="headers"), model, train))
+    with pytest.raises(ConfigError, match=r"train.learning_rate: 0.001 -> 0.002"):
+        check_resume_config(str(tmp_path / "config.json"),
+                            config_dict(data, model, dataclasses.replace(train, learning_rate=2e-3)))

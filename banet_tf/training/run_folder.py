@@ -52,7 +52,8 @@ def check_resume_config(path: str, current: dict) -> None:
     differences = []
     for section in ("data", "model", "train"):
         for key, value in current[section].items():
-            if key == "resume":
+            # Neither changes what is trained on: how a dataset's files are checked, and resuming itself.
+            if key == "resume" or (section, key) == ("data", "validation"):
                 continue
             if saved.get(section, {}).get(key) != value:
                 differences.append(f"{section}.{key}: {saved.get(section, {}).get(key)!r} -> {value!r}")
