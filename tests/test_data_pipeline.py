@@ -63,11 +63,15 @@ def test_half_sampling_matches_a_numpy_reference_on_an_odd_sized_sample(tmp_path
     depth[(bad >= 0.05) & (bad < 0.1)] = np.inf
     depth[(bad >= 0.1) & (bad < 0.15)] = -3.0
     cv2.imwrite(str(tmp_path / "a.png"), image[..., ::-1])
-    np.save(tmp_path / "a.npy", depth)
+    # The index refuses NaN, inf and negative depth; the pipeline masks them all the same. Indexed with
+    # them cleared, then read with them in.
+    np.save(tmp_path / "a.npy", np.where(np.isfinite(depth) & (depth >= 0), depth, 0.0))
     (tmp_path / "train.csv").write_text("a.png,a.npy\n")
     config = DataConfig(dataset="csv", data_root=str(tmp_path), split="train", input_size=(32, 32),
                         crop_size=None, max_depth_m=80.0, validation="headers", deterministic=True)
-    batch = _batches(build_dataset(index_dataset(config, progress=False), config, "eval"))[0]
+    index = index_dataset(config, progress=False)
+    np.save(tmp_path / "a.npy", depth)
+    batch = _batches(build_dataset(index, config, "eval"))[0]
 
     valid = np.isfinite(depth) & (depth > 0) & (depth <= 80.0)
     clean = np.where(valid, depth, 0.0)
