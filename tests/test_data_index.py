@@ -385,3 +385,14 @@ def test_only_a_writer_writes_the_cache_and_it_can_be_turned_off(kitti_root, tmp
     for _ in range(2):
         index_kitti(str(root), "val")
     assert not (tmp_path / "cache").exists() and len(inspected) == 2 * kitti_root[1]["val"]
+
+
+def test_each_index_has_its_own_cache_file(diode_root, kitti_root, tmp_path, monkeypatch):
+    monkeypatch.setenv("BANET_CACHE_DIR", str(tmp_path / "cache"))
+    index_diode(str(diode_root[0]), "train", "indoors")
+    index_diode(str(diode_root[0]), "train", "all")
+    index_kitti(str(kitti_root[0]), "val")
+    index_kitti(str(kitti_root[0]), "val", validation="full")
+    names = sorted(os.listdir(tmp_path / "cache" / "index"))
+    assert len(names) == 4 and all(os.path.isfile(tmp_path / "cache" / "index" / n) for n in names), names
+    assert [n.rsplit("_", 1)[0] for n in names] == ["diode_train_all", "diode_train_indoors", "kitti_val", "kitti_val"]

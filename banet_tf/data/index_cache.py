@@ -49,7 +49,8 @@ def cache_folder() -> str:
 def cache_path(key: dict) -> str:
     """The cache file of one index, named by the hash of what identifies it."""
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:24]
-    return os.path.join(cache_folder(), f"{key.get('dataset', 'index')}_{key.get('split', '')}_{digest}.json")
+    label = f"{key.get('dataset', 'index')}_{key.get('split', '')}".replace("/", "_")  # DIODE's "train/indoors"
+    return os.path.join(cache_folder(), f"{label}_{digest}.json")
 
 
 def signature(paths) -> list | None:
