@@ -275,3 +275,24 @@ def test_evaluation_at_ground_truth_resolution_against_numpy_and_cv2(kitti_root)
     assert result["images"] == len(index.samples) >= 2
     for name, value in expected.items():
         assert result["metrics"][name] == pytest.approx(value, rel=2e-3, abs=2e-3), name
+
+
+def test_a_file_the_pipeline_cannot_decode_is_named(kitti_root, tmp_path):
+    from conftest import copy_tree
+
+    from banet_tf.data.index import DatasetError
+    from banet_tf.data.pipeline import naming_bad_files
+
+    root = copy_tree(kitti_root[0], tmp_path / "kitti")
+    gt = root / "data_depth_annotated/val/2011_09_26_drive_0002_sync/proj_depth/groundtruth/image_02/0000000005.png"
+    content = bytearray(gt.read_bytes())
+    content[100:-40] = bytes((b * 7 + 3) % 256 for b in content[100:-40])  # header and IEND trailer whole
+    gt.write_bytes(bytes(content))
+    config = DataConfig(dataset="kitti", data_root=str(root), input_size=(96, 320), downsample=4)
+    index = index_dataset(config, "val", progress=False)  # the header checks pass it
+    with pytest.raises(DatasetError, match=rf"kitti val: bad sample {gt}: cannot be decoded \(corrupt data"):
+        with naming_bad_files(index):
+            _batches(build_dataset(index, config, "eval", 2))
+    # Another error passes through as it is.
+    with pytest.raises(ValueError, match="unrelated"), naming_bad_files(index):
+        raise ValueError("unrelated")

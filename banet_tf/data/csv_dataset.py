@@ -39,8 +39,7 @@ def csv_path(data_root: str, split: str | None) -> str:
 
 
 def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.0, validation: str = "headers",
-              skip_bad: bool = False, progress: bool = True,
-                write_cache: bool = True) -> DatasetIndex:
+              skip_bad: bool = False, progress: bool = True, write_cache: bool = True) -> DatasetIndex:
     """Indexes the samples listed in a CSV file.
 
     Raises:

@@ -26,8 +26,7 @@ _LAYOUT = "{train,val}/{indoors,outdoor}/scene_*/scan_*/ with <id>.png, <id>_dep
 
 
 def index_diode(data_root: str, split: str = "train", scene_type: str = "all", validation: str = "headers",
-                skip_bad: bool = False, progress: bool = True,
-                write_cache: bool = True) -> DatasetIndex:
+                skip_bad: bool = False, progress: bool = True, write_cache: bool = True) -> DatasetIndex:
     """Indexes one DIODE split of one scene type (or both, `"all"`).
 
     Raises:
@@ -68,5 +67,4 @@ def index_diode(data_root: str, split: str = "train", scene_type: str = "all", v
     if not candidates and not missing:
         raise DatasetError(f"diode {split}/{scene_type}: no samples found under {split_dir} (expected {_LAYOUT})")
     return validate("diode", f"{split}/{scene_type}", split_dir, candidates, missing, validation, skip_bad,
-                    progress=progress,
-                    write_cache=write_cache)
+                    progress=progress, write_cache=write_cache)

@@ -10,8 +10,9 @@ rewritten. A cache that cannot be read, or that an other version of the
 project wrote, is ignored with a one-line warning and never trusted.
 
 Where: `$BANET_CACHE_DIR/index/`, else `$XDG_CACHE_HOME/banet_tf/index/`, else
-`~/.cache/banet_tf/index/`, one JSON file per (dataset, split folder,
-validation level, layout options). `BANET_INDEX_CACHE=0` turns it off.
+`~/.cache/banet_tf/index/`, one JSON file per (dataset, split, split folder,
+validation level); what a layout option changes (a path, the depth range, the
+focal length) is part of each sample's cached identity. `BANET_INDEX_CACHE=0` turns it off.
 Written atomically (`banet_tf.fileio`), by one process: the chief of a
 multi-worker run (`index_dataset(write_cache=...)`).
 

@@ -7,7 +7,8 @@ offset the index found.
 
 A file that the index's header checks passed but that cannot be decoded (a
 PNG corrupt inside its data) stops the pipeline with TensorFlow's error,
-which gives the file's size only; `explain_decode_error` finds the file.
+which gives the file's size only; inside `naming_bad_files` the error names
+the file (`explain_decode_error`).
 
 Every element is a dict (after batching, each entry gains a leading batch axis):
 
@@ -36,6 +37,7 @@ colour jitter, KITTI's random 352x1216 crop; inputs half-sampled).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -331,6 +333,18 @@ def explain_decode_error(error: Exception, *indexes: DatasetIndex) -> DatasetErr
     names = ", ".join(f"{index.dataset} {index.split}" for index in indexes)
     return DatasetError(f"{names}: a file of {size} bytes cannot be decoded ({match.group(0)}), and no indexed file "
                         "of that size fails to decode now; `python -m banet_tf.data.check` decodes every file")
+
+
+@contextlib.contextmanager
+def naming_bad_files(*indexes: DatasetIndex):
+    """Iterating pipelines of these indexes inside: a file that cannot be decoded raises `DatasetError` naming it."""
+    try:
+        yield
+    except tf.errors.InvalidArgumentError as error:
+        explained = explain_decode_error(error, *indexes)
+        if explained is None:
+            raise
+        raise explained from error
 
 
 def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", batch_size: int = 1,

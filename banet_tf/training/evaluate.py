@@ -93,14 +93,15 @@ def _sources(parser, args):
 
 def main(argv=None) -> int:
     parser, args = parse_args(argv)
-    from banet_tf.data.pipeline import build_dataset
+    from banet_tf.data.pipeline import build_dataset, naming_bad_files
     from banet_tf.data.registry import index_dataset
     from banet_tf.summary import summarize
     from banet_tf.training.evaluation import evaluate
 
     model, model_path, data, split, out = _sources(parser, args)
     index = index_dataset(data, split).head(args.max_samples)
-    result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
+    with naming_bad_files(index):
+        result = evaluate(model, build_dataset(index, data, "eval", args.batch_size))
     row = {"params_m": summarize(model)["parameters"]["trainable"] / 1e6, "ms_per_image": result["ms_per_image"],
            **result["metrics"]}
     paper = paper_row(data.dataset, data.scene_type, model.variant)

@@ -38,7 +38,7 @@ import tensorflow as tf
 from banet_tf import fileio
 from banet_tf.config import DataConfig, ModelConfig, TrainConfig
 from banet_tf.data.camera import CAMERA_FILE, describe_camera, training_camera
-from banet_tf.data.pipeline import build_dataset, explain_decode_error
+from banet_tf.data.pipeline import build_dataset, naming_bad_files
 from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
@@ -230,20 +230,17 @@ class Trainer:
         previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
         images, train_seconds, start_wall = 0, 0.0, time.perf_counter()
         try:
-            while state.value("epoch") < self.train_config.epochs:
-                epoch_start = time.perf_counter()
-                images += self._train_epoch(train_index, steps, train_step, state, manager, log_file, writer)
-                train_seconds += time.perf_counter() - epoch_start
-                result = evaluate(model, val_ds)  # the baseline is the same every epoch: scored once, at the end
-                self._end_epoch(state.value("epoch"), result, state, optimizer, model, writer)
-                state.epoch.assign_add(1)
-                state.step_in_epoch.assign(0)
-                manager.save(checkpoint_number=state.value("step"))
-        except tf.errors.InvalidArgumentError as error:  # a file the header checks passed and that cannot be decoded
-            explained = explain_decode_error(error, train_index, val_index)
-            if explained is None:
-                raise
-            raise explained from error
+            # A file that the header checks passed and that cannot be decoded stops the run, named.
+            with naming_bad_files(train_index, val_index):
+                while state.value("epoch") < self.train_config.epochs:
+                    epoch_start = time.perf_counter()
+                    images += self._train_epoch(train_index, steps, train_step, state, manager, log_file, writer)
+                    train_seconds += time.perf_counter() - epoch_start
+                    result = evaluate(model, val_ds)  # the baseline is the same every epoch: scored once, at the end
+                    self._end_epoch(state.value("epoch"), result, state, optimizer, model, writer)
+                    state.epoch.assign_add(1)
+                    state.step_in_epoch.assign(0)
+                    manager.save(checkpoint_number=state.value("step"))
         finally:
             signal.signal(signal.SIGINT, previous_handler)
             if log_file:
