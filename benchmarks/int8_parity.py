@@ -68,7 +68,8 @@ def seed_row(seed: int, runs: str, qat: bool) -> dict:
             row[label] = {"absrel": delta["absrel"], "d25": delta["d25"], "silog": delta["silog"],
                           "middlebury_vs_float32_pct": rows[label]["middlebury_vs_float32"],
                           "split_vs_float32_pct": rows[label]["split_vs_float32"],
-                          "latency_ms": rows[label]["latency_ms"]}
+                          "latency_ms": rows[label]["latency_ms"],
+                          "depth_scale": parity.get("depth_scale", {}).get(label, {}).get("factor")}
     selection = parity.get("int8_float_layers") or {}
     kept = [step for step in selection.get("selection", []) if step["kept"]]
     row["float_groups"] = kept[-1]["float_groups"] if kept else []
@@ -92,12 +93,18 @@ def meets(row: dict) -> dict:
     return result
 
 
+def _factor(model_row: dict) -> str:
+    """The depth scale correction folded into a model (`banet_tf.deploy.depth_scale`), or - without one."""
+    factor = model_row.get("depth_scale")
+    return "-" if factor is None else f"x{factor:.4f}"
+
+
 def markdown(rows: list[dict]) -> str:
     qat = any("qat_int8" in row for row in rows)
     header = ["seed", "val AbsRel (Keras)", "int8 delta AbsRel", "delta d25", "delta SILog", "val vs float32",
-              "Middlebury vs float32", "float beyond the tail", "latency vs all-int8"]
+              "Middlebury vs float32", "float beyond the tail", "latency vs all-int8", "depth scale"]
     if qat:
-        header += ["QAT delta AbsRel", "QAT delta d25", "QAT delta SILog", "QAT val vs float32"]
+        header += ["QAT delta AbsRel", "QAT delta d25", "QAT delta SILog", "QAT val vs float32", "QAT depth scale"]
     header += ["pipeline exit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
@@ -105,11 +112,11 @@ def markdown(rows: list[dict]) -> str:
         cells = [str(row["seed"]), f"{row['keras_absrel']:.2f}", f"{int8['absrel']:+.2f}", f"{int8['d25']:+.2f}",
                  f"{int8['silog']:+.2f}", f"{int8['split_vs_float32_pct']:.2f} %",
                  f"{int8['middlebury_vs_float32_pct']:.2f} %",
-                 ", ".join(row["float_groups"]) or "-", f"{100 * row['latency_cost']:+.1f} %"]
+                 ", ".join(row["float_groups"]) or "-", f"{100 * row['latency_cost']:+.1f} %", _factor(int8)]
         if qat:
             q = row.get("qat_int8")
             cells += [f"{q['absrel']:+.2f}", f"{q['d25']:+.2f}", f"{q['silog']:+.2f}",
-                      f"{q['split_vs_float32_pct']:.2f} %"] if q else ["-"] * 4
+                      f"{q['split_vs_float32_pct']:.2f} %", _factor(q)] if q else ["-"] * 5
         cells.append(str(row["pipeline_exit"]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -38,7 +38,8 @@ def trained_run(tmp_path_factory):
 def exported(trained_run):
     result = subprocess.run(
         [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8",
-         "--calibration-samples", "8", "--qat", "--qat-steps", "4", "--qat-batch-size", "2"],
+         "--calibration-samples", "8", "--depth-scale-samples", "6", "--qat", "--qat-steps", "4",
+         "--qat-batch-size", "2"],
         capture_output=True, text=True, timeout=1200, cwd=ROOT)
     return trained_run / "export", result
 
@@ -206,6 +207,28 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     split = next(name for name in row["delta"] if name != "middlebury")
     delta = row["delta"][split]
     assert delta["absrel"] <= 1.0 and delta["d25"] >= -1.0 and delta["silog"] <= 1.0, delta
+
+
+@pytest.mark.slow
+def test_the_quantized_files_carry_their_depth_scale_correction(exported):
+    # Fitted against the float32 depth on training images' ground-truth pixels, and folded into each file's
+    # scaling to metres: its mean log error there is then zero (banet_tf.deploy.depth_scale).
+    from banet_tf.deploy import depth_scale
+
+    folder, _ = exported
+    files = json.loads((folder / "export.json").read_text())["files"]
+    parity = json.loads((folder / "parity.json").read_text())
+    for fmt in ("int8", "qat_int8"):
+        scale = files[fmt]["depth_scale"]
+        assert scale["images"] == 6 and 0 < scale["pixels"] < 6 * 96 * 320, scale  # --depth-scale-samples
+        error = scale["mean_log_error"]
+        assert abs(error["after"]) < 1e-4 and abs(error["after"]) < abs(error["before"]), scale
+        assert scale["factor"] == pytest.approx(np.exp(-error["before"]), rel=1e-9)
+        stored = depth_scale.scale_of((folder / f"banet_{fmt}.tflite").read_bytes())
+        assert stored == pytest.approx(80.0 * scale["factor"], rel=1e-6), (fmt, stored)
+        assert parity["depth_scale"][fmt] == scale
+        assert f"{fmt}: depth scale x{scale['factor']:.5f}" in (folder / "parity.md").read_text()
+    assert depth_scale.scale_of((folder / "banet_float32.tflite").read_bytes()) == 80.0
 
 
 @pytest.mark.slow

@@ -7,7 +7,9 @@ Writes `<run>/export/`: `saved_model/` (signature `serving_default`, static
 (1, H, W, 3) float32 RGB in [0, 255] to (1, H, W, 1) metres),
 `banet_<format>.tflite` for each format (with `--qat` also
 `banet_qat_int8.tflite`, fine-tuned with fake quantization in its own process,
-and `qat.json`), `export.json` (ops, input/output
+and `qat.json`; the depth scale of both int8 files is corrected against the
+float32 depth on training images, `banet_tf.deploy.depth_scale`),
+`export.json` (ops, input/output
 types, GPU-delegate compatibility of each file), and the parity report
 `parity.json` / `parity.md`: the Keras model, the float32 `.tflite` and each
 quantized one scored with the same metric code on the run's validation split
@@ -68,6 +70,10 @@ def parse_args(argv=None):
     parser.add_argument("--int8-target", type=float, default=2.0,
                         help="the median relative difference (%%) of the int8 depth from the float32 depth, on "
                              "calibration images, below which the float-layer selection stops (default 2)")
+    parser.add_argument("--depth-scale-samples", type=int, default=128,
+                        help="training images on whose ground-truth pixels the int8 and QAT int8 depth's mean scale "
+                             "error against the float32 depth is measured, then folded into the final scaling to "
+                             "metres (banet_tf.deploy.depth_scale; default 128; 0 leaves the scale as converted)")
     parser.add_argument("--all-int8", action="store_true",
                         help="int8 without the float-layer selection: everything int8 but Eq. 2-3, the sigmoid and "
                              "the metres (by default, groups of layers stay float while the int8 depth differs from "
@@ -78,6 +84,8 @@ def parse_args(argv=None):
     for name in ("calibration_samples", "threads", "latency_runs"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.depth_scale_samples < 0:
+        parser.error(f"--depth-scale-samples must be >= 0, got {args.depth_scale_samples}")
     qat_options.check(parser, args, prefix="qat-")
     if args.latency_runs < 20:
         parser.error("--latency-runs must be at least 20 for a stable median")
@@ -167,6 +175,18 @@ def calibration_images(index, data, count: int):
     return images
 
 
+def ground_truth_pixels(index, data, count: int):
+    """`(images, masks)`: `count` (1, H, W, 3) float32 images of the split's eval path, and the (H, W) pixels
+    of each that have ground truth at the network's resolution."""
+    import numpy as np
+
+    from banet_tf.data.pipeline import build_dataset
+
+    batches = list(build_dataset(index.head(count), data, "eval", 1))
+    return ([np.asarray(b["image"], np.float32) for b in batches],
+            [np.asarray(b["mask"])[0, ..., 0] > 0 for b in batches])
+
+
 def print_selection(report: dict) -> None:
     """One line per step of the int8 float-layer selection."""
     for step in report["selection"]:
@@ -187,12 +207,13 @@ def main(argv=None) -> int:
     model = model or load_model(model_path)
     input_size = input_size_of(model)
     print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
-    files, int8_report, all_int8 = export_all(args, model, model_path, data, train_split, loss, out)
+    files, int8_report, all_int8, depth_scales = export_all(args, model, model_path, data, train_split, loss, out)
     if args.no_parity:
         return 0
     from banet_tf.deploy.parity import write_parity
 
-    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out)
+    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out,
+                          depth_scales)
     for line in failed:
         print(f"parity breach: {line}", file=sys.stderr)
     return 1 if failed else 0
@@ -224,9 +245,12 @@ def export_all(args, model, model_path, data, train_split, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
     Returns:
-        `(files, int8_report, all_int8)`: the `.tflite` path of each format,
-        the int8 selection's report (empty without int8), and the all-int8
-        model's content when the selection kept something float (else None).
+        `(files, int8_report, all_int8, depth_scales)`: the `.tflite` path of
+        each format, the int8 selection's report (empty without int8), the
+        all-int8 model's content when the selection kept something float
+        (else None), and the depth scale correction of int8 and QAT int8
+        (`depth_scale.correct_depth_scale`'s reports; empty with
+        `--depth-scale-samples 0`).
 
     Raises:
         ExportError: a format that cannot be exported for a device, or QAT failed.
@@ -242,12 +266,29 @@ def export_all(args, model, model_path, data, train_split, loss, out):
     print(f"  head forms, {describe(forms)}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
     print("  saved_model/ written")
-    calibration = calibration_images(index_dataset(data, train_split), data, args.calibration_samples) \
-        if "int8" in args.formats else None
+    train_index = index_dataset(data, train_split) if "int8" in args.formats or args.qat else None
+    calibration = calibration_images(train_index, data, args.calibration_samples) if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "forms": forms, "files": {}}
     int8_report: dict = {}
+    depth_scales: dict = {}
+    reference: list = []  # training images, their float32 depth and ground-truth pixels: once for int8 and QAT
     float_content = None
+
+    def corrected(fmt, content):
+        """`content` with its depth scale corrected against float32 on training images."""
+        from banet_tf.deploy import depth_scale
+        from banet_tf.deploy.int8 import predictions
+
+        if not args.depth_scale_samples:
+            return content
+        if not reference:
+            images, masks = ground_truth_pixels(train_index, data, args.depth_scale_samples)
+            reference.extend([images, predictions(float_content, images), masks])
+        content, depth_scales[fmt] = depth_scale.correct_depth_scale(content, *reference)
+        print(f"  {fmt}: {depth_scale.describe(depth_scales[fmt])}", flush=True)
+        return content
+
     for fmt in args.formats:
         content = convert(saved_model, fmt, calibration, float_content=float_content,
                           select=not args.all_int8, report=int8_report if fmt == "int8" else None,
@@ -256,6 +297,7 @@ def export_all(args, model, model_path, data, train_split, loss, out):
             float_content = content
         if fmt == "int8":
             print_selection(int8_report)
+            content = corrected(fmt, content)
         float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
         content = metadata.embed(content, model_description(model, fmt, content, training, float_groups))
         files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
@@ -272,7 +314,7 @@ def export_all(args, model, model_path, data, train_split, loss, out):
         if code:
             raise ExportError(f"QAT failed (exit {code}); see its output above")
         with open(path, "rb") as f:
-            content = f.read()
+            content = corrected("qat_int8", f.read())
         content = metadata.embed(content, model_description(model, "qat_int8", content, training, kept), path)
         fileio.write_bytes(path, content)
         report["files"]["qat_int8"] = _file_info(content)
@@ -283,8 +325,10 @@ def export_all(args, model, model_path, data, train_split, loss, out):
         first = int8_report["selection"][0].pop("content")
         all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
         report["files"]["int8"]["float_selection"] = int8_report["selection"]
+    for fmt, scale in depth_scales.items():
+        report["files"][fmt]["depth_scale"] = scale
     fileio.write_json(os.path.join(out, "export.json"), report)
-    return files, int8_report, all_int8
+    return files, int8_report, all_int8, depth_scales
 
 
 if __name__ == "__main__":

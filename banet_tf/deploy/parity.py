@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 
 from banet_tf import fileio
+from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
@@ -170,8 +171,12 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
     return parity_rows(rows)
 
 
-def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out):
-    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches."""
+def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out,
+                 depth_scales=None):
+    """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches.
+
+    `depth_scales`: the depth scale correction of each quantized model that had one (`depth_scale`).
+    """
     from banet_tf.data.pipeline import build_dataset
     from banet_tf.data.registry import index_dataset
 
@@ -188,6 +193,7 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
                       **float_cost(files["int8"], all_int8, args.threads, args.latency_runs)}
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
                                                           "breaches": failed, "int8_float_layers": int8_float,
+                                                          "depth_scale": depth_scales or {},
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
 
     def versus_float32(key):
@@ -196,6 +202,8 @@ def write_parity(args, model, model_path, data, val_split, files, input_size, in
     markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth, pixel by pixel: " \
         f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
         f"{versus_float32('middlebury_vs_float32')}.\n\n"
+    for fmt, scale in (depth_scales or {}).items():
+        markdown += f"{fmt}: {describe_scale(scale)}.\n\n"
     markdown += "" if int8_float is None else int8_markdown(int8_float)
     fileio.write_text(os.path.join(out, "parity.md"), markdown)
     print(markdown)
