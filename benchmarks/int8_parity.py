@@ -13,7 +13,8 @@ the val split, the int8 (and QAT int8) deltas against it, the median
 relative difference of the int8 (and QAT int8) depth from the float32
 depth, pixel by pixel, on the val split and on the Middlebury photo, the
 latency cost of what stays float against the all-int8
-model of the same network, what stays float, and the pipeline's exit
+model of the same network, what stays float, the depth scale factor of each
+int8 file (`banet_tf.deploy.depth_scale`), and the pipeline's exit
 status. It is printed with the goal line, and written to
 `<runs>/int8_parity.json` and `.md`. A benchmark, not a test: CI does not
 run it.

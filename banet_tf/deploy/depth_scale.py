@@ -3,18 +3,19 @@
 Rounding errors of int8 layers are not zero-mean once they pass through
 ReLUs and a sigmoid: they add up to a bias (Nagel et al., "Data-Free
 Quantization", 2019, section 4.2). In BANet's depth it shows as a scale:
-the int8 depth of a trained sample model reads 0.1-0.8 % farther or nearer
-than the float32 depth on every image, and the QAT model's converted file
-has a bias that its fake-quantized graph, the one the fine-tune corrects,
-does not have. A scale error moves AbsRel by about as many points times the
-share of pixels it pushes away from the ground truth.
+on the sample recipe's five seeds, the int8 depth reads from 0.5 % nearer
+to 0.6 % farther than the float32 depth on the training images' pixels
+with ground truth, and the QAT model's converted file up to 0.5 % farther,
+a bias that its fake-quantized graph, the one the fine-tune corrects, does
+not have. Where the float model errs mostly to one side, a scale error of
+x % moves AbsRel by nearly x points.
 
 `correct_depth_scale` is the empirical bias correction of the last layer,
 where it is exact and free: the depth is `max_depth * sigmoid(logits)`, a
 float32 multiplication by one constant (the converter's final MUL). The
-factor `exp(-mean ln(depth_q / depth_float))` over every pixel of the
-calibration images is folded into that constant, so the corrected model has
-the same ops and the same latency, and its mean log error on those images is
+factor `exp(-mean ln(depth_q / depth_float))` over the ground-truth pixels
+of training images is folded into that constant, so the corrected model has
+the same ops and the same latency, and its mean log error on those pixels is
 zero. `scale_of` reads the constant back.
 """
 

@@ -16,6 +16,11 @@ from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
+# Alternating rounds of `--latency-runs` runs that time the int8 model beside the all-int8 one. On a
+# 2-core Xeon, 5 rounds of 20 runs put one model's float layers at +5.0 % in one export and +13.7 % in
+# the next; 20 rounds of 50 put them at +5.7 %, single rounds ranging from -0.5 % to +19.7 % (the
+# first, before the caches warm, was the highest).
+COST_ROUNDS = 15
 
 
 def middlebury_metrics(depth) -> dict:
@@ -50,11 +55,13 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
         with open(path, "wb") as f:
             f.write(all_int8)
         models = [DepthModel(int8_path, threads=threads), DepthModel(path, threads=threads)]
-        # Alternate the two, so that a busy neighbour slows both alike.
+        # Alternate the two, so that a busy neighbour slows both alike; the first round warms up.
         times = [[], []]
-        for _ in range(5):
+        for round_ in range(COST_ROUNDS + 1):
             for i, model in enumerate(models):
-                times[i].append(model.benchmark(runs)["median_ms"])
+                median = model.benchmark(runs)["median_ms"]
+                if round_:
+                    times[i].append(median)
     selected, base = float(np.median(times[0])), float(np.median(times[1]))
     return {"int8_latency_ms": selected, "all_int8_latency_ms": base, "float_layers_latency_cost": selected / base - 1}
 

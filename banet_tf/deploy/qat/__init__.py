@@ -14,7 +14,9 @@ quantizes them: `QuantizeScheme`), and the model is fine-tuned for K steps on th
 own training pipeline, towards the float model's own depth (distillation; or,
 with `--target ground-truth`, on the ground truth with the run's loss). It
 is then converted with builtin int8 ops only, taking uint8 RGB as the PTQ
-model does.
+model does. `deploy/export_tflite.py` then corrects the converted model's
+depth scale against the float32 `.tflite`, as for post-training int8
+(`banet_tf.deploy.depth_scale`).
 
 The per-pixel affine layers (the input normalisation and the BNs that no
 convolution precedes) become 1x1 convolutions of the same function, so that
