@@ -293,6 +293,18 @@ def test_a_file_the_pipeline_cannot_decode_is_named(kitti_root, tmp_path):
     with pytest.raises(DatasetError, match=rf"kitti val: bad sample {gt}: cannot be decoded \(corrupt data"):
         with naming_bad_files(index):
             _batches(build_dataset(index, config, "eval", 2))
+    # The int8 converter reads its calibration images itself and quotes the decoder's error in its own.
+    import tensorflow as tf
+
+    from banet_tf.deploy.export import ExportError
+
+    with pytest.raises(DatasetError, match=rf"bad sample {gt}: cannot be decoded"), naming_bad_files(index):
+        try:
+            _batches(build_dataset(index, config, "eval", 2))
+        except tf.errors.InvalidArgumentError as error:
+            raise ExportError(f"int8 conversion failed with builtin ops only: {error}") from error
     # Another error passes through as it is.
     with pytest.raises(ValueError, match="unrelated"), naming_bad_files(index):
         raise ValueError("unrelated")
+    with pytest.raises(ExportError, match="Flex"), naming_bad_files(index):
+        raise ExportError("int8 needs Flex ops")

@@ -337,10 +337,15 @@ def explain_decode_error(error: Exception, *indexes: DatasetIndex) -> DatasetErr
 
 @contextlib.contextmanager
 def naming_bad_files(*indexes: DatasetIndex):
-    """Iterating pipelines of these indexes inside: a file that cannot be decoded raises `DatasetError` naming it."""
+    """Iterating pipelines of these indexes inside: a file that cannot be decoded raises `DatasetError` naming it.
+
+    Also where the decoder's error reaches here inside another one: the int8
+    converter reads its calibration images itself, and its error quotes the
+    decoder's message (`deploy.export.ExportError`).
+    """
     try:
         yield
-    except tf.errors.InvalidArgumentError as error:
+    except (tf.errors.InvalidArgumentError, RuntimeError) as error:
         explained = explain_decode_error(error, *indexes)
         if explained is None:
             raise

@@ -201,19 +201,26 @@ def main(argv=None) -> int:
     parser, args = parse_args(argv)
     model_path, model, data, train_split, val_split, out, loss = _sources(parser, args)
 
+    from banet_tf.data.pipeline import naming_bad_files
+    from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import input_size_of
     from banet_tf.models.estimator import load_model
 
     model = model or load_model(model_path)
     input_size = input_size_of(model)
     print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
-    files, int8_report, all_int8, depth_scales = export_all(args, model, model_path, data, train_split, loss, out)
-    if args.no_parity:
-        return 0
-    from banet_tf.deploy.parity import write_parity
+    # Calibration, the depth scale and the parity report read these splits' files.
+    train_index = index_dataset(data, train_split)
+    val_index = None if args.no_parity else index_dataset(data, val_split)
+    with naming_bad_files(*filter(None, [train_index, val_index])):
+        files, int8_report, all_int8, depth_scales = export_all(args, model, model_path, data, train_split,
+                                                                train_index, loss, out)
+        if args.no_parity:
+            return 0
+        from banet_tf.deploy.parity import write_parity
 
-    failed = write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out,
-                          depth_scales)
+        failed = write_parity(args, model, model_path, data, val_index, files, input_size, int8_report, all_int8,
+                              out, depth_scales)
     for line in failed:
         print(f"parity breach: {line}", file=sys.stderr)
     return 1 if failed else 0
@@ -241,7 +248,7 @@ def training_description(data, train_split: str, model_path: str) -> dict:
     return {"dataset": data.dataset, "split": train_split, **camera}
 
 
-def export_all(args, model, model_path, data, train_split, loss, out):
+def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
     Returns:
@@ -255,7 +262,6 @@ def export_all(args, model, model_path, data, train_split, loss, out):
     Raises:
         ExportError: a format that cannot be exported for a device, or QAT failed.
     """
-    from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
     from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.deploy.int8 import selected
@@ -266,7 +272,6 @@ def export_all(args, model, model_path, data, train_split, loss, out):
     print(f"  head forms, {describe(forms)}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
     print("  saved_model/ written")
-    train_index = index_dataset(data, train_split) if "int8" in args.formats or args.qat else None
     calibration = calibration_images(train_index, data, args.calibration_samples) if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "forms": forms, "files": {}}

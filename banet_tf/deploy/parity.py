@@ -19,7 +19,7 @@ QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
 # Alternating rounds of `--latency-runs` runs that time the int8 model beside the all-int8 one. On a
 # 2-core Xeon, 5 rounds of 20 runs put one model's float layers at +5.0 % in one export and +13.7 % in
 # the next; 20 rounds of 50 put them at +5.7 %, single rounds ranging from -0.5 % to +19.7 % (the
-# first, before the caches warm, was the highest).
+# first, before the caches warmed, was the highest). 15 rounds after a warm-up read +5.9 %.
 COST_ROUNDS = 15
 
 
@@ -178,16 +178,15 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
     return parity_rows(rows)
 
 
-def write_parity(args, model, model_path, data, val_split, files, input_size, int8_report, all_int8, out,
+def write_parity(args, model, model_path, data, index, files, input_size, int8_report, all_int8, out,
                  depth_scales=None):
     """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches.
 
     `depth_scales`: the depth scale correction of each quantized model that had one (`depth_scale`).
     """
     from banet_tf.data.pipeline import build_dataset
-    from banet_tf.data.registry import index_dataset
 
-    index = index_dataset(data, val_split).head(args.parity_samples)
+    index = index.head(args.parity_samples)
     data_name = f"{data.dataset} {index.split} ({len(index)} images)"
     print(f"parity on {data_name} and the Middlebury scene")
     rows = _score(args, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)

@@ -107,20 +107,22 @@ def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from banet_tf.config import DataConfig, from_dict
+    from banet_tf.data.pipeline import naming_bad_files
     from banet_tf.data.registry import index_dataset
 
     data = from_dict(DataConfig, args.data)
     index = index_dataset(data, args.split, progress=False)
-    tk_model, input_size, calibration, report = _rebuild(args, index, data)
-    qat_model = quantize_model(tk_model, args.float_layers)
-    report["ranges_initialised"] = initialise_ranges(tk_model, qat_model, calibration)
-    print(f"fake-quantized: {report['ranges_initialised']} activation ranges set from {len(calibration)} "
-          "calibration images", flush=True)
-    try:
-        report.update(_tune(args, qat_model, tk_model, index, data, calibration))
-    except FloatingPointError as error:
-        print(f"error: {error}; nothing written", file=sys.stderr)
-        return 3
+    with naming_bad_files(index):
+        tk_model, input_size, calibration, report = _rebuild(args, index, data)
+        qat_model = quantize_model(tk_model, args.float_layers)
+        report["ranges_initialised"] = initialise_ranges(tk_model, qat_model, calibration)
+        print(f"fake-quantized: {report['ranges_initialised']} activation ranges set from {len(calibration)} "
+              "calibration images", flush=True)
+        try:
+            report.update(_tune(args, qat_model, tk_model, index, data, calibration))
+        except FloatingPointError as error:
+            print(f"error: {error}; nothing written", file=sys.stderr)
+            return 3
     print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
     content = convert_qat(qat_model, input_size)
     fileio.write_bytes(args.out, content)
