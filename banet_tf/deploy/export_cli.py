@@ -182,9 +182,11 @@ def ground_truth_pixels(index, data, count: int):
 
     from banet_tf.data.pipeline import build_dataset
 
-    batches = list(build_dataset(index.head(count), data, "eval", 1))
-    return ([np.asarray(b["image"], np.float32) for b in batches],
-            [np.asarray(b["mask"])[0, ..., 0] > 0 for b in batches])
+    images, masks = [], []
+    for batch in build_dataset(index.head(count), data, "eval", 1):  # each batch's full-size ground truth let go
+        images.append(np.asarray(batch["image"], np.float32))
+        masks.append(np.asarray(batch["mask"])[0, ..., 0] > 0)
+    return images, masks
 
 
 def print_selection(report: dict) -> None:
