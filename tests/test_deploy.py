@@ -77,7 +77,8 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         description = metadata.read_file(str(folder / f"banet_{fmt}.tflite"))
         assert description["format"] == fmt and description["variant"] == "full"
         assert description["backbone"] == "mobilenet_v2" and description["input"]["size"] == [96, 320]
-        assert description["output"] == {"units": "m", "max_depth": 80.0, "dtype": "float32"}
+        scale = {} if fmt == "float32" else {"depth_scale": report["files"][fmt]["depth_scale"]["factor"]}
+        assert description["output"] == {"units": "m", "max_depth": 80.0, "dtype": "float32", **scale}
         assert description["training"]["dataset"] == "kitti" and description["training"]["split"] == "train"
         assert description["training"]["focal_px"] == pytest.approx(KITTI_FX / 4)
         expected_input = ("uint8", 1.0, 0) if fmt != "float32" else ("float32", 0.0, 0)

@@ -264,3 +264,13 @@ def test_a_video_is_the_colour_map_of_each_frames_depth_in_order_and_rescaled(tm
         for i, picture in enumerate(pictures):
             errors = [float(np.abs(picture - e).mean()) for e in expected]
             assert int(np.argmin(errors)) == i and errors[i] < 10.0, (name, i, errors)
+
+
+def test_the_summary_says_when_the_depth_was_rescaled_to_match_float32():
+    from banet_tf.runtime import metadata
+
+    description = {"variant": "full", "backbone": "mobilenet_v2", "format": "int8", "input": {"size": [96, 320]},
+                   "output": {"units": "m", "max_depth": 80.0, "depth_scale": 0.99460}, "version": "1"}
+    assert "depth in m up to 80.0 (x0.9946 to match float32), banet-tf 1" in metadata.summary(description)
+    del description["output"]["depth_scale"]
+    assert "depth in m up to 80.0, banet-tf 1" in metadata.summary(description)

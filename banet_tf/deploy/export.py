@@ -167,7 +167,8 @@ def inspect_tflite(content: bytes) -> dict:
     }
 
 
-def model_description(model, fmt: str, content: bytes, training: dict, float_groups=()) -> dict:
+def model_description(model, fmt: str, content: bytes, training: dict, float_groups=(),
+                      depth_scale: float | None = None) -> dict:
     """What a `.tflite` says of itself (`banet_tf.runtime.metadata`): model, input, output, training, float layers.
 
     Args:
@@ -176,6 +177,8 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
         content: The `.tflite` itself (its input's dtype, scale and zero point are read from it).
         training: `{"dataset", "split", "focal_px", ...}` of the data the model was trained on.
         float_groups: For int8: the layer groups the float-layer selection kept float.
+        depth_scale: For int8: the factor its depth was multiplied by to match the float32 depth
+            (`banet_tf.deploy.depth_scale`), so that its largest depth is `max_depth` times it.
     """
     import banet_tf
     from banet_tf.models.estimator import INT8_FLOAT_LAYERS
@@ -195,7 +198,8 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
         "input": {"size": list(input_size_of(model)), "layout": "NHWC", "channels": "RGB", "range": [0, 255],
                   "dtype": info["input"]["dtype"], "scale": info["input"]["scale"],
                   "zero_point": info["input"]["zero_point"]},
-        "output": {"units": "m", "max_depth": float(model.max_depth_m), "dtype": info["output"]["dtype"]},
+        "output": {"units": "m", "max_depth": float(model.max_depth_m), "dtype": info["output"]["dtype"],
+                   **({} if depth_scale is None else {"depth_scale": float(depth_scale)})},
         "training": dict(training),
         "float_layers": float_layers,
     }

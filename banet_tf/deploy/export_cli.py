@@ -250,6 +250,11 @@ def training_description(data, train_split: str, model_path: str) -> dict:
     return {"dataset": data.dataset, "split": train_split, **camera}
 
 
+def _factor(depth_scales: dict, fmt: str) -> float | None:
+    """The depth scale factor applied to `fmt`'s file, or None."""
+    return depth_scales[fmt]["factor"] if fmt in depth_scales else None
+
+
 def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
@@ -306,7 +311,8 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
             print_selection(int8_report)
             content = corrected(fmt, content)
         float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
-        content = metadata.embed(content, model_description(model, fmt, content, training, float_groups))
+        content = metadata.embed(content, model_description(model, fmt, content, training, float_groups,
+                                                            _factor(depth_scales, fmt)))
         files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
         fileio.write_bytes(files[fmt], content)
         info = report["files"][fmt] = _file_info(content)
@@ -322,7 +328,8 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
             raise ExportError(f"QAT failed (exit {code}); see its output above")
         with open(path, "rb") as f:
             content = corrected("qat_int8", f.read())
-        content = metadata.embed(content, model_description(model, "qat_int8", content, training, kept), path)
+        content = metadata.embed(content, model_description(model, "qat_int8", content, training, kept,
+                                                            _factor(depth_scales, "qat_int8")), path)
         fileio.write_bytes(path, content)
         report["files"]["qat_int8"] = _file_info(content)
         files["qat_int8"] = path

@@ -114,7 +114,10 @@ def summary(description: dict | None) -> str:
     size = "x".join(str(d) for d in description.get("input", {}).get("size", [])) or "?"
     focal = description.get("training", {}).get("focal_px")
     camera = f", trained at focal {focal:.1f} px" if isinstance(focal, int | float) else ""
+    output = description.get("output", {})
+    scale = output.get("depth_scale")
+    scaled = f" (x{scale:.4f} to match float32)" if isinstance(scale, int | float) else ""
     return (f"BANet-{description.get('variant', '?')} ({description.get('backbone', '?')}), "
             f"{description.get('format', '?')}, {size} input, depth in "
-            f"{description.get('output', {}).get('units', '?')} up to {description.get('output', {}).get('max_depth')}"
+            f"{output.get('units', '?')} up to {output.get('max_depth')}{scaled}"
             f"{camera}, banet-tf {description.get('version', '?')}")
