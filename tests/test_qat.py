@@ -19,7 +19,7 @@ CHECK = r"""
 import json, os, re, sys
 os.environ["TF_USE_LEGACY_KERAS"] = "1"
 import numpy as np, tensorflow as tf, tf_keras
-from ai_edge_litert.interpreter import Interpreter
+from ai_edge_litert.interpreter import Interpreter, OpResolverType
 from banet_tf.deploy import legacy, qat
 from banet_tf.deploy.int8 import FLOAT_CANDIDATES
 from banet_tf.runtime.litert import op_details
@@ -32,6 +32,7 @@ rng = np.random.default_rng(0)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(4)]
 qat_model = qat.quantize_model(tk_model, stacks)
 qat.initialise_ranges(tk_model, qat_model, images)  # the activations' ranges and the kernels'
+grid = qat.align_input_grid(tk_model, qat_model)  # every gray level on the normalisation's int8 grid
 depthwise = {}
 for layer in qat_model.layers:
     inner = getattr(layer, "layer", None)
@@ -59,6 +60,20 @@ input_range = sorted(float(v.numpy().max()) for v in range_variables["__input__"
 narrow = qat.quantize_model(tk_model, stacks)
 qat.initialise_ranges(tk_model, narrow, [0.5 * x for x in images])
 low, high = (float(v.numpy().min()) for v in qat.tuning._activation_range_variables(narrow)["preprocessing"])
+# The fine-tune keeps the aligned range, where its moving average would narrow it to the batches' range.
+pins = qat.align_input_grid(tk_model, narrow)["range_variables"]
+batches = tf.data.Dataset.from_tensors({"image": images[0][0] * 0.5, "depth": tf.ones((64, 96, 1)),
+                                        "mask": tf.ones((64, 96, 1))}).batch(1).repeat()
+qat.fine_tune(narrow, batches, None, 2, 1e-6, log_every=2, teacher=tk_model, fixed_ranges=pins)
+kept_range = sorted(float(v.numpy().max()) for v, _ in pins)
+# The shift taken back by the first convolution's BN: the float model computes the same function
+# (away from the zero padding of the last row and column).
+shifted = legacy.to_tf_keras(model, affine=True)
+qat.shift_input_normalisation(shifted.get_layer("preprocessing"), shifted.get_layer("Conv1"),
+                              shifted.get_layer("bn_Conv1"), np.asarray(grid["shift"], np.float32))
+first = [tf_keras.Model(m.input, m.get_layer("bn_Conv1").output)(images[0]).numpy()[0, :-1, :-1]
+         for m in (tk_model, shifted)]
+torch_like = qat.grid_shift(np.diag([0.0171, 0.0175, 0.0174])[None, None], np.array([-2.1, -2.0, -1.8]), 0.0187)
 content = qat.convert_qat(qat_model, (64, 96))
 interpreter = Interpreter(model_content=content)
 interpreter.allocate_tensors()
@@ -74,6 +89,18 @@ for op in ops:
     if op["op_name"] == "CONCATENATION" and re.search(r"/quant_d2s_[a-z]+_local_planes/", name):
         stack_concatenations.append(out["dtype"].__name__)
 inp = interpreter.get_input_details()[0]
+# Every gray level, through the converted model's normalisation, against x / 127.5 - 1 plus the shift.
+levels = (np.arange(64 * 96 * 3) % 256).reshape(1, 64, 96, 3).astype(np.uint8)
+debug = Interpreter(model_content=content, experimental_preserve_all_tensors=True,
+                    experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
+debug.allocate_tensors()
+debug.set_tensor(debug.get_input_details()[0]["index"], levels)
+debug.invoke()
+normalised = next(t for t in debug.get_tensor_details() if "/quant_preprocessing/" in t["name"].split(";")[0]
+                  and list(t["shape"]) == [1, 64, 96, 3])
+scale, zero_point = normalised["quantization"]
+grid_error = float(np.max(np.abs((debug.get_tensor(normalised["index"]).astype(np.float64) - zero_point) * scale
+                                 - (levels / 127.5 - 1 + np.asarray(grid["shift"])))))
 ratios = []
 for x in images:
     interpreter.set_tensor(inp["index"], np.clip(np.round(x), 0, 255).astype(np.uint8))
@@ -85,6 +112,9 @@ ratios = np.concatenate(ratios)
 print(json.dumps({"range_errors": range_errors, "ranges_checked": len(observed), "input_range": input_range,
                   "depthwise": depthwise, "attention_filters_constant": attention_filters,
                   "stack_concatenations": stack_concatenations, "preprocessing_range": sorted([low, high]),
+                  "grid": {k: v for k, v in grid.items() if k != "range_variables"}, "grid_error": grid_error,
+                  "kept_range": kept_range, "shifted_first_layer_error": float(np.max(np.abs(first[1] - first[0]))),
+                  "first_layer_scale": float(np.max(np.abs(first[0]))), "torch_like_shift": torch_like,
                   "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
                   "bias": float(np.mean(ratios))}))
 """
@@ -142,3 +172,27 @@ def test_fake_quant_ranges_start_at_the_float_models_calibrated_ranges(fidelity)
     assert fidelity["ranges_checked"] >= 20  # the head's
     assert max(fidelity["range_errors"]) < 1e-4, fidelity["range_errors"]
     assert fidelity["input_range"] == [0.0, 255.0]
+
+
+@pytest.mark.slow
+def test_every_gray_level_lands_on_the_int8_grid_of_the_input_normalisation(fidelity):
+    # mobilenet_v2's x / 127.5 - 1 on [-1, 1] puts every gray level on a rounding tie of its 2/255 grid;
+    # shifted by half a step, the converted model's normalised input is exact for all 256 levels.
+    assert fidelity["grid"]["step"] == pytest.approx(2 / 255, rel=1e-5)
+    assert [abs(v) for v in fidelity["grid"]["shift"]] == pytest.approx([1 / 255] * 3, rel=1e-4)
+    assert fidelity["grid"]["compensated_in"] == "bn_Conv1"
+    assert fidelity["grid_error"] < 1e-6, fidelity["grid_error"]
+    # The normalisations whose slope is not one step of their range cannot be made exact.
+    assert fidelity["torch_like_shift"] is None
+
+
+@pytest.mark.slow
+def test_the_first_convolution_takes_the_normalisation_shift_back(fidelity):
+    # On the float model, away from the zero padding: the same BN output to float32 rounding.
+    assert fidelity["shifted_first_layer_error"] < 1e-5 * max(1.0, fidelity["first_layer_scale"]), fidelity
+
+
+@pytest.mark.slow
+def test_the_fine_tune_keeps_the_aligned_input_range(fidelity):
+    # The moving average would pull it to the batch's range (half the gray levels here).
+    assert fidelity["kept_range"] == pytest.approx(sorted(fidelity["grid"]["range"]), abs=1e-7)

@@ -14,7 +14,7 @@ from banet_tf import fileio
 from banet_tf.deploy import legacy, qat_options
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
-from banet_tf.deploy.qat.tuning import difference_from_float, fine_tune, initialise_ranges
+from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges
 from banet_tf.errors import run
 
 
@@ -66,7 +66,7 @@ def _rebuild(args, index, data):
     return tk_model, model.input_size, calibration, {"keras3_tf_keras_max_diff_m": gap}
 
 
-def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
+def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) -> dict:
     """Fine-tunes `qat_model`, keeping the fine-tune only if it brings the model closer to the float model.
 
     "Closer" is judged on images other than those that set the ranges (the
@@ -86,7 +86,7 @@ def _tune(args, qat_model, tk_model, index, data, calibration) -> dict:
     start = time.perf_counter()
     losses = fine_tune(qat_model, build_dataset(index, data, "train", args.batch_size, repeat=None),
                        get_loss(args.loss, args.variance_focus), args.steps, args.learning_rate,
-                       teacher=tk_model if args.target == "float" else None)
+                       teacher=tk_model if args.target == "float" else None, fixed_ranges=fixed_ranges)
     train_s = time.perf_counter() - start
     changes = [float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(start_weights, qat_model.get_weights(),
                                                                         strict=True)]
@@ -118,8 +118,14 @@ def main(argv=None) -> int:
         report["ranges_initialised"] = initialise_ranges(tk_model, qat_model, calibration)
         print(f"fake-quantized: {report['ranges_initialised']} activation ranges set from {len(calibration)} "
               "calibration images", flush=True)
+        grid = align_input_grid(tk_model, qat_model)
+        report["input_grid"] = None if grid is None else {k: v for k, v in grid.items() if k != "range_variables"}
+        print("input normalisation: " + ("every gray level on its int8 grid (shifted by "
+                                         f"{grid['shift'][0]:+.5f}, taken back in {grid['compensated_in']})"
+                                         if grid else "its int8 grid cannot hold each gray level exactly"), flush=True)
         try:
-            report.update(_tune(args, qat_model, tk_model, index, data, calibration))
+            report.update(_tune(args, qat_model, tk_model, index, data, calibration,
+                                grid["range_variables"] if grid else ()))
         except FloatingPointError as error:
             print(f"error: {error}; nothing written", file=sys.stderr)
             return 3

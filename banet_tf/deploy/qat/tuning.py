@@ -27,6 +27,11 @@ def _activation_range_variables(qat_model) -> dict[str, list]:
     return found
 
 
+def _is_max(variable) -> bool:
+    """Whether a range variable is a maximum (`..._max`) rather than a minimum."""
+    return variable.name.split(":")[0].endswith("_max")
+
+
 # The input normalisation's layer (a 1x1 convolution in the QAT graph, `legacy.to_tf_keras(affine=True)`).
 PREPROCESSING = "preprocessing"
 
@@ -83,7 +88,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
         for name, pair in variables.items():
             lo, hi = bounds[name]
             for variable in pair:
-                variable.assign(tf.fill(variable.shape, lo if variable.name.split(":")[0].endswith("_min") else hi))
+                variable.assign(tf.fill(variable.shape, hi if _is_max(variable) else lo))
 
     assign()
     # The kernels' ranges (tfmot's last-value quantizers, [-6, 6] until then) are set by a training-mode
@@ -91,6 +96,101 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
     qat_model(tf.constant(images[0]), training=True)
     assign()
     return len(variables)
+
+
+def _inner(qat_model, name: str):
+    """The float layer `name` inside its tfmot wrapper in `qat_model` (or the layer itself, if not wrapped)."""
+    for layer in qat_model.layers:
+        if getattr(layer, "layer", layer).name == name:
+            return getattr(layer, "layer", layer)
+    raise KeyError(name)
+
+
+def grid_shift(kernel: np.ndarray, bias: np.ndarray, step: float) -> np.ndarray | None:
+    """Per-channel shifts that put every gray level's normalised value on an int8 grid of `step`, or None.
+
+    The normalisation maps gray level x of input channel i to output channel o
+    as `kernel[0, 0, i, o] * x + bias[o]`, one input per output channel. Where
+    each of those slopes is one `step`, x lands on the grid exactly once
+    `bias[o]` is a multiple of `step`; mobilenet_v2's `x / 127.5 - 1` on
+    [-1, 1] (step 2/255) puts every gray level half a step between two grid
+    points instead, where int8 rounds it one way and fake quantization the
+    other. Slopes of another size (the torch and caffe normalisations on one
+    per-tensor range) cannot be made exact, and give None.
+    """
+    slopes = np.abs(kernel[0, 0]).sum(axis=0)
+    if not np.allclose(slopes, step, rtol=1e-5, atol=0.0):
+        return None
+    return step * np.round(bias / step) - bias
+
+
+def shift_input_normalisation(preprocessing, convolution, batchnorm, shift: np.ndarray) -> None:
+    """Adds `shift` to the normalisation's output and takes it back in the first convolution (or its BN).
+
+    A constant `shift[i]` on input channel i adds `sum(kernel[..., i, o]) * shift[i]`
+    to convolution output o, which its bias, or the beta of the
+    BatchNormalization after it, takes back; so the model computes the same
+    function, except that the convolution's zero padding is not shifted (the
+    border taps differ by `shift`, half a gray level).
+    """
+    preprocessing.bias.assign(preprocessing.bias.numpy() + shift)
+    offset = np.einsum("hwio,i->o", convolution.kernel.numpy(), shift)
+    if convolution.use_bias:
+        convolution.bias.assign(convolution.bias.numpy() - offset)
+        return
+    gamma = batchnorm.gamma.numpy() if batchnorm.scale else np.ones_like(offset)
+    batchnorm.beta.assign(batchnorm.beta.numpy() - gamma / np.sqrt(batchnorm.moving_variance.numpy()
+                                                                    + batchnorm.epsilon) * offset)
+
+
+def align_input_grid(tk_model, qat_model) -> dict | None:
+    """Every gray level of the input on the int8 grid of its normalisation, exactly; None where that cannot be.
+
+    The normalisation's output is fake-quantized on the range of all of
+    [0, 255] (`initialise_ranges`), one gray level per step for
+    mobilenet_v2, but with each value on a rounding tie (`grid_shift`): the
+    converted model and the fake-quantized graph then round every pixel of
+    the image to opposite sides, and each sees it half a gray level from the
+    float model. Shifted by half a step, with the first convolution taking
+    the shift back (`shift_input_normalisation`), the input reaches the
+    backbone exact in both. The range is returned in `range_variables` so
+    that the fine-tune keeps it (its moving average would narrow it to the
+    batches' range and move the grid off the gray levels).
+
+    Returns:
+        `{"shift", "step", "range", "compensated_in", "range_variables"}`, or
+        None where the model has no such normalisation: no 1x1 convolution
+        named `preprocessing` feeding one convolution (with a bias or a
+        BatchNormalization after it), or slopes other than one step.
+    """
+    variables = _activation_range_variables(qat_model).get(PREPROCESSING)
+    if not variables:
+        return None
+    consumers = [node.outbound_layer for node in tk_model.get_layer(PREPROCESSING)._outbound_nodes]
+    if len(consumers) != 1 or type(consumers[0]) is not tf_keras.layers.Conv2D:
+        return None
+    convolution = consumers[0]
+    after = [node.outbound_layer for node in convolution._outbound_nodes]
+    batchnorm = after[0] if len(after) == 1 and isinstance(after[0], tf_keras.layers.BatchNormalization) else None
+    if not convolution.use_bias and batchnorm is None:
+        return None
+    preprocessing = _inner(qat_model, PREPROCESSING)
+    low = min(float(np.min(v.numpy())) for v in variables if not _is_max(v))
+    high = max(float(np.max(v.numpy())) for v in variables if _is_max(v))
+    step = (high - low) / 255.0
+    shift = grid_shift(preprocessing.kernel.numpy(), preprocessing.bias.numpy(), step)
+    if shift is None:
+        return None
+    shift_input_normalisation(preprocessing, _inner(qat_model, convolution.name),
+                              _inner(qat_model, batchnorm.name) if batchnorm is not None else None, shift)
+    bounds = (low + float(shift.min()), high + float(shift.max()))
+    pins = []
+    for variable in variables:
+        value = bounds[1] if _is_max(variable) else bounds[0]
+        variable.assign(tf.fill(variable.shape, value))
+        pins.append((variable, value))
+    return {"shift": [float(v) for v in shift], "step": step, "range": list(bounds),
+            "compensated_in": (batchnorm or convolution).name, "range_variables": pins}
 
 
 def distillation_loss(depth, teacher_depth):
@@ -108,14 +208,16 @@ def difference_from_float(qat_model, teacher, images) -> float:
 
 
 def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
-              teacher=None) -> list[float]:
+              teacher=None, fixed_ranges=()) -> list[float]:
     """K steps of Adam on the fake-quantized model; returns the loss of each step. Stops on a NaN loss.
 
     With a `teacher` (the float model), the loss is `distillation_loss` towards
     the teacher's depth on the same batch and `loss_fn` is not used: the
     fine-tune then corrects what quantization changed, rather than going on
     training on the ground truth, which moves a briefly trained model away
-    from the float model it should reproduce.
+    from the float model it should reproduce. `fixed_ranges`, `(variable,
+    value)` pairs, are set back after every step, so that the moving
+    average does not move them (`align_input_grid`'s).
     """
     optimizer = tf_keras.optimizers.Adam(learning_rate)
 
@@ -127,6 +229,8 @@ def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log
             loss = loss_fn(prediction, depth, mask) if teacher is None else distillation_loss(prediction, target)
         grads = tape.gradient(loss, qat_model.trainable_variables)
         optimizer.apply_gradients(zip(grads, qat_model.trainable_variables, strict=True))
+        for variable, value in fixed_ranges:
+            variable.assign(tf.fill(variable.shape, value))
         return loss
 
     losses, start = [], time.perf_counter()
