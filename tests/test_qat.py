@@ -73,7 +73,7 @@ qat.shift_input_normalisation(shifted.get_layer("preprocessing"), shifted.get_la
                               shifted.get_layer("bn_Conv1"), np.asarray(grid["shift"], np.float32))
 first = [tf_keras.Model(m.input, m.get_layer("bn_Conv1").output)(images[0]).numpy()[0, :-1, :-1]
          for m in (tk_model, shifted)]
-torch_like = qat.grid_shift(np.diag([0.0171, 0.0175, 0.0174])[None, None], np.array([-2.1, -2.0, -1.8]), 0.0187)
+
 content = qat.convert_qat(qat_model, (64, 96))
 interpreter = Interpreter(model_content=content)
 interpreter.allocate_tensors()
@@ -114,7 +114,7 @@ print(json.dumps({"range_errors": range_errors, "ranges_checked": len(observed),
                   "stack_concatenations": stack_concatenations, "preprocessing_range": sorted([low, high]),
                   "grid": {k: v for k, v in grid.items() if k != "range_variables"}, "grid_error": grid_error,
                   "kept_range": kept_range, "shifted_first_layer_error": float(np.max(np.abs(first[1] - first[0]))),
-                  "first_layer_scale": float(np.max(np.abs(first[0]))), "torch_like_shift": torch_like,
+                  "first_layer_scale": float(np.max(np.abs(first[0]))),
                   "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
                   "bias": float(np.mean(ratios))}))
 """
@@ -182,8 +182,6 @@ def test_every_gray_level_lands_on_the_int8_grid_of_the_input_normalisation(fide
     assert [abs(v) for v in fidelity["grid"]["shift"]] == pytest.approx([1 / 255] * 3, rel=1e-4)
     assert fidelity["grid"]["compensated_in"] == "bn_Conv1"
     assert fidelity["grid_error"] < 1e-6, fidelity["grid_error"]
-    # The normalisations whose slope is not one step of their range cannot be made exact.
-    assert fidelity["torch_like_shift"] is None
 
 
 @pytest.mark.slow

@@ -79,8 +79,7 @@ def scale_of(content: bytes) -> float:
     from tensorflow.lite.tools import flatbuffer_utils
 
     model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
-    tensor = model.subgraphs[0].tensors[_scale_constant(model)]
-    return float(np.frombuffer(bytes(bytearray(model.buffers[tensor.buffer].data)), np.float32)[0])
+    return float(constant(model, model.subgraphs[0].tensors[_scale_constant(model)]).ravel()[0])
 
 
 def scaled(content: bytes, factor: float) -> bytes:
@@ -89,21 +88,31 @@ def scaled(content: bytes, factor: float) -> bytes:
     A constant shared with another tensor gets a buffer of its own first, so
     that nothing else changes.
     """
-    from tensorflow.lite.python import schema_py_generated as schema
     from tensorflow.lite.tools import flatbuffer_utils
 
     if not (np.isfinite(factor) and factor > 0):
         raise ValueError(f"a depth scale factor must be finite and > 0, got {factor}")
     model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
     index = _scale_constant(model)
-    graph = model.subgraphs[0]
-    tensor = graph.tensors[index]
-    value = np.frombuffer(bytes(bytearray(model.buffers[tensor.buffer].data)), np.float32)[0]
+    tensor = model.subgraphs[0].tensors[index]
+    set_constant(model, tensor, constant(model, tensor) * factor)
+    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
+
+
+def constant(model, tensor) -> np.ndarray:
+    """The float32 values of a constant tensor of a flatbuffer model object, in its shape."""
+    values = np.frombuffer(bytes(bytearray(model.buffers[tensor.buffer].data)), np.float32)
+    return values.reshape([int(n) for n in tensor.shape]) if tensor.shape is not None else values
+
+
+def set_constant(model, tensor, values) -> None:
+    """Replaces a float32 constant's values; one shared with another tensor gets a buffer of its own first."""
+    from tensorflow.lite.python import schema_py_generated as schema
+
     if sum(t.buffer == tensor.buffer for g in model.subgraphs for t in g.tensors) > 1:
         model.buffers.append(schema.BufferT())
         tensor.buffer = len(model.buffers) - 1
-    model.buffers[tensor.buffer].data = np.frombuffer(np.float32(value * factor).tobytes(), np.uint8)
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
+    model.buffers[tensor.buffer].data = np.frombuffer(np.asarray(values, np.float32).tobytes(), np.uint8)
 
 
 def correct_depth_scale(content: bytes, images, references, masks=None) -> tuple[bytes, dict]:

@@ -90,7 +90,8 @@ def convert_int8(converter, representative_images, float_content, select, report
             debug_options=tf.lite.experimental.QuantizationDebugOptions(
                 denylisted_nodes=_float_tail(op_outputs)),
         )
-    debugger.calibrated_model = full_input_range(debugger.calibrated_model, float_content)
+    maps = preprocessing_maps(float_content)
+    debugger.calibrated_model, grid = align_input_grid(full_input_range(debugger.calibrated_model, maps), maps)
     steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
                          target=target, op_outputs=op_outputs)
     content = selected(steps)["content"]
@@ -99,43 +100,128 @@ def convert_int8(converter, representative_images, float_content, select, report
         for step in steps[1:]:
             step.pop("content")
         report["selection"] = steps
+        report["input_grid"] = grid
         report["layer_errors"] = layer_errors(debugger)
     return content
 
 
-def full_input_range(calibrated_model: bytes, float_content: bytes) -> bytes:
-    """The calibrated model with the input's range, and its preprocessing's, widened to all of [0, 255].
+def preprocessing_maps(float_content: bytes) -> dict[str, np.ndarray]:
+    """`{tensor name: (2, channels) values at gray levels 0 and 255}` of the input and the preprocessing's maps.
 
-    Calibration records the range the images span (a sample without a
-    saturated pixel gives e.g. [0, 232]), and the int8 input would then clip
-    every brighter pixel of a real frame. The preprocessing is a per-channel
-    affine map, so its exact range is that of two constant images, 0 and 255.
+    The preprocessing is a per-channel affine map, so two constant images give
+    each of its maps' exact range and, per channel, its slope and offset.
     """
-    from ai_edge_litert.interpreter import Interpreter
-    from tensorflow.lite.tools import flatbuffer_utils
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
 
-    # Every tensor kept readable: the debugging option LiteRT warns about, used here on purpose.
+    # Every tensor kept readable (the debugging option LiteRT warns about, used here on purpose), and
+    # no delegate, which would leave the tensors inside its partition unwritten.
     with warnings.catch_warnings(), native_output():
         warnings.filterwarnings("ignore", message=r".*experimental_preserve_all_tensors", category=UserWarning)
-        interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True)
+        interpreter = Interpreter(model_content=float_content, experimental_preserve_all_tensors=True,
+                                  experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
         interpreter.allocate_tensors()
     source = interpreter.get_input_details()[0]
-    ranges: dict[str, list[float]] = {}
+    maps: dict[str, list[np.ndarray]] = {}
     for value in (0.0, 255.0):
         interpreter.set_tensor(source["index"], np.full(source["shape"], value, np.float32))
         interpreter.invoke()
         for detail in interpreter.get_tensor_details():
-            if detail["index"] == source["index"] or "/preprocessing" in detail["name"]:
+            if detail["index"] == source["index"] or ("/preprocessing" in detail["name"]
+                                                      and len(detail["shape"]) == len(source["shape"])):
                 tensor = interpreter.get_tensor(detail["index"])
-                ranges.setdefault(detail["name"], []).extend([float(tensor.min()), float(tensor.max())])
+                maps.setdefault(detail["name"], []).append(tensor.reshape(-1, tensor.shape[-1])[0])
+    return {name: np.stack(pair) for name, pair in maps.items()}
+
+
+def full_input_range(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> bytes:
+    """The calibrated model with the input's range, and its preprocessing's maps', those of all of [0, 255].
+
+    Calibration records the range the images span (a sample without a
+    saturated pixel gives e.g. [0, 232]), and the int8 input would then clip
+    every brighter pixel of a real frame. The exact ranges
+    (`preprocessing_maps`) are set, not joined with the calibrated ones:
+    calibration logged -1.0 as the minimum of mobilenet_v2's `x / 127.5`, a
+    value that map never takes, and its [-1, 2] was a grid of 1.5 gray
+    levels, where [0, 2] holds each level exactly. On seed 3 of the sample
+    recipe that grid alone moved the float model's depth by 1.0 % (median).
+    """
+    from tensorflow.lite.tools import flatbuffer_utils
+
     model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
     for tensor in model.subgraphs[0].tensors:
         name = tensor.name.decode() if isinstance(tensor.name, bytes) else tensor.name
         quantization = tensor.quantization
-        if name in ranges and quantization is not None and quantization.min is not None and len(quantization.min):
-            quantization.min = [min(min(ranges[name]), float(quantization.min[0]))]
-            quantization.max = [max(max(ranges[name]), float(quantization.max[0]))]
+        if name in maps and quantization is not None and quantization.min is not None and len(quantization.min):
+            quantization.min = [float(maps[name].min())]
+            quantization.max = [float(maps[name].max())]
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
+
+
+def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tuple[bytes, dict | None]:
+    """The calibrated model with every gray level on the int8 grid of the normalised image (`input_grid`).
+
+    The normalised image is the preprocessing's last map, made by an ADD or
+    SUB of a constant and read by one CONV_2D. Its constant is moved by the
+    shift, its range with it, and the convolution's bias takes the shift
+    back. mobilenet_v2's `x / 127.5 - 1` on [-1, 1] becomes `x / 127.5 -
+    256/255` on [-256/255, 254/255], on which each gray level is a grid
+    point; without it, the int8 SUB rounds every one of them half a step.
+
+    Returns:
+        `(calibrated model, report)`; the report (`shift`, `step`, `range`,
+        `compensated_in`) is None, and the model unchanged, where the model has
+        no such normalisation or no shift makes it exact.
+    """
+    from tensorflow.lite.python import schema_py_generated as schema
+    from tensorflow.lite.tools import flatbuffer_utils
+
+    from banet_tf.deploy import input_grid
+    from banet_tf.deploy.depth_scale import constant, set_constant
+
+    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
+    graph = model.subgraphs[0]
+    codes = [max(code.builtinCode, code.deprecatedBuiltinCode) for code in model.operatorCodes]
+    names = [t.name.decode() if isinstance(t.name, bytes) else t.name for t in graph.tensors]
+    readers: dict[int, list] = {}
+    for op in graph.operators:
+        for index in op.inputs:
+            readers.setdefault(int(index), []).append(op)
+    producers = {int(out): op for op in graph.operators for out in op.outputs}
+    # The normalised image: the one map of the preprocessing that an op outside it reads.
+    last = [i for i, name in enumerate(names) if name in maps and "/preprocessing" in name
+            and any("/preprocessing" not in names[int(op.outputs[0])] for op in readers.get(i, []))]
+    if len(last) != 1 or last[0] not in producers:
+        return calibrated_model, None
+    normalised, op = last[0], producers[last[0]]
+    conv = readers[normalised]
+    if codes[op.opcodeIndex] not in (schema.BuiltinOperator.ADD, schema.BuiltinOperator.SUB) or len(conv) != 1 \
+            or codes[conv[0].opcodeIndex] != schema.BuiltinOperator.CONV_2D or int(conv[0].inputs[0]) != normalised \
+            or len(conv[0].inputs) < 3 or int(conv[0].inputs[2]) < 0:
+        return calibrated_model, None
+    offset_index = int(op.inputs[1])
+    offset = graph.tensors[offset_index]
+    if offset_index in producers or not len(model.buffers[offset.buffer].data or []):
+        return calibrated_model, None
+    quantization = graph.tensors[normalised].quantization
+    low, high = float(quantization.min[0]), float(quantization.max[0])
+    at_0, at_255 = maps[names[normalised]]
+    step = (high - low) / 255.0
+    shift = input_grid.grid_shift((at_255 - at_0) / 255.0, at_0, step)
+    values = constant(model, offset)
+    if shift is None or (values.size == 1 and not np.allclose(shift, shift[0], rtol=0.0, atol=1e-7 * step)):
+        return calibrated_model, None
+    moved = shift[0] if values.size == 1 else shift.reshape(values.shape)
+    set_constant(model, offset, values + moved if codes[op.opcodeIndex] == schema.BuiltinOperator.ADD
+                 else values - moved)
+    quantization.min, quantization.max = [low + float(shift.min())], [high + float(shift.max())]
+    kernel, bias = (graph.tensors[int(conv[0].inputs[k])] for k in (1, 2))
+    # A TFLite CONV_2D kernel is OHWI.
+    set_constant(model, bias, constant(model, bias) - input_grid.shift_offset(
+        np.transpose(constant(model, kernel), (1, 2, 3, 0)), shift))
+    report = {"shift": [float(v) for v in shift], "step": step, "range": [low + float(shift.min()),
+                                                                          high + float(shift.max())],
+              "compensated_in": names[int(conv[0].outputs[0])].split(";")[0]}
+    return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
 
 
 def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:

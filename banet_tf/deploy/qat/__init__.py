@@ -57,12 +57,11 @@ from banet_tf.deploy.qat.tuning import (  # noqa: E402
     difference_from_float,
     distillation_loss,
     fine_tune,
-    grid_shift,
     initialise_ranges,
     shift_input_normalisation,
 )
 
 __all__ = ["FLOAT_LAYERS", "DepthwiseWeightsQuantizer", "NoQuantizeConfig", "OutputQuantizeConfig", "QuantizeScheme",
            "WeightsOnlyQuantizeConfig", "align_input_grid", "convert_qat", "difference_from_float",
-           "distillation_loss", "fine_tune", "grid_shift", "initialise_ranges", "main", "quantize_configs",
+           "distillation_loss", "fine_tune", "initialise_ranges", "main", "quantize_configs",
            "quantize_model", "shift_input_normalisation"]

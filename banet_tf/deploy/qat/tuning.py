@@ -8,6 +8,8 @@ import numpy as np
 import tensorflow as tf
 import tf_keras
 
+from banet_tf.deploy import input_grid
+
 
 def _activation_range_variables(qat_model) -> dict[str, list]:
     """`{float layer name: [min, max variables]}` of every output/activation fake-quantizer, and the input's."""
@@ -106,24 +108,6 @@ def _inner(qat_model, name: str):
     raise KeyError(name)
 
 
-def grid_shift(kernel: np.ndarray, bias: np.ndarray, step: float) -> np.ndarray | None:
-    """Per-channel shifts that put every gray level's normalised value on an int8 grid of `step`, or None.
-
-    The normalisation maps gray level x of input channel i to output channel o
-    as `kernel[0, 0, i, o] * x + bias[o]`, one input per output channel. Where
-    each of those slopes is one `step`, x lands on the grid exactly once
-    `bias[o]` is a multiple of `step`; mobilenet_v2's `x / 127.5 - 1` on
-    [-1, 1] (step 2/255) puts every gray level half a step between two grid
-    points instead, where int8 rounds it one way and fake quantization the
-    other. Slopes of another size (the torch and caffe normalisations on one
-    per-tensor range) cannot be made exact, and give None.
-    """
-    slopes = np.abs(kernel[0, 0]).sum(axis=0)
-    if not np.allclose(slopes, step, rtol=1e-5, atol=0.0):
-        return None
-    return step * np.round(bias / step) - bias
-
-
 def shift_input_normalisation(preprocessing, convolution, batchnorm, shift: np.ndarray) -> None:
     """Adds `shift` to the normalisation's output and takes it back in the first convolution (or its BN).
 
@@ -134,7 +118,7 @@ def shift_input_normalisation(preprocessing, convolution, batchnorm, shift: np.n
     border taps differ by `shift`, half a gray level).
     """
     preprocessing.bias.assign(preprocessing.bias.numpy() + shift)
-    offset = np.einsum("hwio,i->o", convolution.kernel.numpy(), shift)
+    offset = input_grid.shift_offset(convolution.kernel.numpy(), shift)
     if convolution.use_bias:
         convolution.bias.assign(convolution.bias.numpy() - offset)
         return
@@ -148,12 +132,14 @@ def align_input_grid(tk_model, qat_model) -> dict | None:
 
     The normalisation's output is fake-quantized on the range of all of
     [0, 255] (`initialise_ranges`), one gray level per step for
-    mobilenet_v2, but with each value on a rounding tie (`grid_shift`): the
-    converted model and the fake-quantized graph then round every pixel of
-    the image to opposite sides, and each sees it half a gray level from the
-    float model. Shifted by half a step, with the first convolution taking
-    the shift back (`shift_input_normalisation`), the input reaches the
-    backbone exact in both. The range is returned in `range_variables` so
+    mobilenet_v2, but with each value on a rounding tie
+    (`banet_tf.deploy.input_grid`): the converted model and the
+    fake-quantized graph then rounded every pixel to opposite sides, and on
+    seed 3 of the sample recipe the converted file was 1.55 % (median) from
+    its fake-quantized graph in depth. Shifted by half a step, with the first
+    convolution taking the shift back (`shift_input_normalisation`), the
+    input reaches the backbone exact in both (1.14 %; the rest is the
+    rounding of int8 kernels, which grows layer by layer). The range is returned in `range_variables` so
     that the fine-tune keeps it (its moving average would narrow it to the
     batches' range and move the grid off the gray levels).
 
@@ -178,7 +164,9 @@ def align_input_grid(tk_model, qat_model) -> dict | None:
     low = min(float(np.min(v.numpy())) for v in variables if not _is_max(v))
     high = max(float(np.max(v.numpy())) for v in variables if _is_max(v))
     step = (high - low) / 255.0
-    shift = grid_shift(preprocessing.kernel.numpy(), preprocessing.bias.numpy(), step)
+    # One input channel per output channel (a permutation in caffe mode): the slope is the column's sum.
+    shift = input_grid.grid_shift(np.abs(preprocessing.kernel.numpy()[0, 0]).sum(axis=0),
+                                  preprocessing.bias.numpy(), step)
     if shift is None:
         return None
     shift_input_normalisation(preprocessing, _inner(qat_model, convolution.name),

@@ -1,0 +1,53 @@
+"""The input normalisation's int8 grid: which shift makes every gray level exact, and what it costs the first conv."""
+
+import numpy as np
+import pytest
+
+from banet_tf.deploy.input_grid import grid_shift, shift_offset
+from banet_tf.layers import preprocess_images
+
+LEVELS = np.arange(256, dtype=np.float64)
+
+
+def _affine(mode):
+    """Per-channel slope and offset of a preprocessing mode, read off the layer's function."""
+    ends = np.asarray(preprocess_images(np.array([[[[0.0] * 3, [1.0] * 3]]], np.float32), mode), np.float64)[0, 0]
+    return ends[1] - ends[0], ends[0]
+
+
+def test_mobilenet_v2s_normalisation_is_made_exact_by_half_a_step():
+    slopes, offsets = _affine("tf")
+    step = 2 / 255  # [-1, 1] on 256 levels
+    shift = grid_shift(slopes, offsets, step)
+    assert np.abs(shift) == pytest.approx([1 / 255] * 3, rel=1e-6)
+    on_grid = (slopes[None] * LEVELS[:, None] + offsets[None] + shift[None]) / step
+    assert np.max(np.abs(on_grid - np.round(on_grid))) < 1e-4  # float32 slopes
+    # Without the shift, every level is a rounding tie.
+    ties = (slopes[None] * LEVELS[:, None] + offsets[None]) / step
+    assert np.abs(ties - np.floor(ties)) == pytest.approx(np.full(ties.shape, 0.5), abs=1e-4)
+
+
+def test_a_normalisation_already_on_its_grid_needs_no_shift():
+    assert grid_shift([0.5, 0.5], [-64.0, 1.5], 0.5) == pytest.approx([0.0, 0.0])
+
+
+def test_slopes_other_than_one_step_cannot_be_made_exact():
+    # torch mode: one slope per channel, none of them a step of the one per-tensor range.
+    slopes, offsets = _affine("torch")
+    low, high = offsets.min(), (255 * slopes + offsets).max()
+    assert grid_shift(slopes, offsets, (high - low) / 255) is None
+    assert grid_shift([1.0], [0.0], 0.0) is None
+
+
+def test_the_first_convolution_sees_the_shift_as_a_constant_per_output_channel():
+    rng = np.random.default_rng(0)
+    kernel = rng.normal(size=(3, 3, 3, 5))
+    shift = np.array([1 / 255, -1 / 255, 0.5 / 255])
+    image = rng.uniform(-1, 1, size=(6, 7, 3))
+
+    def valid_conv(x):
+        return np.stack([np.einsum("hwi,hwio->o", x[r:r + 3, c:c + 3], kernel)
+                         for r in range(x.shape[0] - 2) for c in range(x.shape[1] - 2)])
+
+    offset = valid_conv(image + shift) - valid_conv(image)
+    assert offset == pytest.approx(np.broadcast_to(shift_offset(kernel, shift), offset.shape), abs=1e-12)
