@@ -232,6 +232,37 @@ def test_the_quantized_files_carry_their_depth_scale_correction(exported):
     assert depth_scale.scale_of((folder / "banet_float32.tflite").read_bytes()) == 80.0
 
 
+def _normalised_image(content: bytes, levels: np.ndarray) -> np.ndarray:
+    """The int8 model's normalised image (the map its first CONV_2D reads), dequantized, for a uint8 input."""
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+    from banet_tf.runtime.litert import op_details
+
+    interpreter = Interpreter(model_content=content, experimental_preserve_all_tensors=True,
+                              experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
+    interpreter.allocate_tensors()
+    interpreter.set_tensor(interpreter.get_input_details()[0]["index"], levels)
+    interpreter.invoke()
+    first = next(op for op in op_details(interpreter) if op["op_name"] == "CONV_2D")
+    tensor = next(t for t in interpreter.get_tensor_details() if t["index"] == first["inputs"][0])
+    scale, zero_point = tensor["quantization"]
+    return (interpreter.get_tensor(tensor["index"]).astype(np.float64) - zero_point) * scale
+
+
+@pytest.mark.slow
+def test_every_gray_level_reaches_the_int8_backbone_exactly(exported):
+    # mobilenet_v2's x / 127.5 - 1 on [-1, 1] has every gray level on a rounding tie of its 2/255 grid, and
+    # calibration had widened x / 127.5 to a grid of 1.5 levels; shifted by half a step (taken back in
+    # Conv1's bias), the normalised image is exact for all 256 levels (banet_tf.deploy.input_grid).
+    folder, _ = exported
+    grid = json.loads((folder / "export.json").read_text())["files"]["int8"]["input_grid"]
+    assert grid["compensated_in"] == "Conv1" and grid["step"] == pytest.approx(2 / 255, rel=1e-5), grid
+    assert [abs(v) for v in grid["shift"]] == pytest.approx([1 / 255] * 3, rel=1e-4)
+    levels = (np.arange(96 * 320 * 3) % 256).reshape(1, 96, 320, 3).astype(np.uint8)
+    normalised = _normalised_image((folder / "banet_int8.tflite").read_bytes(), levels)
+    assert np.max(np.abs(normalised - (levels / 127.5 - 1 + np.asarray(grid["shift"])))) < 1e-6
+
+
 @pytest.mark.slow
 def test_int8_and_float32_parity_within_thresholds(exported):
     folder, _ = exported

@@ -51,3 +51,42 @@ def test_the_first_convolution_sees_the_shift_as_a_constant_per_output_channel()
 
     offset = valid_conv(image + shift) - valid_conv(image)
     assert offset == pytest.approx(np.broadcast_to(shift_offset(kernel, shift), offset.shape), abs=1e-12)
+
+
+def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
+    # On a calibrated float model (what the int8 export quantizes): the normalised image moves by half a
+    # step, and the convolution's bias takes it back, away from its zero padding (last row and column).
+    import keras
+    import tensorflow as tf
+
+    from banet_tf.deploy import int8
+    from banet_tf.layers import ImagePreprocessing
+    from banet_tf.runtime.litert import interpreter_of
+
+    images = keras.Input((16, 24, 3))
+    normalised = ImagePreprocessing("tf", name="preprocessing")(images)
+    model = keras.Model(images, keras.layers.Conv2D(4, 3, strides=2, padding="same", name="conv")(normalised))
+    float_content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
+    rng = np.random.default_rng(0)
+    samples = [rng.uniform(0, 200, (1, 16, 24, 3)).astype(np.float32) for _ in range(4)]
+    converter = tf.lite.TFLiteConverter.from_keras_model(model)
+    converter.optimizations = [tf.lite.Optimize.DEFAULT]
+    converter.representative_dataset = lambda: ([x] for x in samples)
+    debugger = tf.lite.experimental.QuantizationDebugger(converter=converter,
+                                                         debug_dataset=lambda: ([x] for x in samples[:1]))
+    maps = int8.preprocessing_maps(float_content)
+    aligned, grid = int8.align_input_grid(int8.full_input_range(debugger.calibrated_model, maps), maps)
+    assert grid is not None and grid["compensated_in"] == "conv", grid
+    assert grid["range"] == pytest.approx([-256 / 255, 254 / 255], abs=1e-6)
+
+    def run(content, x):
+        interpreter = interpreter_of(model_content=content)
+        interpreter.allocate_tensors()
+        interpreter.set_tensor(interpreter.get_input_details()[0]["index"], x)
+        interpreter.invoke()
+        return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
+
+    x = np.round(rng.uniform(0, 255, (1, 16, 24, 3))).astype(np.float32)
+    before, after = run(debugger.calibrated_model, x), run(aligned, x)
+    assert np.max(np.abs(after[:-1, :-1] - before[:-1, :-1])) < 1e-5
+    assert np.max(np.abs(after[-1] - before[-1])) > 1e-4  # the padded taps: half a gray level, not taken back

@@ -115,7 +115,8 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
             depth that `select_float` aims at.
         report: For `int8`: a dict that receives `"selection"` (each step of
             `select_float`; the first keeps its `"content"`, the all-int8
-            model) and `"layer_errors"` (`layer_errors` of the result).
+            model), `"layer_errors"` (`layer_errors` of the result) and
+            `"input_grid"` (`int8.align_input_grid`'s report).
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")

@@ -189,6 +189,14 @@ def ground_truth_pixels(index, data, count: int):
     return images, masks
 
 
+def describe_input_grid(grid: dict | None) -> str:
+    """The input normalisation's int8 grid, in words (`int8.align_input_grid`'s report)."""
+    if grid is None:
+        return "the normalised image's int8 grid cannot hold each gray level exactly (left as calibrated)"
+    return (f"every gray level on the int8 grid of the normalised image (shifted by {grid['shift'][0]:+.5f}, "
+            f"taken back in {grid['compensated_in']})")
+
+
 def print_selection(report: dict) -> None:
     """One line per step of the int8 float-layer selection."""
     for step in report["selection"]:
@@ -309,6 +317,7 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
             float_content = content
         if fmt == "int8":
             print_selection(int8_report)
+            print(f"  int8: {describe_input_grid(int8_report['input_grid'])}", flush=True)
             content = corrected(fmt, content)
         float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
         content = metadata.embed(content, model_description(model, fmt, content, training, float_groups,
@@ -339,6 +348,7 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         first = int8_report["selection"][0].pop("content")
         all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
         report["files"]["int8"]["float_selection"] = int8_report["selection"]
+        report["files"]["int8"]["input_grid"] = int8_report["input_grid"]
     for fmt, scale in depth_scales.items():
         report["files"][fmt]["depth_scale"] = scale
     fileio.write_json(os.path.join(out, "export.json"), report)

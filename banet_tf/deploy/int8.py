@@ -200,7 +200,8 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
         return calibrated_model, None
     offset_index = int(op.inputs[1])
     offset = graph.tensors[offset_index]
-    if offset_index in producers or not len(model.buffers[offset.buffer].data or []):
+    data = model.buffers[offset.buffer].data
+    if offset_index in producers or data is None or not len(data):
         return calibrated_model, None
     quantization = graph.tensors[normalised].quantization
     low, high = float(quantization.min[0]), float(quantization.max[0])
@@ -220,7 +221,8 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
         np.transpose(constant(model, kernel), (1, 2, 3, 0)), shift))
     report = {"shift": [float(v) for v in shift], "step": step, "range": [low + float(shift.min()),
                                                                           high + float(shift.max())],
-              "compensated_in": names[int(conv[0].outputs[0])].split(";")[0]}
+              # The layer of the kernel, `<model>/backbone_1/Conv1_1/convolution`: Conv1 (its BN folded in).
+              "compensated_in": re.sub(r"_\d+$", "", names[int(conv[0].inputs[1])].split(";")[0].split("/")[-2])}
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
 
 
