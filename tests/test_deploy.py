@@ -136,7 +136,8 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert best["median_relative_difference"] > INT8_TARGET
         gain = step["median_relative_difference"] < (1 - MIN_GAIN) * best["median_relative_difference"]
         assert step["kept"] == gain
-        assert step["float_groups"] == best["float_groups"] + [step["tried"]] * step["kept"]
+        assert step["tried"] == " + ".join(step["groups"]) and step["groups"][-1] not in best["float_groups"]
+        assert step["float_groups"] == best["float_groups"] + step["groups"] * step["kept"]
         best = step if step["kept"] else best
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
@@ -579,7 +580,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
     assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
     kept = [step for step in on["selection"] if step["kept"]]
-    outlier = [i for i, step in enumerate(kept) if step["tried"] == "feature 1x1 conv, stage 5"][0]
+    outlier = [i for i, step in enumerate(kept) if "feature 1x1 conv, stage 5" in step["groups"]][0]
     assert kept[outlier]["median_relative_difference"] < (
         (1 - MIN_GAIN) * kept[outlier - 1]["median_relative_difference"]), steps
     assert final["median_relative_difference"] <= (
@@ -594,6 +595,29 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     (conv_op,) = [op for op in op_details(interpreter) if op["op_name"] == "CONV_2D"
                   and "/d2s_feature_5_conv" in tensors[op["outputs"][0]]["name"]]
     assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32 and tensors[conv_op["inputs"][1]]["dtype"] == np.int8
+
+
+def test_a_group_that_helps_too_little_alone_is_tried_again_with_the_next(monkeypatch):
+    # The selection's logic on a model of three groups whose differences are given: A alone gains 3 %
+    # (under MIN_GAIN), B alone nothing, A and B together a third. Without the pending group, nothing
+    # would stay float; the selection keeps A and B, then stops at the target.
+    from banet_tf.deploy import int8
+
+    differences = {(): 0.030, ("a",): 0.029, ("b",): 0.030, ("c",): 0.030, ("a", "b"): 0.025,
+                   ("a", "b", "c"): 0.015}
+    groups = lambda nodes: tuple(sorted({n.split("/")[1] for n in nodes} - {"out"}))  # noqa: E731
+    monkeypatch.setattr(int8, "_quantize", lambda debugger, nodes: tuple(nodes))
+    monkeypatch.setattr(int8, "predictions", lambda content, images: content)
+    monkeypatch.setattr(int8, "relative_difference", lambda depths, references: differences[groups(depths)])
+    steps = int8.select_float(None, "float", [], candidates=[("A", "a"), ("B", "b"), ("C", "c")], target=0.02,
+                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"])
+    assert [(s["tried"], s["kept"]) for s in steps] == [(None, True), ("A", False), ("A + B", True), ("C", True)]
+    assert int8.selected(steps)["float_groups"] == ["A", "B", "C"]
+    # A group that does not bring the difference down at all is not carried on.
+    differences[("a",)] = 0.031
+    steps = int8.select_float(None, "float", [], candidates=[("A", "a"), ("B", "b"), ("C", "c")], target=0.02,
+                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"])
+    assert [(s["tried"], s["kept"]) for s in steps] == [(None, True), ("A", False), ("B", False), ("C", False)]
 
 
 def test_the_relative_difference_is_the_median_over_every_pixel_of_every_image():

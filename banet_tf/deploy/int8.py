@@ -305,11 +305,17 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     `target`, tries the next candidate group (a name and a regular expression
     on layer names) that the model has, and keeps it float if that brings the
     difference down by at least `MIN_GAIN` of its value: a group that does not
-    help is not worth its latency. `op_outputs`: the float32 model's op
-    outputs (`_op_outputs`), if already at hand.
+    help is not worth its latency. The first group that brings it down by
+    less is tried once more, together with each next group until one pair
+    is kept: on seed 3 of the sample recipe the map stacks alone gained
+    4.8 %, and the stage-5 feature conv, which feeds them, can only help
+    with them float.
+    `op_outputs`: the float32 model's op outputs (`_op_outputs`), if already
+    at hand.
 
     Returns:
-        One dict per step: `"tried"` (the group, None for the first),
+        One dict per step: `"tried"` (the groups in words, None for the
+        first), `"groups"` (their names: the group, after a pending one),
         `"kept"`, `"float_groups"` (the groups kept float after the step),
         `"nodes"` (ops kept float, the tail included),
         `"median_relative_difference"` (of the step's model) and `"content"`
@@ -321,24 +327,32 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     denylist = _float_tail(op_outputs)
     content = _quantize(debugger, denylist)
     difference = relative_difference(predictions(content, images), references)
-    steps = [{"tried": None, "kept": True, "float_groups": [], "nodes": len(denylist),
+    steps = [{"tried": None, "groups": [], "kept": True, "float_groups": [], "nodes": len(denylist),
               "median_relative_difference": difference, "content": content}]
     best = steps[0]
+    # Groups that brought the difference down, but by less than MIN_GAIN: tried again with the next group
+    # (a feature conv kept float helps only once the stack it feeds is float too).
+    pending_names, pending_nodes = [], []
     for name, pattern in candidates:
         if best["median_relative_difference"] <= target:
             break
-        nodes = [n for n in _of_layers(op_outputs, pattern) if n not in denylist]
-        if not nodes:
+        own = [n for n in _of_layers(op_outputs, pattern) if n not in denylist and n not in pending_nodes]
+        if not own:
             continue
+        names, nodes = pending_names + [name], pending_nodes + own
         content = _quantize(debugger, denylist + nodes)
         difference = relative_difference(predictions(content, images), references)
         kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
-        step = {"tried": name, "kept": kept, "float_groups": best["float_groups"] + [name] if kept
+        step = {"tried": " + ".join(names), "groups": names, "kept": kept,
+                "float_groups": best["float_groups"] + names if kept
                 else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),
                 "median_relative_difference": difference, "content": content}
         steps.append(step)
         if kept:
             denylist, best = denylist + nodes, step
+            pending_names, pending_nodes = [], []
+        elif difference < best["median_relative_difference"] and not pending_names:
+            pending_names, pending_nodes = names, nodes
     if best is not steps[-1]:  # the debugger's options follow the result, for `layer_errors`
         _quantize(debugger, denylist)
     return steps
