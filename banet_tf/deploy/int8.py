@@ -204,6 +204,8 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
     if offset_index in producers or data is None or not len(data):
         return calibrated_model, None
     quantization = graph.tensors[normalised].quantization
+    if quantization is None or quantization.min is None or not len(quantization.min):
+        return calibrated_model, None
     low, high = float(quantization.min[0]), float(quantization.max[0])
     at_0, at_255 = maps[names[normalised]]
     step = (high - low) / 255.0
