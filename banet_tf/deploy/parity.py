@@ -16,11 +16,13 @@ from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
-# Alternating rounds of `--latency-runs` runs that time the int8 model beside the all-int8 one. On a
-# 2-core Xeon, 5 rounds of 20 runs put one model's float layers at +5.0 % in one export and +13.7 % in
-# the next; 20 rounds of 50 put them at +5.7 %, single rounds ranging from -0.5 % to +19.7 % (the
-# first, before the caches warmed, was the highest). 15 rounds after a warm-up read +5.9 %.
-COST_ROUNDS = 15
+# Alternating rounds of COST_RUNS runs (or `--latency-runs`, if more) that time the int8 model beside
+# the all-int8 one, after a warm-up round. On a 2-core Xeon, 5 rounds of 20 runs put one model's float
+# layers at +5.0 % in one export and +13.7 % in the next, single rounds ranging from -0.5 % to +19.7 %;
+# 15 rounds of 20 read three seeds at +11.5, +11.1 and +10.2 %, where 20 rounds of 50, beside an
+# all-int8 export of the same run, read +5.2, +6.6 and +1.3 %. 20 rounds of 50 take about 10 s.
+COST_ROUNDS = 20
+COST_RUNS = 50
 
 
 def middlebury_metrics(depth) -> dict:
@@ -59,7 +61,7 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
         times = [[], []]
         for round_ in range(COST_ROUNDS + 1):
             for i, model in enumerate(models):
-                median = model.benchmark(runs)["median_ms"]
+                median = model.benchmark(max(runs, COST_RUNS))["median_ms"]
                 if round_:
                     times[i].append(median)
     selected, base = float(np.median(times[0])), float(np.median(times[1]))
