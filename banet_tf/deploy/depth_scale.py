@@ -3,9 +3,9 @@
 Rounding errors of int8 layers are not zero-mean once they pass through
 ReLUs and a sigmoid: they add up to a bias (Nagel et al., "Data-Free
 Quantization", 2019, section 4.2). In BANet's depth it shows as a scale:
-on the sample recipe's five seeds, the int8 depth reads from 0.5 % nearer
-to 0.6 % farther than the float32 depth on the training images' pixels
-with ground truth, and the QAT model's converted file up to 0.5 % farther,
+on the sample recipe's five seeds, the int8 depth reads from 0.4 % nearer
+to 0.2 % farther than the float32 depth on the training images' pixels
+with ground truth, and the QAT model's converted file up to 1 % farther,
 a bias that its fake-quantized graph, the one the fine-tune corrects, does
 not have. Where the float model errs mostly to one side, a scale error of
 x % moves AbsRel by nearly x points.
