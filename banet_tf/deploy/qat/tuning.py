@@ -135,11 +135,12 @@ def align_input_grid(tk_model, qat_model) -> dict | None:
     mobilenet_v2, but with each value on a rounding tie
     (`banet_tf.deploy.input_grid`): the converted model and the
     fake-quantized graph then rounded every pixel to opposite sides, and on
-    seed 3 of the sample recipe the converted file was 1.55 % (median) from
-    its fake-quantized graph in depth. Shifted by half a step, with the first
-    convolution taking the shift back (`shift_input_normalisation`), the
-    input reaches the backbone exact in both (1.14 %; the rest is the
-    rounding of int8 kernels, which grows layer by layer). The range is returned in `range_variables` so
+    seed 3 of the sample recipe the converted file was 2.51 % (median) from
+    its fake-quantized graph in depth, on 4 training images. Shifted by half
+    a step, with the first convolution taking the shift back
+    (`shift_input_normalisation`), the input reaches the backbone exact in
+    both (1.14 %; the rest is the rounding of int8 kernels, which grows
+    layer by layer). The range is returned in `range_variables` so
     that the fine-tune keeps it (its moving average would narrow it to the
     batches' range and move the grid off the gray levels).
 
