@@ -221,10 +221,11 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
     # A TFLite CONV_2D kernel is OHWI.
     set_constant(model, bias, constant(model, bias) - input_grid.shift_offset(
         np.transpose(constant(model, kernel), (1, 2, 3, 0)), shift))
+    # The layer of the kernel, `<model>/backbone_1/Conv1_1/convolution`: Conv1 (its BN folded in).
+    scopes = names[int(conv[0].inputs[1])].split(";")[0].split("/")
     report = {"shift": [float(v) for v in shift], "step": step, "range": [low + float(shift.min()),
                                                                           high + float(shift.max())],
-              # The layer of the kernel, `<model>/backbone_1/Conv1_1/convolution`: Conv1 (its BN folded in).
-              "compensated_in": re.sub(r"_\d+$", "", names[int(conv[0].inputs[1])].split(";")[0].split("/")[-2])}
+              "compensated_in": re.sub(r"_\d+$", "", scopes[-2] if len(scopes) > 1 else scopes[0])}
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
 
 
