@@ -99,3 +99,12 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
     before, after = run(debugger.calibrated_model, x), run(aligned, x)
     assert np.max(np.abs(after[:-1, :-1] - before[:-1, :-1])) < 1e-5
     assert np.max(np.abs(after[-1] - before[-1])) > 1e-4  # the padded taps: half a gray level, not taken back
+
+
+def test_the_alignment_is_described_in_one_line():
+    from banet_tf.deploy.input_grid import describe
+
+    line = describe({"shift": [-1 / 255] * 3, "compensated_in": "Conv1"})
+    assert line == ("every gray level on the int8 grid of the normalised image "
+                    "(shifted by -0.00392, taken back in Conv1)")
+    assert "left as calibrated" in describe(None)

@@ -27,7 +27,7 @@ import os
 import sys
 
 from banet_tf import fileio
-from banet_tf.deploy import qat_options
+from banet_tf.deploy import input_grid, qat_options
 from banet_tf.errors import run
 
 # `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
@@ -189,14 +189,6 @@ def ground_truth_pixels(index, data, count: int):
     return images, masks
 
 
-def describe_input_grid(grid: dict | None) -> str:
-    """The input normalisation's int8 grid, in words (`int8.align_input_grid`'s report)."""
-    if grid is None:
-        return "the normalised image's int8 grid cannot hold each gray level exactly (left as calibrated)"
-    return (f"every gray level on the int8 grid of the normalised image (shifted by {grid['shift'][0]:+.5f}, "
-            f"taken back in {grid['compensated_in']})")
-
-
 def print_selection(report: dict) -> None:
     """One line per step of the int8 float-layer selection."""
     for step in report["selection"]:
@@ -317,7 +309,7 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
             float_content = content
         if fmt == "int8":
             print_selection(int8_report)
-            print(f"  int8: {describe_input_grid(int8_report['input_grid'])}", flush=True)
+            print(f"  int8: {input_grid.describe(int8_report['input_grid'])}", flush=True)
             content = corrected(fmt, content)
         float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
         content = metadata.embed(content, model_description(model, fmt, content, training, float_groups,

@@ -39,3 +39,11 @@ def grid_shift(slopes: np.ndarray, offsets: np.ndarray, step: float) -> np.ndarr
 def shift_offset(kernel_hwio: np.ndarray, shift: np.ndarray) -> np.ndarray:
     """What a constant `shift[i]` on input channel i adds to each output channel of a convolution (HWIO kernel)."""
     return np.einsum("hwio,i->o", np.asarray(kernel_hwio, np.float64), np.asarray(shift, np.float64))
+
+
+def describe(report: dict | None) -> str:
+    """One line on the normalised image's int8 grid, from an `align_input_grid` report (None: not aligned)."""
+    if report is None:
+        return "the normalised image's int8 grid cannot hold each gray level exactly (left as calibrated)"
+    return (f"every gray level on the int8 grid of the normalised image (shifted by {report['shift'][0]:+.5f}, "
+            f"taken back in {report['compensated_in']})")

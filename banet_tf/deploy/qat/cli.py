@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from banet_tf import fileio
-from banet_tf.deploy import legacy, qat_options
+from banet_tf.deploy import input_grid, legacy, qat_options
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
 from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges
@@ -120,9 +120,7 @@ def main(argv=None) -> int:
               "calibration images", flush=True)
         grid = align_input_grid(tk_model, qat_model)
         report["input_grid"] = None if grid is None else {k: v for k, v in grid.items() if k != "range_variables"}
-        print("input normalisation: " + ("every gray level on its int8 grid (shifted by "
-                                         f"{grid['shift'][0]:+.5f}, taken back in {grid['compensated_in']})"
-                                         if grid else "its int8 grid cannot hold each gray level exactly"), flush=True)
+        print(input_grid.describe(report["input_grid"]), flush=True)
         try:
             report.update(_tune(args, qat_model, tk_model, index, data, calibration,
                                 grid["range_variables"] if grid else ()))
