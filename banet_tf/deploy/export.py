@@ -115,8 +115,9 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
             depth that `select_float` aims at.
         report: For `int8`: a dict that receives `"selection"` (each step of
             `select_float`; the first keeps its `"content"`, the all-int8
-            model), `"layer_errors"` (`layer_errors` of the result) and
-            `"input_grid"` (`int8.align_input_grid`'s report).
+            model), `"layer_errors"` (`layer_errors` of the result),
+            `"input_grid"` (`int8.align_input_grid`'s report) and `"own_ranges"`
+            (the outputs that `output_ranges` put on their own range).
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")

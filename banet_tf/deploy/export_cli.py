@@ -27,7 +27,7 @@ import os
 import sys
 
 from banet_tf import fileio
-from banet_tf.deploy import input_grid, qat_options
+from banet_tf.deploy import input_grid, output_ranges, qat_options
 from banet_tf.errors import run
 
 # `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
@@ -310,6 +310,7 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         if fmt == "int8":
             print_selection(int8_report)
             print(f"  int8: {input_grid.describe(int8_report['input_grid'])}", flush=True)
+            print(f"  int8: {output_ranges.describe(int8_report['own_ranges'])}", flush=True)
             content = corrected(fmt, content)
         float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
         content = metadata.embed(content, model_description(model, fmt, content, training, float_groups,
@@ -341,6 +342,7 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
         report["files"]["int8"]["float_selection"] = int8_report["selection"]
         report["files"]["int8"]["input_grid"] = int8_report["input_grid"]
+        report["files"]["int8"]["own_ranges"] = int8_report["own_ranges"]
     for fmt, scale in depth_scales.items():
         report["files"][fmt]["depth_scale"] = scale
     fileio.write_json(os.path.join(out, "export.json"), report)

@@ -26,6 +26,7 @@ import warnings
 import numpy as np
 import tensorflow as tf
 
+from banet_tf.deploy import output_ranges
 from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 from banet_tf.models.head import INT8_FLOAT_CANDIDATES
 from banet_tf.quiet import deprecated_interpreter_warning, native_output
@@ -95,11 +96,15 @@ def convert_int8(converter, representative_images, float_content, select, report
     steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
                          target=target, op_outputs=op_outputs)
     content = selected(steps)["content"]
+    own = selected(steps)["own_ranges"]
+    for step in steps:
+        step.pop("own_ranges")
     if report is not None:
         # The all-int8 model (the first step) stays, for a side-by-side latency; the others go.
         for step in steps[1:]:
             step.pop("content")
         report["selection"] = steps
+        report["own_ranges"] = own
         report["input_grid"] = grid
         report["layer_errors"] = layer_errors(debugger)
     return content
@@ -229,18 +234,23 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
 
 
-def _quantize(debugger, denylisted_nodes: list[str]) -> bytes:
+def _quantize(debugger, denylisted_nodes: list[str]) -> tuple[bytes, list[dict]]:
     """The calibrated model quantized with these nodes kept float: uint8 RGB in, float32 metres out.
 
-    A convolution kept float gets int8 weights all the same (`dynamic_range_convolutions`).
+    A convolution kept float gets int8 weights all the same (`dynamic_range_convolutions`), and a
+    convolution's int8 output that only float ops read, its own range (`output_ranges`).
+
+    Returns:
+        `(model, the outputs put on their own range)`.
     """
     from tensorflow.lite.python.util import modify_model_io_type
 
     with _debugger_quiet():
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
         content = debugger.get_nondebug_quantized_model()
+    content, own = output_ranges.own_output_ranges(content, output_ranges.calibrated_ranges(debugger.calibrated_model))
     # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
-    return dynamic_range_convolutions(bytes(modify_model_io_type(content, tf.uint8, tf.float32)))
+    return dynamic_range_convolutions(bytes(modify_model_io_type(content, tf.uint8, tf.float32))), own
 
 
 def dynamic_range_convolutions(content: bytes) -> bytes:
@@ -321,17 +331,18 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         first), `"groups"` (their names: the group, after a pending one),
         `"kept"`, `"float_groups"` (the groups kept float after the step),
         `"nodes"` (ops kept float, the tail included),
-        `"median_relative_difference"` (of the step's model) and `"content"`
+        `"median_relative_difference"` (of the step's model), `"own_ranges"`
+        (its outputs put on their own range, `_quantize`) and `"content"`
         (that model). The result is the last step whose group was kept
         (`selected`).
     """
     op_outputs = op_outputs or _op_outputs(float_content)
     references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
-    content = _quantize(debugger, denylist)
+    content, own = _quantize(debugger, denylist)
     difference = relative_difference(predictions(content, images), references)
     steps = [{"tried": None, "groups": [], "kept": True, "float_groups": [], "nodes": len(denylist),
-              "median_relative_difference": difference, "content": content}]
+              "median_relative_difference": difference, "own_ranges": own, "content": content}]
     best = steps[0]
     # Groups that brought the difference down, but by less than MIN_GAIN: tried again with the next group
     # (a feature conv kept float helps only once the stack it feeds is float too).
@@ -343,13 +354,13 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         if not own:
             continue
         names, nodes = pending_names + [name], pending_nodes + own
-        content = _quantize(debugger, denylist + nodes)
+        content, own = _quantize(debugger, denylist + nodes)
         difference = relative_difference(predictions(content, images), references)
         kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
         step = {"tried": " + ".join(names), "groups": names, "kept": kept,
                 "float_groups": best["float_groups"] + names if kept
                 else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),
-                "median_relative_difference": difference, "content": content}
+                "median_relative_difference": difference, "own_ranges": own, "content": content}
         steps.append(step)
         if kept:
             denylist, best = denylist + nodes, step
@@ -396,6 +407,12 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(
             denylisted_nodes=options.denylisted_nodes,
             layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
+        # The debugger's own quantization, with the same outputs on their own range as the exported file
+        # (the debugger has no public way to take a model other than its own).
+        debugger.quant_model, _ = output_ranges.own_output_ranges(
+            debugger.quant_model, output_ranges.calibrated_ranges(debugger.calibrated_model))
+        debugger._quant_interpreter = tf.lite.Interpreter(model_content=debugger.quant_model)
+        debugger._initialize_stats()
         debugger.run()
     rows = []
     for name, metrics in debugger.layer_statistics.items():
