@@ -264,6 +264,38 @@ def test_every_gray_level_reaches_the_int8_backbone_exactly(exported):
     assert np.max(np.abs(normalised - (levels / 127.5 - 1 + np.asarray(grid["shift"])))) < 1e-6
 
 
+def test_the_map_convolutions_before_a_float_stack_are_each_on_their_own_range(exported):
+    # The quantizer gives every input of a concatenation one scale, through depth-to-space and reshapes,
+    # even where the concatenation stays float; the export puts each back on its own calibrated range
+    # (banet_tf.deploy.output_ranges), and records it.
+    from banet_tf.deploy.int8 import selected
+    from banet_tf.runtime.litert import interpreter_of, op_details
+
+    folder, _ = exported
+    info = json.loads((folder / "export.json").read_text())["files"]["int8"]
+    interpreter = interpreter_of(model_path=str(folder / "banet_int8.tflite"))
+    tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+    scales = {t["name"]: t["quantization"][0] for t in tensors.values()}
+    for row in info["own_ranges"]:
+        assert row["own_scale"] < row["scale"] and scales[row["tensor"]] == pytest.approx(row["own_scale"])
+    # The stage convolutions' int8 outputs, per role of the head: one scale per stage.
+    stages: dict[str, dict[str, float]] = {}
+    for op in op_details(interpreter):
+        output = tensors[op["outputs"][0]]
+        match = re.search(r"/d2s_(\w+)_(\d)_conv_1/Conv2D", output["name"])
+        if op["op_name"] == "CONV_2D" and match and output["dtype"] == np.int8:
+            stages.setdefault(match.group(1), {})[match.group(2)] = output["quantization"][0]
+    assert stages, "no int8 stage convolution found"
+    if "D2S map stacks" in selected(info["float_selection"])["float_groups"]:
+        assert info["own_ranges"], info["own_ranges"]
+        for role, per_stage in stages.items():
+            assert len(set(per_stage.values())) == len(per_stage), (role, per_stage)
+    else:  # an int8 stack takes its inputs on one scale
+        assert info["own_ranges"] == []
+        for role, per_stage in stages.items():
+            assert len(set(per_stage.values())) == 1, (role, per_stage)
+
+
 @pytest.mark.slow
 def test_int8_and_float32_parity_within_thresholds(exported):
     folder, _ = exported

@@ -94,6 +94,10 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
         for index in op.inputs:
             readers.setdefault(int(index), []).append(op)
     outputs = {int(index) for index in graph.outputs}
+    # In the QuantizationDebugger's model an int8 tensor's name has a suffix, and the float tensor that
+    # its NumericVerify compares it with has the calibrated one.
+    calibrated_name = {int(op.inputs[0]): names[int(op.inputs[1])] for op in graph.operators
+                       if kinds[op.opcodeIndex] == "NumericVerify"}
 
     def float_read(index) -> list[int] | None:
         """The tensors that share `index`'s scale through moves, if only dequantizing ops read them all."""
@@ -116,13 +120,13 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
         if kinds[op.opcodeIndex] not in REQUANTIZING:
             continue
         index = int(op.outputs[0])
-        tensor = graph.tensors[index]
+        tensor, name = graph.tensors[index], calibrated_name.get(index, names[index])
         quantization = tensor.quantization
-        if tensor.type != schema.TensorType.INT8 or names[index] not in ranges or quantization is None \
+        if tensor.type != schema.TensorType.INT8 or name not in ranges or quantization is None \
                 or quantization.scale is None or len(quantization.scale) != 1:
             continue
         scale, zero_point = float(quantization.scale[0]), int(quantization.zeroPoint[0])
-        own_scale, own_zero_point = int8_grid(*ranges[names[index]])
+        own_scale, own_zero_point = int8_grid(*ranges[name])
         low, high = ((limit - own_zero_point) * own_scale for limit in (-128, 127))
         if not own_scale < scale * (1 - 1e-6) \
                 or low < (-128 - zero_point) * scale - 1e-6 or high > (127 - zero_point) * scale + 1e-6:
@@ -133,7 +137,7 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
         for member in shared:
             graph.tensors[member].quantization.scale = [own_scale]
             graph.tensors[member].quantization.zeroPoint = [own_zero_point]
-        changed.append({"tensor": names[index], "scale": scale, "own_scale": own_scale})
+        changed.append({"tensor": name, "scale": scale, "own_scale": own_scale})
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), changed
 
 
