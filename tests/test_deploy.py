@@ -571,19 +571,24 @@ def test_breaches_are_two_sided_and_say_which_way():
     assert breaches(rows, limits, gated=["middlebury"]) == []
 
 
-def test_the_latency_cost_pairs_each_round_and_sets_aside_a_neighbours_burst():
+def test_the_latency_cost_pairs_each_invocation_and_sets_aside_a_neighbours_burst():
     from banet_tf.deploy.parity import paired_cost
+    from banet_tf.runtime.litert import paired_times_ms
 
-    # The float layers cost 5 % in every round; the machine drifts, and a neighbour slows 4 of 20
-    # rounds' int8 model by half. The ratio of the two medians reads +8.7 %; each round's own ratio, +5 %.
+    # The float layers cost 5 % in every pair; the machine drifts, and a neighbour slows 4 of 20
+    # pairs' int8 model by half. The ratio of the two medians reads +8.7 %; each pair's own ratio, +5 %.
     base = np.linspace(4.0, 5.0, 20)
     selected = 1.05 * base
     selected[[1, 6, 11, 16]] *= 1.5
     assert np.median(selected) / np.median(base) - 1 > 0.08
     assert paired_cost(selected, base) == pytest.approx(0.05)
     assert paired_cost(base, base) == 0
-    with pytest.raises(ValueError, match="one time per round for both models; got 3 and 2"):
+    with pytest.raises(ValueError, match="one time per pair for both models; got 3 and 2"):
         paired_cost([1, 2, 3], [1, 2])
+    # The two models run in turn, AB BA AB, after their warm-up: one time of each per pair.
+    order = []
+    times = paired_times_ms(lambda: order.append("a"), lambda: order.append("b"), pairs=4, warmup=2)
+    assert "".join(order) == "aabb" + "abbaabba" and [len(t) for t in times] == [4, 4]
 
 
 def test_the_cli_offers_exactly_the_formats_the_exporter_converts():

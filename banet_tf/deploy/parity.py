@@ -16,15 +16,14 @@ from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
-# Rounds of COST_RUNS runs (or `--latency-runs`, if more) that time the int8 model beside the all-int8
-# one, after a warm-up round, in the order AB BA AB ...; the cost is the median over rounds of each
-# round's own ratio (`paired_cost`). On a 2-core Xeon, single rounds of 20 ranged from -0.5 % to
-# +19.7 % for one model, and the ratio of the two models' medians over 15 rounds read three seeds at
-# +11.5, +11.1 and +10.2 % in one export, where 20 rounds of 50 beside an all-int8 export of the same
-# run read +5.2, +6.6 and +1.3 %. Four re-timings of one model read +5.2/+1.5/+7.6/+7.3 % from the
-# medians' ratio and +5.3/+6.6/+7.0 % paired per round. 20 rounds of 50 take about 10 s.
-COST_ROUNDS = 20
-COST_RUNS = 50
+# Pairs of invocations (or `--latency-runs`, if more) that time the int8 model beside the all-int8 one,
+# in turn (`litert.paired_times_ms`); the cost is the median of each pair's own ratio (`paired_cost`).
+# On a shared 2-core Xeon, blocks of runs of one model and then the other read one model's float
+# layers from -0.5 % to +19.7 % in single blocks of 20 runs, and five seeds' models at +5.7 to
+# +11.4 % with the median ratio of 20 blocks of 50, where the same seed 4 model read +4.9, +4.9 and
+# +6.6 % in three more passes; in pairs of invocations it read +4.6 to +5.1 % in four passes of
+# 1000 pairs, while the machine's own latency moved from 6.2 to 5.0 ms. 1000 pairs take about 10 s.
+COST_PAIRS = 1000
 
 
 def middlebury_metrics(depth) -> dict:
@@ -47,14 +46,14 @@ def middlebury_depth_of(predict, input_size):
 def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) -> dict:
     """The int8 model's latency beside the all-int8 one of the same network, timed in turn under LiteRT.
 
-    `float_layers_latency_cost` is `paired_cost` of the two models' rounds;
-    the two latencies are each model's median over its rounds.
+    `float_layers_latency_cost` is `paired_cost` of the two models' times,
+    pair by pair; the two latencies are each model's median.
     """
     import tempfile
 
     import numpy as np
 
-    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.runtime.litert import DepthModel, paired_times_ms
 
     if all_int8 is None:  # nothing beyond the float tail was kept float: the model is the all-int8 one
         return {"int8_latency_ms": None, "all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
@@ -63,29 +62,24 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
         with open(path, "wb") as f:
             f.write(all_int8)
         models = [DepthModel(int8_path, threads=threads), DepthModel(path, threads=threads)]
-        for model in models:  # warm-up
-            model.benchmark(max(runs, COST_RUNS))
-        times = [[], []]
-        for round_ in range(COST_ROUNDS):
-            # AB, then BA: a machine that slows down or speeds up over a round weighs on both alike.
-            for i in ((0, 1) if round_ % 2 == 0 else (1, 0)):
-                times[i].append(models[i].benchmark(max(runs, COST_RUNS))["median_ms"])
-    return {"int8_latency_ms": float(np.median(times[0])), "all_int8_latency_ms": float(np.median(times[1])),
-            "float_layers_latency_cost": paired_cost(times[0], times[1]), "rounds": COST_ROUNDS}
+        pairs = max(runs, COST_PAIRS)
+        selected, base = paired_times_ms(models[0].timed_call(), models[1].timed_call(), pairs)
+    return {"int8_latency_ms": float(np.median(selected)), "all_int8_latency_ms": float(np.median(base)),
+            "float_layers_latency_cost": paired_cost(selected, base), "pairs": pairs}
 
 
 def paired_cost(selected, base) -> float:
-    """The median over rounds of `selected[r] / base[r] - 1`: each round's two models side by side.
+    """The median over pairs of `selected[p] / base[p] - 1`: each pair's two models side by side.
 
-    A busy neighbour that slows one round slows both of its models, and so
-    moves that round's ratio far less than the round's times; the median
-    then sets aside the rounds where it hit only one of them.
+    A busy neighbour that slows one pair slows both of its models, and so
+    moves that pair's ratio far less than its times; the median then sets
+    aside the pairs where it hit only one of them.
     """
     import numpy as np
 
     selected, base = np.asarray(selected, dtype=float), np.asarray(base, dtype=float)
     if selected.shape != base.shape or not selected.size:
-        raise ValueError(f"paired_cost needs one time per round for both models; got {selected.size} and "
+        raise ValueError(f"paired_cost needs one time per pair for both models; got {selected.size} and "
                          f"{base.size}")
     return float(np.median(selected / base)) - 1
 
@@ -98,8 +92,8 @@ def int8_markdown(report: dict) -> str:
                      f"{100 * step['median_relative_difference']:.2f} % |")
     if report.get("all_int8_latency_ms"):
         lines.append(f"\nLatency: {report['int8_latency_ms']:.2f} ms against {report['all_int8_latency_ms']:.2f} ms "
-                     f"all-int8, medians over {report.get('rounds', COST_ROUNDS)} rounds; the float layers cost "
-                     f"{100 * report['float_layers_latency_cost']:+.1f} %, the median of each round's own ratio.\n")
+                     f"all-int8, medians of {report['pairs']} invocations each in turn; the float layers cost "
+                     f"{100 * report['float_layers_latency_cost']:+.1f} %, the median of each pair's own ratio.\n")
     lines += ["\nLargest per-layer errors (QuantizationDebugger; each op on its own int8 inputs):\n",
               "| tensor | RMSE / std | RMSE / scale |", "|---|---|---|"]
     lines += [f"| `{row['tensor']}` | {row['rmse_over_std']:.4f} | {row['rmse_over_scale']:.3f} |"

@@ -78,6 +78,26 @@ def call_times_ms(call, runs: int, warmup: int = 2) -> list[float]:
     return times
 
 
+def paired_times_ms(first, second, pairs: int, warmup: int = 20) -> tuple[list[float], list[float]]:
+    """Timings in ms of two calls in turn, one of each per pair (AB, then BA), after `warmup` of each.
+
+    Both of a pair run within a few milliseconds of each other, so a busy
+    neighbour weighs on both alike, where blocks of runs of one and then of
+    the other let it fall on one only.
+    """
+    calls = (first, second)
+    for call in calls:
+        for _ in range(warmup):
+            call()
+    times: tuple[list[float], list[float]] = ([], [])
+    for pair in range(pairs):
+        for i in ((0, 1) if pair % 2 == 0 else (1, 0)):
+            start = time.perf_counter()
+            calls[i]()
+            times[i].append(1000.0 * (time.perf_counter() - start))
+    return times
+
+
 _INTEGER_INPUTS = (np.uint8, np.int8)
 ACCELERATORS = ("cpu", "gpu", "npu")
 # What LiteRT logs when an accelerator is missing: the reason a run gives for running on the CPU instead.
@@ -310,14 +330,17 @@ class DepthModel:
         """Latency of `invoke` alone on a fixed input: median and p90 in ms over `runs`."""
         if runs < 1:
             raise ValueError(f"runs must be >= 1. Received: runs={runs!r}")
-        image = self._quantized_input(np.random.default_rng(0).uniform(0, 255, (*self.input_size, 3)))[None]
-        if self._compiled is not None:
-            times = call_times_ms(lambda: self._compiled.run(image), runs, warmup)
-        else:
-            self.interpreter.set_tensor(self._input["index"], image)
-            times = invoke_times_ms(self.interpreter, runs, warmup)
+        times = call_times_ms(self.timed_call(), runs, warmup)
         return {"median_ms": float(np.median(times)), "p90_ms": float(np.percentile(times, 90)), "runs": runs,
                 "threads": self.threads}
+
+    def timed_call(self):
+        """What `benchmark` times: a call that runs the model on a fixed input (`invoke` alone)."""
+        image = self._quantized_input(np.random.default_rng(0).uniform(0, 255, (*self.input_size, 3)))[None]
+        if self._compiled is not None:
+            return lambda: self._compiled.run(image)
+        self.interpreter.set_tensor(self._input["index"], image)
+        return self.interpreter.invoke
 
     def op_names(self) -> list[str]:
         """The operator of every node, in order (builtin names, or the custom code of a custom op)."""
