@@ -66,6 +66,14 @@ batches = tf.data.Dataset.from_tensors({"image": images[0][0] * 0.5, "depth": tf
                                         "mask": tf.ones((64, 96, 1))}).batch(1).repeat()
 qat.fine_tune(narrow, batches, None, 2, 1e-6, log_every=2, teacher=tk_model, fixed_ranges=pins)
 kept_range = sorted(float(v.numpy().max()) for v, _ in pins)
+# With every range pinned (`--ranges calibrated`) none moves; with the input's alone the others follow
+# the batches' moving average.
+def range_change(fixed):
+    before = [(v, v.numpy()) for v, _ in qat.range_pins(narrow)]
+    qat.fine_tune(narrow, batches, None, 2, 1e-6, log_every=2, teacher=tk_model, fixed_ranges=fixed)
+    return max(float(np.max(np.abs(v.numpy() - value))) for v, value in before)
+calibrated_range_change = range_change(qat.range_pins(narrow))
+moving_range_change = range_change(pins)
 # The shift taken back by the first convolution's BN: the float model computes the same function
 # (away from the zero padding of the last row and column).
 shifted = legacy.to_tf_keras(model, affine=True)
@@ -113,7 +121,9 @@ print(json.dumps({"range_errors": range_errors, "ranges_checked": len(observed),
                   "depthwise": depthwise, "attention_filters_constant": attention_filters,
                   "stack_concatenations": stack_concatenations, "preprocessing_range": sorted([low, high]),
                   "grid": {k: v for k, v in grid.items() if k != "range_variables"}, "grid_error": grid_error,
-                  "kept_range": kept_range, "shifted_first_layer_error": float(np.max(np.abs(first[1] - first[0]))),
+                  "kept_range": kept_range, "calibrated_range_change": calibrated_range_change,
+                  "moving_range_change": moving_range_change,
+                  "shifted_first_layer_error": float(np.max(np.abs(first[1] - first[0]))),
                   "first_layer_scale": float(np.max(np.abs(first[0]))),
                   "median_relative_difference": float(np.median(np.abs(np.expm1(ratios)))),
                   "bias": float(np.mean(ratios))}))
@@ -194,3 +204,9 @@ def test_the_first_convolution_takes_the_normalisation_shift_back(fidelity):
 def test_the_fine_tune_keeps_the_aligned_input_range(fidelity):
     # The moving average would pull it to the batch's range (half the gray levels here).
     assert fidelity["kept_range"] == pytest.approx(sorted(fidelity["grid"]["range"]), abs=1e-7)
+
+
+@pytest.mark.slow
+def test_the_fine_tune_keeps_every_calibrated_range_unless_told_to_move_them(fidelity):
+    assert fidelity["calibrated_range_change"] == 0, fidelity["calibrated_range_change"]
+    assert fidelity["moving_range_change"] > 1e-6, fidelity["moving_range_change"]  # an average of 0.999

@@ -18,6 +18,8 @@ FINE_TUNE_OPTIONS = (
     ("learning-rate", float, 3e-6, "Adam's learning rate", None),
     ("target", str, "float", "what the fine-tune fits: the float model's own depth (distillation; a quantized "
      "model should reproduce its float model) or the ground truth with the run's loss", ("float", "ground-truth")),
+    ("ranges", str, "calibrated", "the activation ranges during the fine-tune: kept as calibrated on the "
+     "eval path's images, or moving averages of the augmented training batches", ("calibrated", "moving")),
 )
 
 

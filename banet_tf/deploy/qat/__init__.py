@@ -58,10 +58,11 @@ from banet_tf.deploy.qat.tuning import (  # noqa: E402
     distillation_loss,
     fine_tune,
     initialise_ranges,
+    range_pins,
     shift_input_normalisation,
 )
 
 __all__ = ["FLOAT_LAYERS", "DepthwiseWeightsQuantizer", "NoQuantizeConfig", "OutputQuantizeConfig", "QuantizeScheme",
            "WeightsOnlyQuantizeConfig", "align_input_grid", "convert_qat", "difference_from_float",
            "distillation_loss", "fine_tune", "initialise_ranges", "main", "quantize_configs",
-           "quantize_model", "shift_input_normalisation"]
+           "quantize_model", "range_pins", "shift_input_normalisation"]

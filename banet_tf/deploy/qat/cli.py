@@ -14,7 +14,7 @@ from banet_tf import fileio
 from banet_tf.deploy import input_grid, legacy, qat_options
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
-from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges
+from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges, range_pins
 from banet_tf.errors import run
 
 
@@ -121,9 +121,9 @@ def main(argv=None) -> int:
         grid = align_input_grid(tk_model, qat_model)
         report["input_grid"] = None if grid is None else {k: v for k, v in grid.items() if k != "range_variables"}
         print(input_grid.describe(report["input_grid"]), flush=True)
+        pins = range_pins(qat_model) if args.ranges == "calibrated" else grid["range_variables"] if grid else ()
         try:
-            report.update(_tune(args, qat_model, tk_model, index, data, calibration,
-                                grid["range_variables"] if grid else ()))
+            report.update(_tune(args, qat_model, tk_model, index, data, calibration, pins))
         except FloatingPointError as error:
             print(f"error: {error}; nothing written", file=sys.stderr)
             return 3
@@ -134,7 +134,8 @@ def main(argv=None) -> int:
     if args.report:
         fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
-                                        "target": args.target, "float_layers": args.float_layers, **report})
+                                        "target": args.target, "ranges": args.ranges,
+                                        "float_layers": args.float_layers, **report})
     return 0
 
 

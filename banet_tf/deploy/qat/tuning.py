@@ -182,6 +182,20 @@ def align_input_grid(tk_model, qat_model) -> dict | None:
             "compensated_in": (batchnorm or convolution).name, "range_variables": pins}
 
 
+def range_pins(qat_model) -> list[tuple]:
+    """`(variable, value)` of every activation range as it is now, for `fine_tune(fixed_ranges=...)`.
+
+    The fine-tune's batches are augmented training images (brightness,
+    contrast, colour, flips), whose activations the moving averages would
+    follow away from the calibrated ranges, which are the eval path's. On
+    seed 4 of the sample recipe, with the ranges moving, the converted file
+    was 1.25 % from float32 on val (median relative difference) and 1.60 %
+    on the Middlebury photo; with them kept, 1.20 % and 1.28 %.
+    """
+    return [(variable, variable.numpy()) for variables in _activation_range_variables(qat_model).values()
+            for variable in variables]
+
+
 def distillation_loss(depth, teacher_depth):
     """Mean |ln depth - ln teacher depth| over every pixel: the relative difference from the float model."""
     floor = 1e-3  # metres; a sigmoid output is never exactly 0, but its float32 log may be far below this
@@ -206,7 +220,7 @@ def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log
     training on the ground truth, which moves a briefly trained model away
     from the float model it should reproduce. `fixed_ranges`, `(variable,
     value)` pairs, are set back after every step, so that the moving
-    average does not move them (`align_input_grid`'s).
+    average does not move them (`align_input_grid`'s, or all: `range_pins`).
     """
     optimizer = tf_keras.optimizers.Adam(learning_rate)
 
@@ -219,7 +233,7 @@ def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log
         grads = tape.gradient(loss, qat_model.trainable_variables)
         optimizer.apply_gradients(zip(grads, qat_model.trainable_variables, strict=True))
         for variable, value in fixed_ranges:
-            variable.assign(tf.fill(variable.shape, value))
+            variable.assign(tf.broadcast_to(tf.constant(value, variable.dtype), variable.shape))
         return loss
 
     losses, start = [], time.perf_counter()
