@@ -55,6 +55,17 @@ def diode_root(tmp_path_factory):
     return root, counts
 
 
+def run_tflite(content: bytes, x):
+    """The first output of a `.tflite` (bytes) on one input `x`, under LiteRT, the batch dimension dropped."""
+    from banet_tf.runtime.litert import interpreter_of
+
+    interpreter = interpreter_of(model_content=content)
+    interpreter.allocate_tensors()
+    interpreter.set_tensor(interpreter.get_input_details()[0]["index"], x)
+    interpreter.invoke()
+    return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
+
+
 def copy_tree(source, destination):
     import shutil
 

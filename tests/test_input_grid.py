@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import run_tflite
 
 from banet_tf.deploy.input_grid import grid_shift, shift_offset
 from banet_tf.layers import preprocess_images
@@ -61,7 +62,6 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
 
     from banet_tf.deploy import int8
     from banet_tf.layers import ImagePreprocessing
-    from banet_tf.runtime.litert import interpreter_of
 
     images = keras.Input((16, 24, 3))
     normalised = ImagePreprocessing("tf", name="preprocessing")(images)
@@ -88,15 +88,8 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
     assert grid is not None and grid["compensated_in"] == "conv", grid
     assert grid["range"] == pytest.approx([-256 / 255, 254 / 255], abs=1e-6)
 
-    def run(content, x):
-        interpreter = interpreter_of(model_content=content)
-        interpreter.allocate_tensors()
-        interpreter.set_tensor(interpreter.get_input_details()[0]["index"], x)
-        interpreter.invoke()
-        return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
-
     x = np.round(rng.uniform(0, 255, (1, 16, 24, 3))).astype(np.float32)
-    before, after = run(debugger.calibrated_model, x), run(aligned, x)
+    before, after = run_tflite(debugger.calibrated_model, x), run_tflite(aligned, x)
     assert np.max(np.abs(after[:-1, :-1] - before[:-1, :-1])) < 1e-5
     assert np.max(np.abs(after[-1] - before[-1])) > 1e-4  # the padded taps: half a gray level, not taken back
 

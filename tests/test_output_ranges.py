@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from conftest import run_tflite
 
 
 def test_int8_grid_holds_zero_as_tflite_sets_it():
@@ -58,13 +59,6 @@ def test_a_convolution_that_only_float_ops_read_gets_its_own_range():
         interpreter = interpreter_of(model_content=content)
         return {t["name"]: t["quantization"][0] for t in interpreter.get_tensor_details()}
 
-    def run(content, x):
-        interpreter = interpreter_of(model_content=content)
-        interpreter.allocate_tensors()
-        interpreter.set_tensor(interpreter.get_input_details()[0]["index"], x)
-        interpreter.invoke()
-        return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
-
     small = next(name for name in ranges if "/small_1/" in name or name.endswith("/small/BiasAdd"))
     wide = next(name for name in ranges if "/wide_1/" in name or name.endswith("/wide/BiasAdd"))
     before, after = scales(shared), scales(own)
@@ -78,9 +72,9 @@ def test_a_convolution_that_only_float_ops_read_gets_its_own_range():
     assert after[moved] == after[small]
     # And the small convolution's int8 output is as close to float as its own range allows.
     x = rng.uniform(-1, 1, (1, 8, 8, 3)).astype(np.float32)
-    reference = run(float_content, x)[:, :4]
-    error_before = np.sqrt(np.mean((run(shared, x)[:, :4] - reference) ** 2))
-    error_after = np.sqrt(np.mean((run(own, x)[:, :4] - reference) ** 2))
+    reference = run_tflite(float_content, x)[:, :4]
+    error_before = np.sqrt(np.mean((run_tflite(shared, x)[:, :4] - reference) ** 2))
+    error_after = np.sqrt(np.mean((run_tflite(own, x)[:, :4] - reference) ** 2))
     assert error_after < error_before / 5, (error_before, error_after)
     # The parity report's per-layer errors are measured on the same ranges as the file's.
     rows = {row["tensor"]: row for row in int8.layer_errors(debugger, top=20)}
