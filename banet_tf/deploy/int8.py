@@ -339,10 +339,10 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     op_outputs = op_outputs or _op_outputs(float_content)
     references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
-    content, own = _quantize(debugger, denylist)
+    content, moved = _quantize(debugger, denylist)
     difference = relative_difference(predictions(content, images), references)
     steps = [{"tried": None, "groups": [], "kept": True, "float_groups": [], "nodes": len(denylist),
-              "median_relative_difference": difference, "own_ranges": own, "content": content}]
+              "median_relative_difference": difference, "own_ranges": moved, "content": content}]
     best = steps[0]
     # Groups that brought the difference down, but by less than MIN_GAIN: tried again with the next group
     # (a feature conv kept float helps only once the stack it feeds is float too).
@@ -354,13 +354,13 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         if not own:
             continue
         names, nodes = pending_names + [name], pending_nodes + own
-        content, own = _quantize(debugger, denylist + nodes)
+        content, moved = _quantize(debugger, denylist + nodes)
         difference = relative_difference(predictions(content, images), references)
         kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
         step = {"tried": " + ".join(names), "groups": names, "kept": kept,
                 "float_groups": best["float_groups"] + names if kept
                 else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),
-                "median_relative_difference": difference, "own_ranges": own, "content": content}
+                "median_relative_difference": difference, "own_ranges": moved, "content": content}
         steps.append(step)
         if kept:
             denylist, best = denylist + nodes, step
