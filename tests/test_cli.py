@@ -72,11 +72,14 @@ def test_the_export_passes_its_qat_flags_on_as_the_qat_command_takes_them():
     from banet_tf.deploy import export_cli, qat_options
 
     _, args = export_cli.parse_args(["--qat", "--qat-steps", "7", "--qat-batch-size", "3",
-                                     "--qat-learning-rate", "1e-5", "--qat-target", "ground-truth"])
+                                     "--qat-learning-rate", "1e-5", "--qat-target", "ground-truth",
+                                     "--qat-ranges", "moving"])
     forwarded = qat_options.forwarded(args, prefix="qat-")
-    assert forwarded == ["--steps", "7", "--batch-size", "3", "--learning-rate", "1e-05", "--target", "ground-truth"]
+    assert forwarded == ["--steps", "7", "--batch-size", "3", "--learning-rate", "1e-05", "--target", "ground-truth",
+                         "--ranges", "moving"]
     # `python -m banet_tf.deploy.qat` declares its flags with the same call (importing it switches to tf_keras).
     parser = argparse.ArgumentParser()
     qat_options.add_arguments(parser)
     qat = parser.parse_args(forwarded)
-    assert (qat.steps, qat.batch_size, qat.learning_rate, qat.target) == (7, 3, 1e-5, "ground-truth")
+    assert (qat.steps, qat.batch_size, qat.learning_rate, qat.target, qat.ranges) == (7, 3, 1e-5, "ground-truth",
+                                                                                     "moving")

@@ -658,7 +658,7 @@ def test_a_group_that_helps_too_little_alone_is_tried_again_with_the_next(monkey
     differences = {(): 0.030, ("a",): 0.029, ("b",): 0.030, ("c",): 0.030, ("a", "b"): 0.025,
                    ("a", "b", "c"): 0.015}
     groups = lambda nodes: tuple(sorted({n.split("/")[1] for n in nodes} - {"out"}))  # noqa: E731
-    monkeypatch.setattr(int8, "_quantize", lambda debugger, nodes: tuple(nodes))
+    monkeypatch.setattr(int8, "_quantize", lambda debugger, nodes: (tuple(nodes), []))
     monkeypatch.setattr(int8, "predictions", lambda content, images: content)
     monkeypatch.setattr(int8, "relative_difference", lambda depths, references: differences[groups(depths)])
     steps = int8.select_float(None, "float", [], candidates=[("A", "a"), ("B", "b"), ("C", "c")], target=0.02,
