@@ -191,9 +191,11 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
-    # The fine-tune moved the weights (most of the kernels; the float layers' and constants' not at all).
+    # The fine-tune moved the weights (most of the kernels; the float layers', the constants' and the
+    # activation ranges', kept as calibrated, not at all: 275 of 976 variables here).
+    assert qat["ranges"] == "calibrated"
     changed = qat["weights_changed"]
-    assert changed["changed"] > 0.3 * changed["variables"] and 0 < changed["max_abs_change"] < 1.0, changed
+    assert changed["changed"] > 0.2 * changed["variables"] and 0 < changed["max_abs_change"] < 1.0, changed
     assert qat["ranges_initialised"] > 20
     # The fine-tune stays only if it brought the model closer to the float model on held-out images.
     difference = qat["difference_from_float"]
