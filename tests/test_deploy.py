@@ -191,11 +191,11 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
-    # The fine-tune moved the weights (most of the kernels; the float layers', the constants' and the
-    # activation ranges', kept as calibrated, not at all: 275 of 976 variables here).
+    # The fine-tune moved what it trains: every kernel, bias and BN scale and offset.
     assert qat["ranges"] == "calibrated"
     changed = qat["weights_changed"]
-    assert changed["changed"] > 0.2 * changed["variables"] and 0 < changed["max_abs_change"] < 1.0, changed
+    assert changed["changed"] > 0.9 * changed["trainable_variables"] and 0 < changed["max_abs_change"] < 1.0, \
+        changed
     assert qat["ranges_initialised"] > 20
     # The fine-tune stays only if it brought the model closer to the float model on held-out images.
     difference = qat["difference_from_float"]
@@ -660,17 +660,17 @@ def test_a_group_that_helps_too_little_alone_is_tried_again_with_the_next(monkey
     differences = {(): 0.030, ("a",): 0.029, ("b",): 0.030, ("c",): 0.030, ("a", "b"): 0.025,
                    ("a", "b", "c"): 0.015}
     groups = lambda nodes: tuple(sorted({n.split("/")[1] for n in nodes} - {"out"}))  # noqa: E731
-    monkeypatch.setattr(int8, "_quantize", lambda debugger, nodes: (tuple(nodes), []))
+    monkeypatch.setattr(int8, "_quantize", lambda debugger, nodes, ranges: (tuple(nodes), []))
     monkeypatch.setattr(int8, "predictions", lambda content, images: content)
     monkeypatch.setattr(int8, "relative_difference", lambda depths, references: differences[groups(depths)])
     steps = int8.select_float(None, "float", [], candidates=[("A", "a"), ("B", "b"), ("C", "c")], target=0.02,
-                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"])
+                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"], ranges={})
     assert [(s["tried"], s["kept"]) for s in steps] == [(None, True), ("A", False), ("A + B", True), ("C", True)]
     assert int8.selected(steps)["float_groups"] == ["A", "B", "C"]
     # A group that does not bring the difference down at all is not carried on.
     differences[("a",)] = 0.031
     steps = int8.select_float(None, "float", [], candidates=[("A", "a"), ("B", "b"), ("C", "c")], target=0.02,
-                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"])
+                              op_outputs=["m/a/x", "m/b/x", "m/c/x", "m/out"], ranges={})
     assert [(s["tried"], s["kept"]) for s in steps] == [(None, True), ("A", False), ("B", False), ("C", False)]
 
 

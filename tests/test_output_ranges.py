@@ -77,7 +77,7 @@ def test_a_convolution_that_only_float_ops_read_gets_its_own_range():
     error_after = np.sqrt(np.mean((run_tflite(own, x)[:, :4] - reference) ** 2))
     assert error_after < error_before / 5, (error_before, error_after)
     # The parity report's per-layer errors are measured on the same ranges as the file's.
-    rows = {row["tensor"]: row for row in int8.layer_errors(debugger, top=20)}
+    rows = {row["tensor"]: row for row in int8.layer_errors(debugger, ranges, top=20)}
     measured = rows[small + "1"]  # the debugger's int8 tensor: the name with a suffix
     assert measured["scale"] == pytest.approx(after[small]) and measured["rmse_over_std"] < 0.05, rows
     # A model whose int8 outputs an int8 op reads is left as it is.

@@ -65,7 +65,9 @@ def parse_args(argv=None):
                              "Middlebury scene, which is always reported (a model trained on streets is off-domain "
                              "indoors, where its AbsRel is in the hundreds and point thresholds say little)")
     parser.add_argument("--threads", type=int, default=2, help="LiteRT threads for latency (default 2)")
-    parser.add_argument("--latency-runs", type=int, default=20, help="timed invocations per model (default 20)")
+    parser.add_argument("--latency-runs", type=int, default=20,
+                        help="timed invocations per model in the parity table (default 20); the latency cost of "
+                             "the int8 model's float layers is timed over max(this, 1000) pairs")
     parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
     parser.add_argument("--int8-target", type=float, default=2.0,
                         help="the median relative difference (%%) of the int8 depth from the float32 depth, on "

@@ -93,8 +93,9 @@ def convert_int8(converter, representative_images, float_content, select, report
         )
     maps = preprocessing_maps(float_content)
     debugger.calibrated_model, grid = align_input_grid(full_input_range(debugger.calibrated_model, maps), maps)
+    ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
     steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
-                         target=target, op_outputs=op_outputs)
+                         target=target, op_outputs=op_outputs, ranges=ranges)
     content = selected(steps)["content"]
     own = selected(steps)["own_ranges"]
     for step in steps:
@@ -106,7 +107,7 @@ def convert_int8(converter, representative_images, float_content, select, report
         report["selection"] = steps
         report["own_ranges"] = own
         report["input_grid"] = grid
-        report["layer_errors"] = layer_errors(debugger)
+        report["layer_errors"] = layer_errors(debugger, ranges)
     return content
 
 
@@ -234,11 +235,12 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
 
 
-def _quantize(debugger, denylisted_nodes: list[str]) -> tuple[bytes, list[dict]]:
+def _quantize(debugger, denylisted_nodes: list[str], ranges: dict) -> tuple[bytes, list[dict]]:
     """The calibrated model quantized with these nodes kept float: uint8 RGB in, float32 metres out.
 
     A convolution kept float gets int8 weights all the same (`dynamic_range_convolutions`), and a
-    convolution's int8 output that only float ops read, its own range (`output_ranges`).
+    convolution's or fully connected layer's int8 output that only float ops read, its own range
+    from `ranges` (`output_ranges.calibrated_ranges` of the debugger's calibrated model).
 
     Returns:
         `(model, the outputs put on their own range)`.
@@ -248,7 +250,7 @@ def _quantize(debugger, denylisted_nodes: list[str]) -> tuple[bytes, list[dict]]
     with _debugger_quiet():
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
         content = debugger.get_nondebug_quantized_model()
-    content, own = output_ranges.own_output_ranges(content, output_ranges.calibrated_ranges(debugger.calibrated_model))
+    content, own = output_ranges.own_output_ranges(content, ranges)
     # uint8 RGB in (scale 1, zero point 0: the [0, 255] frame as it is), float32 metres out.
     return dynamic_range_convolutions(bytes(modify_model_io_type(content, tf.uint8, tf.float32))), own
 
@@ -310,7 +312,8 @@ def relative_difference(depths, references) -> float:
 
 
 def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
-                 target: float = INT8_TARGET, op_outputs: list[str] | None = None) -> list[dict]:
+                 target: float = INT8_TARGET, op_outputs: list[str] | None = None,
+                 ranges: dict | None = None) -> list[dict]:
     """Keeps float, one candidate group at a time, what the int8 model needs to match the float32 one.
 
     Starts from everything int8 but the float tail. While the median relative
@@ -323,8 +326,9 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     is kept: on seed 3 of the sample recipe the map stacks alone gained
     4.8 %, and the stage-5 feature conv, which feeds them, can only help
     with them float.
-    `op_outputs`: the float32 model's op outputs (`_op_outputs`), if already
-    at hand.
+    `op_outputs`: the float32 model's op outputs (`_op_outputs`), and
+    `ranges`: the calibrated ranges (`output_ranges.calibrated_ranges`), if
+    already at hand.
 
     Returns:
         One dict per step: `"tried"` (the groups in words, None for the
@@ -337,9 +341,11 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         (`selected`).
     """
     op_outputs = op_outputs or _op_outputs(float_content)
+    if ranges is None:
+        ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
     references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
-    content, moved = _quantize(debugger, denylist)
+    content, moved = _quantize(debugger, denylist, ranges)
     difference = relative_difference(predictions(content, images), references)
     steps = [{"tried": None, "groups": [], "kept": True, "float_groups": [], "nodes": len(denylist),
               "median_relative_difference": difference, "own_ranges": moved, "content": content}]
@@ -354,7 +360,7 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         if not own:
             continue
         names, nodes = pending_names + [name], pending_nodes + own
-        content, moved = _quantize(debugger, denylist + nodes)
+        content, moved = _quantize(debugger, denylist + nodes, ranges)
         difference = relative_difference(predictions(content, images), references)
         kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
         step = {"tried": " + ".join(names), "groups": names, "kept": kept,
@@ -368,7 +374,7 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         elif difference < best["median_relative_difference"] and not pending_names:
             pending_names, pending_nodes = names, nodes
     if best is not steps[-1]:  # the debugger's options follow the result, for `layer_errors`
-        _quantize(debugger, denylist)
+        _quantize(debugger, denylist, ranges)
     return steps
 
 
@@ -377,7 +383,7 @@ def selected(steps: list[dict]) -> dict:
     return [step for step in steps if step["kept"]][-1]
 
 
-def layer_errors(debugger, top: int = 10) -> list[dict]:
+def layer_errors(debugger, ranges: dict | None = None, top: int = 10) -> list[dict]:
     """The quantized tensors with the largest error against float, from the QuantizationDebugger.
 
     Each op is run on the int8 model's own inputs and compared with the same
@@ -387,6 +393,7 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
     spread is few steps (a small map in a wide stack, a range stretched by
     outliers) stands out. The float reference of an op with a fused ReLU or
     ReLU6 is taken clipped to the quantized range, as its activation would.
+    `ranges`: the calibrated ranges, if already at hand (`_quantize`'s).
     """
     def reference(float_values, quantized, scale, zero_point):
         info = np.iinfo(quantized.dtype)
@@ -409,8 +416,9 @@ def layer_errors(debugger, top: int = 10) -> list[dict]:
             layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
         # The debugger's own quantization, with the same outputs on their own range as the exported file
         # (the debugger has no public way to take a model other than its own).
-        debugger.quant_model, _ = output_ranges.own_output_ranges(
-            debugger.quant_model, output_ranges.calibrated_ranges(debugger.calibrated_model))
+        if ranges is None:
+            ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
+        debugger.quant_model, _ = output_ranges.own_output_ranges(debugger.quant_model, ranges)
         debugger._quant_interpreter = tf.lite.Interpreter(model_content=debugger.quant_model)
         debugger._initialize_stats()
         debugger.run()

@@ -12,8 +12,9 @@ outputs were on a grid 5.6 to 7.3 times coarser than their own range, and
 had the largest per-layer errors of the model (RMSE 0.094 of their spread).
 
 `own_output_ranges` edits the quantized file: an int8 output of a
-convolution (which requantizes its accumulator to whatever output scale it
-is given) that reaches only DEQUANTIZE, through moves of its values, gets
+convolution or a fully connected layer (which requantize their accumulator
+to whatever output scale they are given) that reaches only DEQUANTIZE
+(or NumericVerify, or SHAPE), through moves of its values, gets
 the scale and zero point of its own calibrated range, and so do the moves.
 Only a narrower range is taken: nothing that was inside the grid is clipped.
 """

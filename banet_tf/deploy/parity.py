@@ -18,11 +18,8 @@ from banet_tf.metrics import METRIC_NAMES
 QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
 # Pairs of invocations (or `--latency-runs`, if more) that time the int8 model beside the all-int8 one,
 # in turn (`litert.paired_times_ms`); the cost is the median of each pair's own ratio (`paired_cost`).
-# On a shared 2-core Xeon, blocks of runs of one model and then the other read one model's float
-# layers from -0.5 % to +19.7 % in single blocks of 20 runs, and five seeds' models at +5.7 to
-# +11.4 % with the median ratio of 20 blocks of 50, where the same seed 4 model read +4.9, +4.9 and
-# +6.6 % in three more passes; in pairs of invocations it read +4.6 to +5.1 % in four passes of
-# 1000 pairs, while the machine's own latency moved from 6.2 to 5.0 ms. 1000 pairs take about 10 s.
+# Pairs let host contention fall on both models alike; the README's int8 section has the figures.
+# 1000 pairs take about 10 s.
 COST_PAIRS = 1000
 
 

@@ -82,14 +82,16 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
         index.head(args.calibration_samples + args.held_out_samples), data, "calibration", 1)][
         args.calibration_samples:] or calibration
     start_weights = qat_model.get_weights()
+    trainable = [(variable, variable.numpy()) for variable in qat_model.trainable_variables]
     before = difference_from_float(qat_model, tk_model, held_out)
     start = time.perf_counter()
     losses = fine_tune(qat_model, build_dataset(index, data, "train", args.batch_size, repeat=None),
                        get_loss(args.loss, args.variance_focus), args.steps, args.learning_rate,
                        teacher=tk_model if args.target == "float" else None, fixed_ranges=fixed_ranges)
     train_s = time.perf_counter() - start
-    changes = [float(np.max(np.abs(a - b), initial=0.0)) for a, b in zip(start_weights, qat_model.get_weights(),
-                                                                        strict=True)]
+    # What the fine-tune moved, of what it trains (the ranges, the BN statistics and tfmot's own state
+    # are not trained).
+    changes = [float(np.max(np.abs(variable.numpy() - start), initial=0.0)) for variable, start in trainable]
     after = difference_from_float(qat_model, tk_model, held_out)
     kept = after <= before
     if not kept:
@@ -100,7 +102,7 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
           f"{'the fine-tuned' if kept else 'the calibrated (not fine-tuned)'} model is converted", flush=True)
     return {"losses": losses, "train_s": round(train_s, 1), "held_out_images": len(held_out),
             "difference_from_float": {"before": before, "after": after}, "fine_tune_kept": kept,
-            "weights_changed": {"variables": len(changes), "changed": sum(c > 0 for c in changes),
+            "weights_changed": {"trainable_variables": len(changes), "changed": sum(c > 0 for c in changes),
                                 "max_abs_change": max(changes, default=0.0)}}
 
 
