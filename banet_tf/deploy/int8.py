@@ -94,8 +94,8 @@ def convert_int8(converter, representative_images, float_content, select, report
     maps = preprocessing_maps(float_content)
     debugger.calibrated_model, grid = align_input_grid(full_input_range(debugger.calibrated_model, maps), maps)
     ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
-    steps = select_float(debugger, float_content, images, candidates=FLOAT_CANDIDATES if select else (),
-                         target=target, op_outputs=op_outputs, ranges=ranges)
+    steps = select_float(debugger, float_content, images, ranges,
+                         candidates=FLOAT_CANDIDATES if select else (), target=target, op_outputs=op_outputs)
     content = selected(steps)["content"]
     own = selected(steps)["own_ranges"]
     for step in steps:
@@ -311,9 +311,8 @@ def relative_difference(depths, references) -> float:
     return float(np.median(np.concatenate([ratio.ravel() for ratio in ratios])))
 
 
-def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDIDATES,
-                 target: float = INT8_TARGET, op_outputs: list[str] | None = None,
-                 ranges: dict | None = None) -> list[dict]:
+def select_float(debugger, float_content: bytes, images, ranges: dict, candidates=FLOAT_CANDIDATES,
+                 target: float = INT8_TARGET, op_outputs: list[str] | None = None) -> list[dict]:
     """Keeps float, one candidate group at a time, what the int8 model needs to match the float32 one.
 
     Starts from everything int8 but the float tail. While the median relative
@@ -326,9 +325,9 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
     is kept: on seed 3 of the sample recipe the map stacks alone gained
     4.8 %, and the stage-5 feature conv, which feeds them, can only help
     with them float.
-    `op_outputs`: the float32 model's op outputs (`_op_outputs`), and
-    `ranges`: the calibrated ranges (`output_ranges.calibrated_ranges`), if
-    already at hand.
+    `ranges`: the calibrated ranges (`output_ranges.calibrated_ranges`) that
+    `_quantize` gives the outputs only float ops read. `op_outputs`: the
+    float32 model's op outputs (`_op_outputs`), if already at hand.
 
     Returns:
         One dict per step: `"tried"` (the groups in words, None for the
@@ -341,8 +340,6 @@ def select_float(debugger, float_content: bytes, images, candidates=FLOAT_CANDID
         (`selected`).
     """
     op_outputs = op_outputs or _op_outputs(float_content)
-    if ranges is None:
-        ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
     references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
     content, moved = _quantize(debugger, denylist, ranges)
@@ -383,7 +380,7 @@ def selected(steps: list[dict]) -> dict:
     return [step for step in steps if step["kept"]][-1]
 
 
-def layer_errors(debugger, ranges: dict | None = None, top: int = 10) -> list[dict]:
+def layer_errors(debugger, ranges: dict, top: int = 10) -> list[dict]:
     """The quantized tensors with the largest error against float, from the QuantizationDebugger.
 
     Each op is run on the int8 model's own inputs and compared with the same
@@ -393,7 +390,7 @@ def layer_errors(debugger, ranges: dict | None = None, top: int = 10) -> list[di
     spread is few steps (a small map in a wide stack, a range stretched by
     outliers) stands out. The float reference of an op with a fused ReLU or
     ReLU6 is taken clipped to the quantized range, as its activation would.
-    `ranges`: the calibrated ranges, if already at hand (`_quantize`'s).
+    `ranges`: the calibrated ranges, as `_quantize` takes them.
     """
     def reference(float_values, quantized, scale, zero_point):
         info = np.iinfo(quantized.dtype)
@@ -416,8 +413,6 @@ def layer_errors(debugger, ranges: dict | None = None, top: int = 10) -> list[di
             layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
         # The debugger's own quantization, with the same outputs on their own range as the exported file
         # (the debugger has no public way to take a model other than its own).
-        if ranges is None:
-            ranges = output_ranges.calibrated_ranges(debugger.calibrated_model)
         debugger.quant_model, _ = output_ranges.own_output_ranges(debugger.quant_model, ranges)
         debugger._quant_interpreter = tf.lite.Interpreter(model_content=debugger.quant_model)
         debugger._initialize_stats()
