@@ -601,6 +601,8 @@ def test_the_cli_offers_exactly_the_formats_the_exporter_converts():
 
 @pytest.mark.slow
 def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(trained_run, tmp_path):
+    import keras
+
     from banet_tf.config import from_dict
     from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import convert, export_saved_model
@@ -614,8 +616,14 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     # the range of the four others, which share its int8 scale in the stack, and its own int8 steps are
     # 100 times coarser (2.6-4.7 % median relative difference all-int8, against 1 % unchanged). The
     # target is set below that, so that the selection runs whatever this briefly trained model gives.
+    # The logits sum_i A_i f_i then follow A_5 f_5's sign. Where it is positive, the sigmoid saturates at
+    # the far end and hides every error (0.0 % all-int8 was seen); towards the camera a logit error is a
+    # relative depth error. So the factor's sign makes A_5 f_5 negative on most pixels.
     conv = model.get_layer("d2s_feature_5_conv")
-    conv.kernel.assign(conv.kernel.numpy() * 100.0)
+    heads = keras.Model(model.inputs, [model.get_layer("attention").output, model.get_layer("features").output])
+    attention, features = heads.predict(np.concatenate(list(images())[:4]), verbose=0)
+    sign = -1.0 if np.mean(attention[..., 4] * features[..., 4]) > 0 else 1.0
+    conv.kernel.assign(conv.kernel.numpy() * 100.0 * sign)
     saved = export_saved_model(model, str(tmp_path / "saved_model"))
     float_content = convert(saved, "float32")
     off, on = {}, {}
