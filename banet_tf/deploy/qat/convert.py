@@ -15,7 +15,12 @@ def convert_qat(qat_model, input_size) -> bytes:
     h, w = input_size
     function = tf.function(lambda images: qat_model(images, training=False))
     concrete = function.get_concrete_function(tf.TensorSpec((1, h, w, 3), tf.float32, name="images"))
-    converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete], qat_model)
+    # The converter saves what it is given as a SavedModel first. Given the Keras model, that traces every
+    # layer's call again (about 80 % of the conversion's time); a module holding its variables alone
+    # converts to the same bytes.
+    holder = tf.Module()
+    holder.model_variables = list(qat_model.variables)
+    converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete], holder)
     converter.optimizations = [tf.lite.Optimize.DEFAULT]
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
     # The fake-quant ranges of the QAT graph are the quantization; the input range is [0, 255] at scale 1.
