@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         except FloatingPointError as error:
             print(f"error: {error}; nothing written", file=sys.stderr)
             return 3
-    print("converting to int8 (about 2 minutes on 2 cores) ...", flush=True)
+    print("converting to int8 ...", flush=True)
     content = convert_qat(qat_model, input_size)
     fileio.write_bytes(args.out, content)
     print(f"wrote {args.out} ({len(content) / 1e6:.2f} MB)")
