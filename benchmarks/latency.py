@@ -7,9 +7,13 @@ For each variant: build it (random weights, and BN statistics that differ
 from layer to layer as in a trained model: `trained_like_statistics`),
 export the SavedModel, convert float32 and int8 with the project's
 export code (builtin ops only; int8 calibrated on a few random frames), then
-time `invoke` under LiteRT: warm-up, median of `--runs` (at least 50) runs,
-`--threads` threads. Prints a table with MACs, latencies, MAC throughput
-relative to vanilla int8 and the int8/float32 ratio, and writes it as JSON.
+time `invoke` under LiteRT with `--threads` threads: warm-up, then
+`--runs` (at least 50) rounds of one invocation of every model in turn.
+Prints a table with MACs, median latencies, the int8/float32 ratio and the
+int8 time and MAC throughput relative to vanilla int8 (each ratio the
+median of the ratios within a round, which hold on a shared host where the
+medians move), the goals each variant meets, and writes it all as JSON
+with the CPU it ran on.
 A benchmark, not a test: nothing is asserted.
 """
 
@@ -17,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -29,6 +32,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from banet_tf import fileio  # noqa: E402
 from banet_tf.config import BACKBONES, VARIANTS, parse_input_size  # noqa: E402
 from banet_tf.errors import run  # noqa: E402
+from banet_tf.runtime.litert import cpu_description  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -37,7 +41,8 @@ def parse_args(argv=None):
     parser.add_argument("--input-size", default="192x608", help="HxW, multiples of 32 (default 192x608)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS,
                         help="variants to time (default all six; vanilla is always included as the reference)")
-    parser.add_argument("--runs", type=int, default=50, help="timed invocations per model (default 50, min 50)")
+    parser.add_argument("--runs", type=int, default=100,
+                        help="timed invocations per model, one of each model per round (default 100, min 50)")
     parser.add_argument("--threads", type=int, default=2, help="LiteRT threads (default 2)")
     parser.add_argument("--calibration-samples", type=int, default=4, help="random frames for int8 (default 4)")
     parser.add_argument("--out", help="JSON result (default runs/bench/latency_<backbone>_<HxW>.json)")
@@ -112,59 +117,81 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
 
 
 def time_models(rows: list[dict], args) -> None:
-    """Times every converted model, one after another, once all conversions are done.
+    """Times every converted model in turn, one invocation of each per round, once all conversions are done.
 
     Timing waits until then so that no conversion's leftover work in the
-    process runs alongside a measurement.
+    process runs alongside a measurement. The ratios the goals read (each
+    int8 model against vanilla int8, and against its own float32) are the
+    medians of the ratios within each round (`interleaved_times_ms`): on a
+    shared host a model's median over a block of its own runs moved by up to
+    1.8x from one run of this script to the next, where the ratio within a
+    round holds.
     """
-    from banet_tf.runtime.litert import DepthModel
+    from banet_tf.runtime.litert import DepthModel, interleaved_times_ms
 
+    models = [(row, fmt, DepthModel(row[fmt].pop("path"), threads=args.threads))
+              for row in rows for fmt in ("float32", "int8")]
+    print(f"  timing {len(models)} models in turn, {args.runs} rounds", flush=True)
+    times = interleaved_times_ms([model.timed_call() for _, _, model in models], args.runs, warmup=5)
+    by_model = {(row["variant"], fmt): np.asarray(t) for (row, fmt, _), t in zip(models, times, strict=True)}
+    for row, fmt, model in models:
+        t = by_model[row["variant"], fmt]
+        row[fmt].update({"median_ms": round(float(np.median(t)), 2), "p90_ms": round(float(np.percentile(t, 90)), 2),
+                         "ops": len(model.op_names())})
+        print(f"  {row['variant']} {fmt}: {row[fmt]['median_ms']:.1f} ms median of {args.runs} "
+              f"({row[fmt]['ops']} ops)", flush=True)
     for row in rows:
-        for fmt in ("float32", "int8"):
-            runtime = DepthModel(row[fmt].pop("path"), threads=args.threads)
-            timing = runtime.benchmark(args.runs, warmup=5)
-            row[fmt].update({"median_ms": round(timing["median_ms"], 2), "p90_ms": round(timing["p90_ms"], 2),
-                             "ops": len(runtime.op_names())})
-            print(f"  {row['variant']} {fmt}: {timing['median_ms']:.1f} ms median of {args.runs} "
-                  f"({row[fmt]['ops']} ops)", flush=True)
+        int8 = by_model[row["variant"], "int8"]
+        row["int8_over_float32"] = round(float(np.median(int8 / by_model[row["variant"], "float32"])), 3)
+        row["int8_time_vs_vanilla"] = round(float(np.median(int8 / by_model["vanilla", "int8"])), 3)
 
 
 def table(rows: list[dict]) -> str:
+    """The markdown table; fills in each row's MACs and int8 MAC throughput against vanilla's."""
     vanilla = next(r for r in rows if r["variant"] == "vanilla")
-    reference = vanilla["macs"] / vanilla["int8"]["median_ms"]
-    lines = ["| variant | G MACs | float32 ms | int8 ms | int8 / float32 | int8 MAC throughput vs vanilla | "
-             "floor (MACs vs vanilla) |", "|---|---|---|---|---|---|---|"]
+    lines = ["| variant | G MACs | float32 ms | int8 ms | int8 / float32 | int8 time vs vanilla | "
+             "int8 MAC throughput vs vanilla | floor (MACs vs vanilla) |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        throughput = r["macs"] / r["int8"]["median_ms"] / reference
-        r["int8_over_float32"] = round(r["int8"]["median_ms"] / r["float32"]["median_ms"], 3)
-        r["int8_throughput_vs_vanilla"] = round(throughput, 3)
-        r["macs_vs_vanilla"] = round(r["macs"] / vanilla["macs"], 3)
+        macs = r["macs"] / vanilla["macs"]
+        r["macs_vs_vanilla"] = round(macs, 3)
+        r["int8_throughput_vs_vanilla"] = round(macs / r["int8_time_vs_vanilla"], 3)
         lines.append(f"| {r['variant']} | {r['macs'] / 1e9:.2f} | {r['float32']['median_ms']:.1f} | "
-                     f"{r['int8']['median_ms']:.1f} | {r['int8_over_float32']:.2f} | {throughput:.0%} | "
-                     f"{r['macs_vs_vanilla']:.2f}x |")
+                     f"{r['int8']['median_ms']:.1f} | {r['int8_over_float32']:.2f} | "
+                     f"{r['int8_time_vs_vanilla']:.2f}x | {r['int8_throughput_vs_vanilla']:.0%} | {macs:.2f}x |")
     return "\n".join(lines)
 
 
-# The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput,
-# and at <= 0.5x its own float32 latency.
+# The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput, at <= 0.5x
+# its own float32 latency and at no more than vanilla's int8/float32 ratio (the head must not dilute
+# what int8 buys); with a DenseNet backbone, full int8 at <= 1.25x vanilla's time.
 THROUGHPUT_GOAL = 0.8
 INT8_OVER_FLOAT_GOAL = 0.5
+DENSENET_FULL_GOAL = 1.25
 
 
-def goals(rows: list[dict]) -> dict:
+def goals(rows: list[dict], backbone: str) -> dict:
     """Which variants meet each speed goal (after `table`, which fills in the ratios)."""
-    return {
+    vanilla = next(r for r in rows if r["variant"] == "vanilla")
+    met = {
         f"int8_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
             {r["variant"]: r["int8_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
         f"int8_over_float32 <= {INT8_OVER_FLOAT_GOAL}":
             {r["variant"]: r["int8_over_float32"] <= INT8_OVER_FLOAT_GOAL for r in rows},
+        f"int8_over_float32 <= vanilla's ({vanilla['int8_over_float32']:.2f})":
+            {r["variant"]: r["int8_over_float32"] <= vanilla["int8_over_float32"] for r in rows},
     }
+    if backbone.startswith("densenet"):
+        met[f"int8_time_vs_vanilla <= {DENSENET_FULL_GOAL} (full)"] = {
+            r["variant"]: r["int8_time_vs_vanilla"] <= DENSENET_FULL_GOAL for r in rows if r["variant"] == "full"}
+    return met
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     h, w = args.input_size
-    print(f"{args.backbone} at {h}x{w}, {args.threads} threads, median of {args.runs} runs", flush=True)
+    cpu = cpu_description()
+    print(f"{args.backbone} at {h}x{w}, {args.threads} threads, median of {args.runs} runs; CPU {cpu['name']} "
+          f"({cpu['cpus']} cores), int8 dot products: {cpu['int8_dot_product'] or 'none'}", flush=True)
     rows = []
     with tempfile.TemporaryDirectory(prefix="banet_latency_") as workdir:
         for variant in args.variants:
@@ -172,14 +199,12 @@ def main(argv=None) -> int:
         time_models(rows, args)
     markdown = table(rows)
     print(markdown)
-    met = goals(rows)
+    met = goals(rows, args.backbone)
     for goal, by_variant in met.items():
         print(f"{goal}: met by {', '.join(v for v, ok in by_variant.items() if ok) or 'none'}; "
               f"not by {', '.join(v for v, ok in by_variant.items() if not ok) or 'none'}")
     fileio.write_json(args.out, {"backbone": args.backbone, "input_size": [h, w], "threads": args.threads,
-                                 "runs": args.runs, "rows": rows, "table": markdown, "goals": met,
-                                 "cpus": os.cpu_count(),
-                                 "machine": platform.processor() or platform.machine()})
+                                 "runs": args.runs, "rows": rows, "table": markdown, "goals": met, "cpu": cpu})
     print(f"wrote {args.out}")
     return 0
 

@@ -141,8 +141,8 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
     kept = forms.ATTENTION_FORMS[report["attention"]["kept"]]
     assert {(layer.block, layer.grouped) for layer in attention} == {(kept["block"], kept["grouped"])}
     # Timed as if the smallest blocks were the faster (as on an AVX2 CPU without VNNI): they are kept.
-    monkeypatch.setattr(forms, "_time_form", lambda shapes, compute, form, threads, runs:
-                        float(np.prod(form["block"])) - 0.5 * form.get("grouped", False))
+    monkeypatch.setattr(forms, "_time_forms", lambda shapes, compute, options, threads, runs: {
+        name: float(np.prod(form["block"])) - 0.5 * form.get("grouped", False) for name, form in options.items()})
     report = forms.choose_forms(model, threads=1)
     assert (report["fusion"]["kept"], report["attention"]["kept"]) == ("plain", "2x4 blocks")
     assert model.get_layer("attention_logits").block == (1, 1)

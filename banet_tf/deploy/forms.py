@@ -19,10 +19,10 @@ Where int8 has dot-product instructions (AVX-512 VNNI, AVX-VNNI, Arm's
 dotprod) the wider blocks fill the GEMM kernels and run faster, and grouped
 int8 convolutions run slower than dense ones with twice their MACs; on AVX2
 without VNNI the narrower and grouped forms measured faster
-(benchmarks/README.md). The
-export therefore times each form of the model's own layers, in int8 under
-LiteRT at the model's size, and keeps the faster; `export.json` records the
-timings and the forms kept (`forms`). A form changes how a layer computes,
+(benchmarks/README.md). The export therefore times each form of the model's
+own layers, in int8 under LiteRT at the model's size, one invocation of
+each form in turn, and keeps the faster; `export.json` records the timings
+and the forms kept (`forms`). A form changes how a layer computes,
 not what (tests/test_blocks.py).
 """
 
@@ -42,17 +42,17 @@ ATTENTION_FORMS = {"2x4 blocks": {"block": (2, 4), "grouped": True}, "4x4 blocks
 # stage 2) are timed on blocks too; wider ones keep the GEMM kernels busy as they are.
 STAGE_CONV_FORMS = {"plain": {"block": (1, 1)}, "1x4 blocks": {"block": (1, 4)}, "1x8 blocks": {"block": (1, 8)}}
 STAGE_CONV_MAX_FILTERS = 16
-TIMED_RUNS = 30
+TIMED_RUNS = 100  # interleaved rounds of one invocation of each form
 
 
-def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
-    """Median int8 latency under LiteRT of `compute(*inputs)` (its weights are constants) on inputs of these shapes."""
+def _int8_interpreter(input_shapes, compute, threads: int):
+    """An int8 LiteRT interpreter of `compute(*inputs)` (its weights are constants) on inputs of these shapes."""
     import warnings
 
     import tensorflow as tf
 
     from banet_tf.quiet import native_output
-    from banet_tf.runtime.litert import interpreter_of, invoke_times_ms
+    from banet_tf.runtime.litert import interpreter_of
 
     rng = np.random.default_rng(0)
     module = tf.Module()
@@ -72,12 +72,20 @@ def _int8_latency_ms(input_shapes, compute, threads: int, runs: int) -> float:
     with native_output():  # the XNNPACK delegate's start-up line, on the first invoke
         interpreter.allocate_tensors()
         interpreter.invoke()
-    return float(np.median(invoke_times_ms(interpreter, runs)))
+    return interpreter
 
 
-def _time_form(input_shapes, compute, form: dict, threads: int, runs: int) -> float:
-    """The int8 latency of `compute(form)` (`_int8_latency_ms`)."""
-    return _int8_latency_ms(input_shapes, compute(form), threads, runs)
+def _time_forms(input_shapes, compute, forms: dict, threads: int, runs: int) -> dict[str, float]:
+    """The median int8 latency in ms of `compute(form)` for each of `forms`, timed in turn.
+
+    One invocation of each form per round (`interleaved_times_ms`), so that
+    a busy neighbour slows all of them alike and does not pick the form.
+    """
+    from banet_tf.runtime.litert import interleaved_times_ms
+
+    interpreters = [_int8_interpreter(input_shapes, compute(form), threads) for form in forms.values()]
+    times = interleaved_times_ms([interpreter.invoke for interpreter in interpreters], runs, warmup=5)
+    return {name: float(np.median(t)) for name, t in zip(forms, times, strict=True)}
 
 
 def _constants(shapes, seed=0):
@@ -110,15 +118,11 @@ def _attention_timing(layers):
 
 
 def _choose(layers, forms, timing, threads, runs) -> dict | None:
-    """Times `layers` in each of `forms` (twice, alternately; the lower median counts), sets the fastest on them."""
+    """Times `layers` in each of `forms` (`_time_forms`), sets the fastest on them."""
     if not layers:
         return None
     shapes, compute = timing(layers)
-    timings: dict[str, list[float]] = {name: [] for name in forms}
-    for _ in range(2):  # alternately, so that a noisy neighbour does not pick the form
-        for name, form in forms.items():
-            timings[name].append(_time_form(shapes, compute, form, threads, runs))
-    medians = {name: round(min(values), 3) for name, values in timings.items()}
+    medians = {name: round(ms, 3) for name, ms in _time_forms(shapes, compute, forms, threads, runs).items()}
     kept = min(medians, key=medians.get)
     for layer in layers:
         for attribute, value in forms[kept].items():

@@ -78,24 +78,60 @@ def call_times_ms(call, runs: int, warmup: int = 2) -> list[float]:
     return times
 
 
-def paired_times_ms(first, second, pairs: int, warmup: int = 20) -> tuple[list[float], list[float]]:
-    """Timings in ms of two calls in turn, one of each per pair (AB, then BA), after `warmup` of each.
+def interleaved_times_ms(calls, rounds: int, warmup: int = 20) -> list[list[float]]:
+    """Timings in ms of several calls in turn, one of each per round, after `warmup` of each.
 
-    Both of a pair run within a few milliseconds of each other, so a busy
-    neighbour weighs on both alike, where blocks of runs of one and then of
-    the other let it fall on one only.
+    The rounds run the calls in order and in reverse by turns (AB BA, or
+    ABC CBA), so that none always follows the same one. All of a round run
+    within a few invocations of each other, so a busy neighbour weighs on all
+    alike, where blocks of runs of one and then of the next let it fall on
+    one only: on a shared host, the ratio of two calls' times within a round
+    holds where their medians over separate blocks move by 1.5x.
     """
-    calls = (first, second)
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1. Received: rounds={rounds!r}")
     for call in calls:
         for _ in range(warmup):
             call()
-    times: tuple[list[float], list[float]] = ([], [])
-    for pair in range(pairs):
-        for i in ((0, 1) if pair % 2 == 0 else (1, 0)):
+    times: list[list[float]] = [[] for _ in calls]
+    order = list(range(len(calls)))
+    for round_ in range(rounds):
+        for i in (order if round_ % 2 == 0 else order[::-1]):
             start = time.perf_counter()
             calls[i]()
             times[i].append(1000.0 * (time.perf_counter() - start))
     return times
+
+
+def paired_times_ms(first, second, pairs: int, warmup: int = 20) -> tuple[list[float], list[float]]:
+    """Timings in ms of two calls in turn, one of each per pair (AB, then BA): `interleaved_times_ms` of two."""
+    a, b = interleaved_times_ms((first, second), pairs, warmup)
+    return a, b
+
+
+def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> dict:
+    """The CPU this runs on, as a latency figure must name it: its model name and whether int8 has dot products.
+
+    `int8_dot_product` is the instruction set that makes int8 GEMMs fast
+    (x86's AVX-512 VNNI or AVX-VNNI, Arm's dotprod), or None where int8
+    GEMMs are no faster than float32 ones (x86 with AVX2 alone).
+    """
+    import platform
+
+    name, flags = None, set()
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                key, _, value = (part.strip() for part in line.partition(":"))
+                if key == "model name" and name is None:
+                    name = value
+                elif key in ("flags", "Features"):  # x86, Arm
+                    flags |= set(value.split())
+    except OSError:  # not Linux: the name alone
+        pass
+    name = name or platform.processor() or platform.machine()
+    dot = next((flag for flag in ("avx512_vnni", "avx_vnni", "asimddp") if flag in flags), None)
+    return {"name": name, "int8_dot_product": dot, "cpus": os.cpu_count()}
 
 
 _INTEGER_INPUTS = (np.uint8, np.int8)

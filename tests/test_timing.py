@@ -1,0 +1,63 @@
+"""Timing side by side on a shared host: interleaved invocations, the CPU named, the latency benchmark's ratios."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+from banet_tf.runtime.litert import cpu_description, interleaved_times_ms
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+
+
+def test_the_calls_run_in_turn_in_order_and_in_reverse_after_their_warm_up():
+    order = []
+    calls = [lambda c=c: order.append(c) for c in "abc"]
+    times = interleaved_times_ms(calls, rounds=3, warmup=2)
+    assert "".join(order) == "aabbcc" + "abc" + "cba" + "abc"
+    assert [len(t) for t in times] == [3, 3, 3] and all(ms >= 0 for t in times for ms in t)
+    with pytest.raises(ValueError, match="rounds=0"):
+        interleaved_times_ms(calls, rounds=0)
+
+
+@pytest.mark.parametrize(("lines", "name", "dot"), [
+    (["model name\t: Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz", "flags\t\t: fpu avx2 avx512f avx512_vnni"],
+     "Intel(R) Xeon(R) Platinum 8481C CPU @ 2.70GHz", "avx512_vnni"),
+    (["model name\t: AMD EPYC 7B12", "flags\t\t: fpu sse4_2 avx2 fma"], "AMD EPYC 7B12", None),
+    (["processor\t: 0", "Features\t: fp asimd crc32 atomics asimddp"], None, "asimddp"),
+])
+def test_the_cpu_is_named_with_whether_int8_has_dot_products(tmp_path, lines, name, dot):
+    path = tmp_path / "cpuinfo"
+    path.write_text("\n".join(lines + ["", *lines]) + "\n")  # two processors, the same
+    cpu = cpu_description(str(path))
+    assert cpu["int8_dot_product"] == dot and cpu["cpus"] == os.cpu_count()
+    if name:
+        assert cpu["name"] == name
+    else:  # Arm's cpuinfo has no model name: the platform's
+        assert cpu["name"]
+    assert cpu_description(str(tmp_path / "absent"))["int8_dot_product"] is None
+
+
+def test_the_latency_benchmark_reads_its_goals_from_the_ratios_within_each_round():
+    import latency
+
+    # Vanilla's int8 medians moved; each round's ratio held at 2.5x for full. Full has 2.2x vanilla's MACs.
+    def row(variant, macs):
+        return {"variant": variant, "macs": macs, "float32": {"median_ms": 40.0}, "int8": {"median_ms": 10.0}}
+
+    rows = [row("vanilla", 10), row("full", 22)]
+    rows[0].update(int8_over_float32=0.5, int8_time_vs_vanilla=1.0)
+    rows[1].update(int8_over_float32=0.45, int8_time_vs_vanilla=2.5)
+    markdown = latency.table(rows)
+    assert rows[1]["int8_throughput_vs_vanilla"] == pytest.approx(2.2 / 2.5)
+    assert "| full | 0.00 | 40.0 | 10.0 | 0.45 | 2.50x | 88% | 2.20x |" in markdown
+    met = latency.goals(rows, "mobilenet_v2")
+    assert met["int8_throughput_vs_vanilla >= 0.8"] == {"vanilla": True, "full": True}
+    assert met["int8_over_float32 <= vanilla's (0.50)"] == {"vanilla": True, "full": True}
+    rows[1]["int8_time_vs_vanilla"] = 2.9  # 76 %
+    latency.table(rows)
+    met = latency.goals(rows, "densenet121")
+    assert met["int8_throughput_vs_vanilla >= 0.8"]["full"] is False
+    assert met["int8_time_vs_vanilla <= 1.25 (full)"] == {"full": False}
+    assert np.isclose(rows[1]["int8_throughput_vs_vanilla"], 0.759)
