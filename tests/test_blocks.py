@@ -40,6 +40,7 @@ def test_directional_attention_is_the_papers_separate_convolutions(direction, ma
 @pytest.mark.parametrize("size,kernel,channels,block", [
     ((24, 40), 9, (5, 5), 2),   # the attention's shape
     ((16, 24), 3, (10, 5), 2),  # a kernel smaller than two blocks
+    ((16, 24), 3, (10, 5), (1, 2)),  # the fusion's shape on 1x2 blocks
     ((16, 24), 9, (2, 3), 4),
     ((8, 12), 5, (1, 1), 2),
     ((7, 9), 9, (5, 5), 2),     # odd sides: the plain convolution

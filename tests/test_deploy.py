@@ -86,7 +86,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
                 description["input"]["zero_point"]) == expected_input
     assert metadata.read_file(str(folder / "banet_int8.tflite"))["float_layers"]["selected"] == int8_groups
     # The head's forms, timed here: the faster of each kept, the timings recorded.
-    for what, forms in (("fusion", {"1x4 blocks", "plain"}), ("attention", {"2x4 blocks", "4x4 blocks"})):
+    for what, forms in (("fusion", {"1x4 blocks", "1x2 blocks", "plain"}), ("attention", {"2x4 blocks", "4x4 blocks"})):
         timed = report["forms"][what]
         assert set(timed["int8_ms"]) == forms
         assert timed["kept"] == min(timed["int8_ms"], key=timed["int8_ms"].get)

@@ -5,7 +5,7 @@ faster depends on the CPU:
 
 - the attention fusion G of Eq. 2 (a 3x3 convolution of 10 -> 5 maps at full
   resolution, `banet_tf.layers.BlockConvolution`): plain, or on blocks of
-  1 x 4 pixels;
+  1 x 2 or 1 x 4 pixels;
 - the D2S modules' 1x1 convolutions of the finest stages, which have few
   outputs (4 at stage 1, 16 at stage 2): plain, or on blocks of 1 x 4 or
   1 x 8 pixels (`BlockConvolution` too);
@@ -34,7 +34,7 @@ import numpy as np
 
 FUSION_LAYER = "attention_logits"
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
-FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "plain": {"block": (1, 1)}}
+FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "1x2 blocks": {"block": (1, 2)}, "plain": {"block": (1, 1)}}
 ATTENTION_FORMS = {"2x4 blocks": {"block": (2, 4), "grouped": True}, "4x4 blocks": {"block": (4, 4), "grouped": True},
                    "2x4 blocks, no grouped convolutions": {"block": (2, 4), "grouped": False},
                    "4x4 blocks, no grouped convolutions": {"block": (4, 4), "grouped": False}}
