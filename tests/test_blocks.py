@@ -80,32 +80,6 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
 
 
-def test_the_dense_attention_of_few_maps_per_output_runs_as_up_to_three_convolutions():
-    """BANet-Markov's attention without the grouped convolution: three dense parts (12 map pairs, two take 15)."""
-    import tensorflow as tf
-
-    from banet_tf.fast.blocks import attention_parts, directional_attention
-    from banet_tf.layers import attention_inputs
-
-    markov = [attention_inputs(N, i, "forward", markov=True) for i in range(N)]
-    full = [attention_inputs(N, i, "forward") for i in range(N)]
-    assert attention_parts(markov) == [(0, 3), (3, 5)] and attention_parts(full) == [(0, 3), (3, 5)]
-    assert attention_parts(markov, most=3) == [(0, 2), (2, 3), (3, 5)]
-    assert attention_parts(full, most=1) == [(0, N)]
-
-    def convolutions(ranges, grouped):
-        kernels = [tf.zeros((9, 9, hi - lo, 1)) for lo, hi in ranges]
-        biases = [tf.zeros((1,)) for _ in ranges]
-        graph = tf.function(lambda m: directional_attention(m, kernels, biases, ranges, block=(4, 4),
-                                                            grouped=grouped)).get_concrete_function(
-            tf.TensorSpec((1, 16, 32, N))).graph
-        return sum(op.type == "Conv2D" for op in graph.get_operations())
-
-    assert convolutions(markov, grouped=False) == 3
-    assert convolutions(full, grouped=False) == 2  # each output sees half the maps or more: two parts at most
-    assert convolutions(markov, grouped=True) == 1
-
-
 @pytest.mark.parametrize("size,block,grouped", [((24, 40), (2, 4), True), ((24, 40), (4, 4), True),
                                                 ((24, 40), (4, 4), False), ((10, 14), (2, 4), True)])  # the forms
 # the export chooses from, and the dense fallback

@@ -15,7 +15,6 @@ Each form is the plain convolution, values and gradients
 from __future__ import annotations
 
 import functools
-import itertools
 
 import numpy as np
 import tensorflow as tf
@@ -175,15 +174,15 @@ def _span(ranges) -> tuple[int, int]:
     return min(lo for lo, _ in ranges), max(hi for _, hi in ranges)
 
 
-def attention_parts(ranges, most: int = 2) -> list[tuple[int, int]]:
-    """The outputs `[t0, t1)` of each dense convolution that computes them: up to `most` parts, fewest MACs.
+def attention_parts(ranges) -> list[tuple[int, int]]:
+    """The outputs `[t0, t1)` of each dense convolution that computes them: one, or two if that executes fewer MACs.
 
     A convolution computes outputs `[t0, t1)` from all the maps any of them
     sees. For the forward attention of five maps, `a_1..a_3` from
     `s_1..s_3` and `a_4, a_5` from all five execute 19 of the 25 map pairs
     of one 5 -> 5 convolution (the paper's Eq. 1 has 15); so do `a_1, a_2`
     from `s_1, s_2` and `a_3..a_5` from all five, which measured slower (a
-    tie goes to the smaller largest part, then to fewer parts).
+    tie goes to the smaller largest part).
     """
     def cost(part):
         lo, hi = _span(ranges[part[0]:part[1]])
@@ -194,8 +193,7 @@ def attention_parts(ranges, most: int = 2) -> list[tuple[int, int]]:
         return sum(costs), max(costs)
 
     n = len(ranges)
-    splits = [cuts for count in range(min(most, n)) for cuts in itertools.combinations(range(1, n), count)]
-    return min(([(a, b) for a, b in itertools.pairwise((0, *cuts, n))] for cuts in splits), key=key)
+    return min([[(0, n)], *([(0, t), (t, n)] for t in range(1, n))], key=key)
 
 
 def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK, grouped=True):
@@ -211,11 +209,7 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
       slow the export turns `grouped` off (`banet_tf.deploy.forms`);
     - when two convolutions, each for a run of outputs and the maps they see,
       execute fewer map pairs than one (`attention_parts`: the forward and
-      backward attention), those two (`split_convolution`); where each
-      output sees few maps but `grouped` is off, up to three (BANet-Markov's
-      attention: 12 map pairs on three, 15 on two, and on 4x4 blocks 0.87
-      against 0.94 ms in int8 on an AMD EPYC with AVX-512 VNNI, where the
-      forward attention of all maps gained nothing from a third);
+      backward attention), those two (`split_convolution`);
     - otherwise one dense convolution (`conv_same_on_blocks`).
     """
     kernels = [tf.cast(kernel, dtype) for kernel in kernels]
@@ -225,7 +219,7 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
     if h is not None and w is not None and not h % rows and not w % columns:
         if grouped and windowed(ranges):
             return windowed_convolution(maps, kernels, bias, ranges, block)
-        parts = attention_parts(ranges, most=3 if windowed(ranges) else 2)
+        parts = attention_parts(ranges)
         if len(parts) > 1:
             return split_convolution(maps, kernels, bias, ranges, parts, block)
     return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
