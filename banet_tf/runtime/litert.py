@@ -86,7 +86,7 @@ def interleaved_times_ms(calls, rounds: int, warmup: int = 20) -> list[list[floa
     within a few invocations of each other, so a busy neighbour weighs on all
     alike, where blocks of runs of one and then of the next let it fall on
     one only: on a shared host, the ratio of two calls' times within a round
-    holds where their medians over separate blocks move by 1.5x.
+    holds where their medians over separate blocks moved by up to 1.8x.
     """
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1. Received: rounds={rounds!r}")
