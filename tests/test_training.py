@@ -208,7 +208,7 @@ def test_resume_restores_state_and_data_order(kitti_root, tmp_path, monkeypatch)
     # BANet-Vanilla: the state and the data order do not depend on the head, which the end-to-end resume
     # tests (`fit.py` killed and resumed) cover with BANet-Full.
     model = ModelConfig(variant="vanilla", backbone="mobilenet_v2", input_size=(96, 320))
-    base = TrainConfig(out_dir=str(tmp_path), name="full", epochs=2, steps_per_epoch=2, batch_size=2,
+    base = TrainConfig(out_dir=str(tmp_path), name="uninterrupted", epochs=2, steps_per_epoch=2, batch_size=2,
                        learning_rate=1e-3, val_split="val", max_val_samples=2, checkpoint_every_steps=1)
     reference = Trainer(data, model, base, log=lambda *a: None)
     reference.run()

@@ -105,8 +105,8 @@ def interleaved_times_ms(calls, rounds: int, warmup: int = 20) -> list[list[floa
 
 def paired_times_ms(first, second, pairs: int, warmup: int = 20) -> tuple[list[float], list[float]]:
     """Timings in ms of two calls in turn, one of each per pair (AB, then BA): `interleaved_times_ms` of two."""
-    a, b = interleaved_times_ms((first, second), pairs, warmup)
-    return a, b
+    first_times, second_times = interleaved_times_ms((first, second), pairs, warmup)
+    return first_times, second_times
 
 
 def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> dict:
