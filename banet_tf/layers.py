@@ -24,6 +24,7 @@ from banet_tf.fast.planes import (
     batchnorm_as_depthwise,
     batchnorm_on_planes,
     fuse_attention,
+    inference_affine,
     softmax_over_maps,
     upsample_bilinear,
 )
@@ -166,6 +167,39 @@ def batchnorm_affine(gamma, beta, mean, variance, epsilon):
     return scale, beta - mean * scale
 
 
+class OutputBatchNormFold:
+    """A D2S module's output BN (`MapBatchNormalization`), folded into a layer around it by the export.
+
+    `banet_tf.deploy.fold` gives one to each layer that takes a share of the
+    BN's inference affine map `x * s + o` (one `s` and `o` per map); the
+    layer reads `s` and `o` from the BN's variables on each call
+    (`affine`), so the folded model computes what the BN's current weights
+    say. Not a layer: the layers holding it do not take the BN's weights as
+    theirs. Folds apply in inference only.
+
+    Args:
+        batchnorm: The BN layer.
+        map_index: For a stage convolution, the map it makes (its `s` scales
+            the kernel).
+    """
+
+    def __init__(self, batchnorm, map_index=None):
+        self.batchnorm, self.map_index = batchnorm, map_index
+
+    def affine(self, dtype):
+        """`(s, o)`, one per map, in `dtype`."""
+        return inference_affine(self.batchnorm, dtype)
+
+    def map_scale(self, dtype):
+        """`s` of the map `map_index`."""
+        return self.affine(dtype)[0][self.map_index]
+
+
+def _fold(layer, training):
+    """`layer.output_bn_fold` in inference; None in training or where none was given."""
+    return None if training else getattr(layer, "output_bn_fold", None)
+
+
 @keras.saving.register_keras_serializable(package=PACKAGE)
 class MapAddition(keras.layers.Layer):
     """The sum of (B, H, W, N) map stacks of one shape, computed on planes (`add_maps`).
@@ -216,12 +250,18 @@ class MapBatchNormalization(_AffineInferenceBatchNormalization):
     applied to the N planes (`to_planes`; `batchnorm_on_planes`): a scale
     and an offset per plane. Under LiteRT the transpose to planes cancels the
     one that `MapAddition` ends with, as the attention's cancels the one this
-    ends with; the MUL and the ADD fuse the ReLU after them. The stage BNs,
-    on many channels, stay stock.
+    ends with; the MUL and the ADD fuse the ReLU after them.
+
+    Where the export folds the BN into the layers before it
+    (`banet_tf.deploy.fold`, `folded`), its inference is the identity.
     """
 
+    folded = False
+
     def _affine_inference(self, inputs):
-        """`x * s + (beta - mean * s)` per map on planes (tests/test_planes.py)."""
+        """`x * s + (beta - mean * s)` per map on planes (tests/test_planes.py); `x` once folded."""
+        if self.folded:
+            return inputs
         return batchnorm_on_planes(self, inputs)
 
 
@@ -249,7 +289,9 @@ class ContextPooling(keras.layers.Layer):
     """`AveragePooling2D(pool)` of (B, H, W, N) maps, computed as two matrix products (`average_pool_planes`).
 
     The global context's pooling of the full-resolution maps into their
-    cells: the same function, with no weights.
+    cells: the same function, with no weights. With an output BN folded
+    (`OutputBatchNormFold`) its maps come scaled by the BN's `s`, and the
+    cells are divided by it (by nothing where `s` is 0).
 
     Args:
         pool: The side of a cell (32); H and W must divide by it.
@@ -260,10 +302,15 @@ class ContextPooling(keras.layers.Layer):
         if not isinstance(pool, int) or pool < 1:
             raise ValueError(f"pool must be a positive int. Received: pool={pool!r}")
         self.pool = pool
+        self.output_bn_fold = None
 
-    def call(self, inputs):
+    def call(self, inputs, training=None):
         """The mean of each `pool x pool` cell of each map (tests/test_planes.py)."""
-        return average_pool_planes(tf.cast(inputs, self.compute_dtype), self.pool)
+        cells = average_pool_planes(tf.cast(inputs, self.compute_dtype), self.pool)
+        if fold := _fold(self, training):
+            scale, _ = fold.affine(cells.dtype)
+            cells = cells * tf.math.divide_no_nan(tf.ones_like(scale), scale)
+        return cells
 
     def compute_output_shape(self, input_shape):
         n, h, w, c = input_shape
@@ -283,6 +330,9 @@ class ContextUpsampling(keras.layers.Layer):
     weights. The maps come out of the products as planes, and go back to
     (B, H, W, N) by the transpose that the map addition after them cancels
     (`MapAddition`), so under LiteRT the upsampled maps are never transposed.
+    With an output BN folded (`OutputBatchNormFold`) its affine map
+    `c * s + o` is applied to the cells before the upsampling, whose weights
+    sum to one: the upsampled `context * s + o`.
 
     Args:
         factor: The upsampling factor (the pool size, 32).
@@ -293,10 +343,15 @@ class ContextUpsampling(keras.layers.Layer):
         if not isinstance(factor, int) or factor < 1:
             raise ValueError(f"factor must be a positive int. Received: factor={factor!r}")
         self.factor = factor
+        self.output_bn_fold = None
 
-    def call(self, inputs):
+    def call(self, inputs, training=None):
         """Bilinear upsampling by `factor`, half-pixel centres, as Keras' UpSampling2D (tests/test_planes.py)."""
-        return upsample_bilinear(tf.cast(inputs, self.compute_dtype), self.factor)
+        cells = tf.cast(inputs, self.compute_dtype)
+        if fold := _fold(self, training):
+            scale, offset = fold.affine(cells.dtype)
+            cells = cells * scale + offset
+        return upsample_bilinear(cells, self.factor)
 
     def compute_output_shape(self, input_shape):
         n, h, w, c = input_shape
@@ -324,7 +379,9 @@ class BlockConvolution(keras.layers.Conv2D):
     pixels, and the kernel, assembled from this layer's own, is one constant
     after export. The weights are a stock Conv2D's; a `(1, 1)` block is the
     plain convolution. Which block runs fastest depends on the CPU, and the
-    export times them (`banet_tf.deploy.forms`).
+    export times them (`banet_tf.deploy.forms`). A D2S module's stage
+    convolution may hold its module's output BN (`OutputBatchNormFold`): the
+    kernel is then scaled by `s` of the map it makes.
 
     Args:
         block: `(rows, columns)` of a block, or an int for a square one.
@@ -335,6 +392,7 @@ class BlockConvolution(keras.layers.Conv2D):
     def __init__(self, filters, kernel_size, block=FUSION_BLOCK, **kwargs):
         super().__init__(filters, kernel_size, **kwargs)
         self.block = block_shape(block)
+        self.output_bn_fold = None
         k = self.kernel_size
         if k[0] != k[1] or k[0] % 2 == 0 or self.strides != (1, 1) or self.padding != "same" \
                 or self.dilation_rate != (1, 1) or self.groups != 1 or self.data_format != "channels_last":
@@ -342,9 +400,10 @@ class BlockConvolution(keras.layers.Conv2D):
                              f"one group and channels_last. Received: kernel_size={k}, strides={self.strides}, "
                              f"padding={self.padding!r}, dilation_rate={self.dilation_rate}, groups={self.groups}")
 
-    def call(self, inputs):
+    def call(self, inputs, training=None):
         """`activation(conv2d(x, kernel, SAME) + bias)`, on blocks (tests/test_blocks.py)."""
-        return block_convolution(self, inputs)
+        fold = _fold(self, training)
+        return block_convolution(self, inputs, fold.map_scale(self.compute_dtype) if fold else None)
 
     def get_config(self):
         return {**super().get_config(), "block": list(self.block)}
@@ -478,3 +537,16 @@ class MapwiseConvolution(MapwiseInputs, DirectionalAttention):
     Args:
         kernel_size: The side of each kernel (9 in the paper).
     """
+
+    def __init__(self, kernel_size=9, **kwargs):
+        super().__init__(kernel_size=kernel_size, **kwargs)
+        self.output_bn_fold = None
+
+    def call(self, inputs, training=None):
+        """The n one-map convolutions. With the D2S modules' output BN folded (`OutputBatchNormFold`) the maps
+        come scaled by its `s`, and bias i is `s_i * b_i + o_i`: the BN of the local context."""
+        biases = self.biases
+        if fold := _fold(self, training):
+            scale, offset = fold.affine(self.compute_dtype)
+            biases = [scale[i] * tf.cast(bias, self.compute_dtype) + offset[i] for i, bias in enumerate(biases)]
+        return self.convolve(inputs, self.kernels, biases)

@@ -88,6 +88,7 @@ def trained_like_statistics(model, seed: int = 0) -> None:
 
 def convert_variant(variant: str, args, workdir: str) -> dict:
     from banet_tf.deploy.export import convert, export_saved_model
+    from banet_tf.deploy.fold import fold_output_batchnorms
     from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.models.estimator import build_banet
     from banet_tf.summary import summarize
@@ -95,6 +96,7 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     model = build_banet(variant, args.backbone, args.input_size)
     trained_like_statistics(model)
     macs = summarize(model)["macs"]["total"]
+    fold_output_batchnorms(model)  # as the export does
     forms = choose_forms(model, args.threads)
     saved = export_saved_model(model, os.path.join(workdir, variant, "saved_model"))
     rng = np.random.default_rng(0)

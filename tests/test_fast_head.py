@@ -4,14 +4,17 @@ The reference and wiring tests check the function; these check the form, which
 the latency depends on and which a rewrite could lose without changing a value.
 """
 
+import re
+
 import numpy as np
 import pytest
 
 H, W, N = 64, 128, 5
 
 
-def _operators(variant):
-    """`[(op name, output name, output shape, [input shapes])]` of the variant's float32 .tflite."""
+def _operators(variant, fold=False):
+    """`[(op name, output name, output shape, [input shapes])]` of the variant's float32 .tflite; `fold`: with
+    the output BNs folded, as the export does (`banet_tf.deploy.fold`)."""
     import keras
     import tensorflow as tf
     from ai_edge_litert.interpreter import Interpreter, OpResolverType
@@ -26,6 +29,10 @@ def _operators(variant):
             n = layer.moving_mean.shape[0]
             layer.set_weights([rng.uniform(0.5, 1.5, n), rng.normal(0, 0.2, n), rng.normal(0, 0.2, n),
                                rng.uniform(0.5, 1.5, n)][:len(layer.get_weights())])
+    if fold:
+        from banet_tf.deploy.fold import fold_output_batchnorms
+
+        fold_output_batchnorms(model)
     content = tf.lite.TFLiteConverter.from_keras_model(model).convert()
     interpreter = Interpreter(model_content=content,
                               experimental_op_resolver_type=OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES)
@@ -43,7 +50,8 @@ def operators():
 
 @pytest.fixture(scope="module")
 def markov_operators():
-    return _operators("markov")
+    """BANet-Markov's, with its output BNs folded."""
+    return _operators("markov", fold=True)
 
 
 def _named(operators, scope):
@@ -71,6 +79,18 @@ def test_the_output_bns_run_on_the_planes(operators):
         ops = _named(operators, f"d2s_{role}_out_bn") + _named(operators, f"d2s_{role}_maps")
         assert ops and {op[0] for op in ops} <= {"MUL", "ADD", "RESHAPE"}, ops  # the BN, with the ReLU fused
         assert all(op[2] == (1, N, H * W) for op in ops if op[0] != "RESHAPE"), ops
+
+
+@pytest.mark.parametrize("role", ["forward", "backward"])
+def test_a_folded_output_bn_leaves_the_map_addition_alone_at_full_resolution(markov_operators, role):
+    """The BN's scale went into the stage convolutions and its offset onto the context's cells: between the
+    stacking and the attention, one ADD (the ReLU fused) is all that touches the five full-resolution maps."""
+    ops = [op for op in markov_operators if f"/d2s_{role}_" in op[1] and not re.search(r"_\d_(bn|relu|conv|d2s)", op[1])]
+    assert not [op for op in ops if "out_bn" in op[1] or op[0] == "RELU"], ops
+    full = [op[0] for op in ops if op[2] == (1, N, H * W) and op[0] not in ("RESHAPE", "CONCATENATION")]
+    assert full == ["ADD"], ops
+    cells = (1, H // 32, W // 32, N)
+    assert [op[0] for op in ops if op[2] == cells and op[0] in ("MUL", "ADD")] == ["MUL", "MUL", "ADD"], ops
 
 
 def test_no_transpose_of_the_maps_between_the_stacking_and_the_attention(operators):

@@ -145,3 +145,26 @@ def test_the_head_computes_the_papers_equations(variant, rng):
     for name, value in expected.items():
         np.testing.assert_allclose(got[name], value, atol=1e-5, rtol=1e-5, err_msg=f"{variant}: {name}")
     assert np.std(expected["depth_logits"]) > 1e-3  # a non-degenerate output
+
+
+@pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "vanilla"])
+def test_the_head_with_its_output_bns_folded_computes_the_papers_equations(variant, rng):
+    """The export's fold (`banet_tf.deploy.fold`), with a negative and a zero BN scale among the maps."""
+    from banet_tf.deploy.fold import fold_output_batchnorms
+
+    head = build_banet_head(variant, TINY_STAGE_SHAPES)
+    _randomise_batchnorms(head, rng)
+    for layer in head.layers:
+        for weight in layer.weights:
+            if weight.path.endswith("bias") or "/bias_" in weight.path:
+                weight.assign(rng.normal(0, 0.3, weight.shape).astype("float32"))
+        if layer.name.endswith("_out_bn"):
+            gamma, *rest = layer.get_weights()
+            layer.set_weights([np.array([1.2, -0.7, 0.0, 0.9, 1.1], "float32"), *rest])
+    report = fold_output_batchnorms(head)
+    assert report["folded"] == [layer.name for layer in head.layers if layer.name.endswith("_out_bn")] != []
+    stages = random_stages(rng)
+    got = {k: np.asarray(v) for k, v in head(stages, training=False).items()}
+    expected = reference_head(head, [s.astype(np.float64) for s in stages], variant)
+    for name, value in expected.items():
+        np.testing.assert_allclose(got[name], value, atol=1e-5, rtol=1e-5, err_msg=f"{variant}: {name}")

@@ -272,18 +272,21 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         ExportError: a format that cannot be exported for a device, or QAT failed.
     """
     from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
+    from banet_tf.deploy import fold
     from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
 
     training = training_description(data, train_split, model_path)
+    folded = fold.fold_output_batchnorms(model)
+    print(f"  output BNs, {fold.describe(folded)}")
     forms = choose_forms(model, args.threads)
     print(f"  head forms, {describe(forms)}")
     saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
     print("  saved_model/ written")
     calibration = calibration_images(train_index, data, args.calibration_samples) if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
-                         "forms": forms, "files": {}}
+                         "output_batchnorms": folded, "forms": forms, "files": {}}
     int8_report: dict = {}
     depth_scales: dict = {}
     reference: list = []  # training images, their float32 depth and ground-truth pixels: once for int8 and QAT

@@ -145,12 +145,16 @@ def conv_same_on_blocks(x, kernel, bias=None, block=ATTENTION_BLOCK):
     return from_blocks(blocks, (rows, columns))
 
 
-def block_convolution(layer, x):
+def block_convolution(layer, x, kernel_scale=None):
     """The call of a `BlockConvolution` (Keras 3 or its tf_keras twin): `activation(conv2d(x) + bias)` on
-    `layer.block`, in the layer's compute dtype."""
+    `layer.block`, in the layer's compute dtype; a `kernel_scale` (a scalar or one per output) multiplies
+    the kernel."""
     dtype = layer.compute_dtype
     bias = tf.cast(layer.bias, dtype) if layer.use_bias else None
-    y = conv_same_on_blocks(tf.cast(x, dtype), tf.cast(layer.kernel, dtype), bias, layer.block)
+    kernel = tf.cast(layer.kernel, dtype)
+    if kernel_scale is not None:
+        kernel = kernel * tf.cast(kernel_scale, dtype)
+    y = conv_same_on_blocks(tf.cast(x, dtype), kernel, bias, layer.block)
     return layer.activation(y) if layer.activation is not None else y
 
 

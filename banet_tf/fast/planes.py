@@ -61,15 +61,19 @@ def add_maps(stacks):
     return from_planes(functools.reduce(tf.add, [to_planes(x) for x in stacks]), h, w)
 
 
+def inference_affine(layer, dtype=tf.float32):
+    """`(scale, offset)` of BN `layer`'s inference affine map (Keras 3 or tf_keras), from its variables, in `dtype`."""
+    channels = layer.moving_mean.shape[-1]
+    gamma = tf.cast(layer.gamma, dtype) if layer.scale else tf.ones([channels], dtype)
+    beta = tf.cast(layer.beta, dtype) if layer.center else tf.zeros([channels], dtype)
+    return batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, dtype), tf.cast(layer.moving_variance, dtype),
+                            layer.epsilon)
+
+
 def _inference_affine(layer, inputs):
     """`(x, scale, offset)`: `inputs` in float32 at least (as Keras' BN computes) and `layer`'s inference affine map."""
     x = tf.cast(inputs, tf.float64 if inputs.dtype == tf.float64 else tf.float32)
-    channels = inputs.shape[-1]
-    gamma = tf.cast(layer.gamma, x.dtype) if layer.scale else tf.ones([channels], x.dtype)
-    beta = tf.cast(layer.beta, x.dtype) if layer.center else tf.zeros([channels], x.dtype)
-    scale, offset = batchnorm_affine(gamma, beta, tf.cast(layer.moving_mean, x.dtype),
-                                     tf.cast(layer.moving_variance, x.dtype), layer.epsilon)
-    return x, scale, offset
+    return (x, *inference_affine(layer, x.dtype))
 
 
 def batchnorm_on_planes(layer, inputs):

@@ -1,0 +1,92 @@
+"""The attention D2S modules' output BNs folded into the layers before them, for export.
+
+Each attention D2S module ends in `ReLU(BN(local + context))` (Fig. 2, one
+module per stage, run five at a time, `banet_tf.models.head.d2s_maps`).
+Under LiteRT the BN is a MUL and an ADD over the five full-resolution maps,
+for each role. With the BN's inference map `x * s + o` (one `s` and `o` per
+map),
+
+    s * (local + context) + o = (s * local) + (s * context + o),
+
+and both terms come from layers that can take their share for free:
+
+- `s * local`: map i is stage i's 1x1 convolution and depth-to-space, so its
+  kernel scaled by `s_i` (a constant after export);
+- `s * context + o`, the global context `upsample(ReLU(FC(pool(local))))`:
+  the pooling divides its cells by `s` (it now pools `s * local`), and
+  the cells take `* s + o` before the upsampling, whose weights sum to one;
+  on 5 x (H/32) x (W/32) cells, a few hundred values;
+- BANet-Local's context, one 9x9 convolution per map: linear, so only its
+  biases change, to `s * b + o`.
+
+The module is then `ReLU(local' + context')`: the map addition with the ReLU
+fused, and two full-resolution ops fewer per role. Every layer reads `s`
+and `o` from the BN's variables on each call (`OutputBatchNormFold`), so
+the folded model computes the same function as the unfolded one, in
+inference; training ignores the folds (tests/test_fold.py). The feature
+modules have no output BN.
+"""
+
+from __future__ import annotations
+
+from banet_tf.layers import (
+    BlockConvolution,
+    ContextPooling,
+    ContextUpsampling,
+    MapBatchNormalization,
+    MapwiseConvolution,
+    OutputBatchNormFold,
+)
+
+OUTPUT_BN_SUFFIX = "_out_bn"
+
+
+def _layer(model, name: str, kind):
+    """`model`'s layer `name` if it is a `kind`, else None."""
+    layers = {layer.name: layer for layer in model.layers}
+    layer = layers.get(name)
+    return layer if isinstance(layer, kind) else None
+
+
+def fold_output_batchnorms(model) -> dict:
+    """Folds each attention D2S module's output BN of `model` into the layers before it (see the module).
+
+    A module is left as it is, with the reason, where a layer the fold
+    needs is not of the project's kind (a model built from stock layers,
+    `banet_tf.models.head.stock_layers`).
+
+    Returns:
+        `{"folded": [BN names], "kept": {BN name: reason}}`.
+    """
+    report: dict = {"folded": [], "kept": {}}
+    for bn in [layer for layer in model.layers if isinstance(layer, MapBatchNormalization)]:
+        if not bn.name.endswith(OUTPUT_BN_SUFFIX) or bn.folded:
+            continue
+        module = bn.name[:-len(OUTPUT_BN_SUFFIX)]
+        maps = int(bn.moving_mean.shape[-1])
+        convolutions = [_layer(model, f"{module}_{i}_conv", BlockConvolution) for i in range(1, maps + 1)]
+        context = [_layer(model, f"{module}_context_pool", ContextPooling),
+                   _layer(model, f"{module}_context_upsample", ContextUpsampling)]
+        if None in context:
+            context = [_layer(model, f"{module}_context_conv", MapwiseConvolution)]
+        missing = [name for name, layer in zip([f"{module}_{i}_conv" for i in range(1, maps + 1)], convolutions,
+                                               strict=True) if layer is None]
+        if None in context:
+            missing.append(f"{module}_context_pool/_upsample or {module}_context_conv")
+        if missing:
+            report["kept"][bn.name] = f"not the project's layers: {', '.join(missing)}"
+            continue
+        for i, convolution in enumerate(convolutions):
+            convolution.output_bn_fold = OutputBatchNormFold(bn, map_index=i)
+        for layer in context:
+            layer.output_bn_fold = OutputBatchNormFold(bn)
+        bn.folded = True
+        report["folded"].append(bn.name)
+    return report
+
+
+def describe(report: dict) -> str:
+    """One line: the BNs folded and those kept."""
+    parts = [f"folded {', '.join(report['folded'])}" if report["folded"] else "none folded"]
+    parts += [f"kept {name} ({reason})" for name, reason in report["kept"].items()]
+    return "; ".join(parts)
