@@ -180,6 +180,29 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
                                                                                               "attention": None}
 
 
+def test_the_attention_forms_are_timed_on_the_planes_the_model_gives_them(rng):
+    """As in the model, where the converter cancels the transposes a form begins or ends with."""
+    import tensorflow as tf
+
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+    from banet_tf.layers import DirectionalAttention
+
+    model = build_banet("markov", "mobilenet_v2", (H, W))
+    attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+    shapes, compute = forms._attention_timing(attention)
+    assert shapes == [(N, H * W)] * 2
+    planes = [tf.constant(rng.normal(size=(1, *shape)).astype("float32")) for shape in shapes]
+    for form in forms.ATTENTION_FORMS.values():
+        got = compute(form)(*planes)
+        assert [tuple(p.shape) for p in got] == [(1, N, H * W)] * 2
+        if form["block"] == (4, 4) and not form["grouped"]:
+            dense = [np.asarray(p) for p in got]
+        if form["block"] == (2, 4) and form["grouped"]:
+            grouped = [np.asarray(p) for p in got]
+    np.testing.assert_allclose(grouped[0], dense[0], atol=1e-4)  # two forms, one function, on the same planes
+
+
 def test_the_context_is_pooled_and_upsampled_by_matrix_products_on_planes():
     operators = _operators("full")
     assert not {"RESIZE_BILINEAR", "AVERAGE_POOL_2D"} & {op[0] for op in operators}

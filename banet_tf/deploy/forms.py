@@ -106,15 +106,22 @@ def _convolution_timing(layers):
 
 
 def _attention_timing(layers):
-    """`(input shapes, compute(form))` of the attention layers' convolutions with constant weights of their shapes."""
-    from banet_tf.fast.blocks import directional_attention
+    """`(input shapes, compute(form))` of the attention layers' convolutions with constant weights of their shapes.
 
-    shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
+    On the maps' planes in and out, as in the model (`banet_tf.fast.planes`): there the stacking, the
+    context and the map addition give the attention planes, and the fusion's stacking takes planes, so the
+    converter cancels the transposes that each form begins or ends with, and keeps those it needs.
+    """
+    from banet_tf.fast.blocks import directional_attention
+    from banet_tf.fast.planes import from_planes, to_planes
+
+    maps = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [(_constants([tuple(k.shape) for k in layer.kernels]), _constants([(1,)] * len(layer.biases)))
                for layer in layers]
-    return shapes, lambda form: lambda *xs: [
-        directional_attention(x, kernels, biases, layer.ranges, block=form["block"], grouped=form["grouped"])
-        for x, layer, (kernels, biases) in zip(xs, layers, weights, strict=True)]
+    return [(n, h * w) for h, w, n in maps], lambda form: lambda *planes: [
+        to_planes(directional_attention(from_planes(x, h, w), kernels, biases, layer.ranges, block=form["block"],
+                                        grouped=form["grouped"]))
+        for x, (h, w, _), layer, (kernels, biases) in zip(planes, maps, layers, weights, strict=True)]
 
 
 def _choose(layers, forms, timing, threads, runs) -> dict | None:
