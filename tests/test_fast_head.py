@@ -85,7 +85,8 @@ def test_the_output_bns_run_on_the_planes(operators):
 def test_a_folded_output_bn_leaves_the_map_addition_alone_at_full_resolution(markov_operators, role):
     """The BN's scale went into the stage convolutions and its offset onto the context's cells: between the
     stacking and the attention, one ADD (the ReLU fused) is all that touches the five full-resolution maps."""
-    ops = [op for op in markov_operators if f"/d2s_{role}_" in op[1] and not re.search(r"_\d_(bn|relu|conv|d2s)", op[1])]
+    ops = [op for op in markov_operators
+           if f"/d2s_{role}_" in op[1] and not re.search(r"_\d_(bn|relu|conv|d2s)", op[1])]
     assert not [op for op in ops if "out_bn" in op[1] or op[0] == "RELU"], ops
     full = [op[0] for op in ops if op[2] == (1, N, H * W) and op[0] not in ("RESHAPE", "CONCATENATION")]
     assert full == ["ADD"], ops

@@ -271,8 +271,8 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
     Raises:
         ExportError: a format that cannot be exported for a device, or QAT failed.
     """
-    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
     from banet_tf.deploy import fold
+    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
     from banet_tf.deploy.forms import choose_forms, describe
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
