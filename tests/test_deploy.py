@@ -66,6 +66,8 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert not info["flex_ops"] and not info["dynamic_tensors"]
         assert info["input"]["shape"] == [1, 96, 320, 3] and info["output"]["dtype"] == "float32"
     assert report["files"]["int8"]["input"]["dtype"] == "uint8"
+    # The output BNs of the two attention roles were folded before the SavedModel (banet_tf.deploy.fold).
+    assert report["output_batchnorms"] == {"folded": ["d2s_forward_out_bn", "d2s_backward_out_bn"], "kept": {}}
     # Each file describes itself (banet_tf.runtime.metadata), read back without TensorFlow's help.
     from banet_tf.data.sample import KITTI_FX
     from banet_tf.runtime import metadata
