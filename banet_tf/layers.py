@@ -175,7 +175,8 @@ class OutputBatchNormFold:
     layer reads `s` and `o` from the BN's variables on each call
     (`affine`), so the folded model computes what the BN's current weights
     say. Not a layer: the layers holding it do not take the BN's weights as
-    theirs. Folds apply in inference only.
+    theirs. Folds apply where the BN computes its inference map: in
+    inference, and in training for a frozen BN.
 
     Args:
         batchnorm: The BN layer.
@@ -196,8 +197,10 @@ class OutputBatchNormFold:
 
 
 def _fold(layer, training):
-    """`layer.output_bn_fold` in inference; None in training or where none was given."""
-    return None if training else getattr(layer, "output_bn_fold", None)
+    """`layer.output_bn_fold` where its BN computes its inference map (a frozen BN does in training too);
+    None where the BN normalises with the batch's statistics, or where none was given."""
+    fold = getattr(layer, "output_bn_fold", None)
+    return None if fold is None or (training and fold.batchnorm.trainable) else fold
 
 
 @keras.saving.register_keras_serializable(package=PACKAGE)

@@ -35,8 +35,8 @@ def test_a_head_of_stock_layers_keeps_its_output_bns_and_says_why():
     assert "kept d2s_forward_out_bn (not the project's layers: d2s_forward_1_conv" in describe(report)
 
 
-def test_training_ignores_the_fold(rng):
-    """In training the BNs normalise with the batch's statistics, which no fold can know."""
+def test_training_folds_only_where_the_bn_computes_its_inference_map(rng):
+    """In training a BN normalises with the batch's statistics, which no fold can know."""
     head = build_banet_head("local", TINY_STAGE_SHAPES)
     for layer in head.layers:
         if layer.name.endswith("_out_bn"):
@@ -47,4 +47,14 @@ def test_training_ignores_the_fold(rng):
     fold_output_batchnorms(head)
     after = np.asarray(head(stages, training=True)["depth_logits"])
     np.testing.assert_allclose(after, before, atol=1e-5, rtol=1e-5)
-    assert np.abs(np.asarray(head(stages, training=False)["depth_logits"]) - before).max() > 1e-3
+    inference = np.asarray(head(stages, training=False)["depth_logits"])
+    assert np.abs(inference - before).max() > 1e-3
+    # A frozen BN computes its inference map in training too, and so do the layers it is folded into:
+    # with every BN frozen, training computes what inference does.
+    import keras
+
+    for layer in head.layers:
+        if isinstance(layer, keras.layers.BatchNormalization):
+            layer.trainable = False
+    np.testing.assert_allclose(np.asarray(head(stages, training=True)["depth_logits"]), inference, atol=1e-5,
+                               rtol=1e-5)
