@@ -22,9 +22,10 @@ and both terms come from layers that can take their share for free:
 The module is then `ReLU(local' + context')`: the map addition with the ReLU
 fused, and two full-resolution ops fewer per role. Every layer reads `s`
 and `o` from the BN's variables on each call (`OutputBatchNormFold`), so
-the folded model computes the same function as the unfolded one, in
-inference; training ignores the folds (tests/test_fold.py). The feature
-modules have no output BN.
+the folded model computes the same function as the unfolded one wherever
+the BN computes its inference map (inference, and training with the BN
+frozen); where it normalises with the batch's statistics the folds step
+aside (tests/test_fold.py). The feature modules have no output BN.
 """
 
 from __future__ import annotations
