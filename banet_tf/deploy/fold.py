@@ -42,13 +42,6 @@ from banet_tf.layers import (
 OUTPUT_BN_SUFFIX = "_out_bn"
 
 
-def _layer(model, name: str, kind):
-    """`model`'s layer `name` if it is a `kind`, else None."""
-    layers = {layer.name: layer for layer in model.layers}
-    layer = layers.get(name)
-    return layer if isinstance(layer, kind) else None
-
-
 def fold_output_batchnorms(model) -> dict:
     """Folds each attention D2S module's output BN of `model` into the layers before it (see the module).
 
@@ -59,28 +52,25 @@ def fold_output_batchnorms(model) -> dict:
     Returns:
         `{"folded": [BN names], "kept": {BN name: reason}}`.
     """
+    layers = {layer.name: layer for layer in model.layers}
     report: dict = {"folded": [], "kept": {}}
     for bn in [layer for layer in model.layers if isinstance(layer, MapBatchNormalization)]:
         if not bn.name.endswith(OUTPUT_BN_SUFFIX) or bn.folded:
             continue
         module = bn.name[:-len(OUTPUT_BN_SUFFIX)]
-        maps = int(bn.moving_mean.shape[-1])
-        convolutions = [_layer(model, f"{module}_{i}_conv", BlockConvolution) for i in range(1, maps + 1)]
-        context = [_layer(model, f"{module}_context_pool", ContextPooling),
-                   _layer(model, f"{module}_context_upsample", ContextUpsampling)]
-        if None in context:
-            context = [_layer(model, f"{module}_context_conv", MapwiseConvolution)]
-        missing = [name for name, layer in zip([f"{module}_{i}_conv" for i in range(1, maps + 1)], convolutions,
-                                               strict=True) if layer is None]
-        if None in context:
-            missing.append(f"{module}_context_pool/_upsample or {module}_context_conv")
+        convolutions = [f"{module}_{i}_conv" for i in range(1, int(bn.moving_mean.shape[-1]) + 1)]
+        needed = {name: BlockConvolution for name in convolutions}
+        if f"{module}_context_conv" in layers:  # BANet-Local's context
+            needed[f"{module}_context_conv"] = MapwiseConvolution
+        else:
+            needed.update({f"{module}_context_pool": ContextPooling, f"{module}_context_upsample": ContextUpsampling})
+        missing = [name for name, kind in needed.items() if not isinstance(layers.get(name), kind)]
         if missing:
             report["kept"][bn.name] = f"not the project's layers: {', '.join(missing)}"
             continue
-        for i, convolution in enumerate(convolutions):
-            convolution.output_bn_fold = OutputBatchNormFold(bn, map_index=i)
-        for layer in context:
-            layer.output_bn_fold = OutputBatchNormFold(bn)
+        for name in needed:
+            index = convolutions.index(name) if name in convolutions else None
+            layers[name].output_bn_fold = OutputBatchNormFold(bn, map_index=index)
         bn.folded = True
         report["folded"].append(bn.name)
     return report
