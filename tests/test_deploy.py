@@ -616,30 +616,37 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     images = calibration_images(index_dataset(data, "train", progress=False), data, 16)
     # One outlier layer: stage 5's feature module with 100 times its weights. Its map then spans 100 times
     # the range of the four others, which share its int8 scale in the stack, and its own int8 steps are
-    # 100 times coarser (2.6-4.7 % median relative difference all-int8, against 1 % unchanged). The
+    # 100 times coarser (2.6-4.7 % median relative difference all-int8, against 0.1 % unchanged). The
     # target is set below that, so that the selection runs whatever this briefly trained model gives.
-    # The logits sum_i A_i f_i then follow A_5 f_5's sign. Where it is positive, the sigmoid saturates at
-    # the far end and hides every error (0.0 % all-int8 was seen); towards the camera a logit error is a
-    # relative depth error. So the factor's sign makes A_5 f_5 negative on most pixels.
+    # The logits sum_i A_i f_i then follow A_5 f_5's sign. Where they are large and positive, the sigmoid
+    # saturates at the far end and hides every error (0.0 % all-int8 was seen, and 0.4 % once when the
+    # sign followed the mean of A_5 f_5); towards the camera a logit error is a relative depth error. So
+    # the factor's sign is the one that leaves the fewer pixels near the far end.
     conv = model.get_layer("d2s_feature_5_conv")
-    heads = keras.Model(model.inputs, [model.get_layer("attention").output, model.get_layer("features").output])
-    attention, features = heads.predict(np.concatenate(list(images())[:4]), verbose=0)
-    sign = -1.0 if np.mean(attention[..., 4] * features[..., 4]) > 0 else 1.0
-    conv.kernel.assign(conv.kernel.numpy() * 100.0 * sign)
+    logits = keras.Model(model.inputs, model.get_layer("depth_logits").output)
+    kernel, batch = conv.kernel.numpy(), np.concatenate(list(images())[:4])
+
+    def far_end(sign):  # the share of the pixels whose sigmoid is within 2 % of 1
+        conv.kernel.assign(kernel * 100.0 * sign)
+        return float(np.mean(logits.predict(batch, verbose=0) > 4.0))
+
+    shares = {sign: far_end(sign) for sign in (1.0, -1.0)}
+    sign = min(shares, key=shares.get)
+    conv.kernel.assign(kernel * 100.0 * sign)
     saved = export_saved_model(model, str(tmp_path / "saved_model"))
     float_content = convert(saved, "float32")
-    off, on = {}, {}
-    target = 0.005
-    convert(saved, "int8", images, float_content=float_content, select=False, report=off, target=target)
+    on, target = {}, 0.005
     content = convert(saved, "int8", images, float_content=float_content, report=on, target=target)
-    # Without the selection nothing stays float; with it, the outlier's own convolution stays float, and that
-    # step alone brings the int8 depth closer to float32 by more than the selection's minimum gain. How much
-    # closer the whole selection comes depends on the briefly trained model (0.75 to 0.6 of the all-int8
-    # difference was seen), so the test holds it to what every kept group guarantees: MIN_GAIN each.
+    # The selection's first step is the model without it: everything int8 but the float tail. With the
+    # selection, the outlier's own convolution stays float, and that step alone brings the int8 depth
+    # closer to float32 by more than the selection's minimum gain. How much closer the whole selection
+    # comes depends on the briefly trained model (0.75 to 0.6 of the all-int8 difference was seen), so
+    # the test holds it to what every kept group guarantees: MIN_GAIN each.
     from banet_tf.deploy.int8 import MIN_GAIN, selected
 
-    (alone,) = off["selection"]
-    assert alone["median_relative_difference"] > target and not alone["float_groups"]
+    alone = on["selection"][0]
+    assert alone["tried"] is None and not alone["float_groups"], alone
+    assert alone["median_relative_difference"] > target, (alone["median_relative_difference"], sign, shares)
     final = selected(on["selection"])
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
     assert "feature 1x1 conv, stage 5" in final["float_groups"], steps

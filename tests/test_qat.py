@@ -60,20 +60,19 @@ input_range = sorted(float(v.numpy().max()) for v in range_variables["__input__"
 narrow = qat.quantize_model(tk_model, stacks)
 qat.initialise_ranges(tk_model, narrow, [0.5 * x for x in images])
 low, high = (float(v.numpy().min()) for v in qat.tuning._activation_range_variables(narrow)["preprocessing"])
-# The fine-tune keeps the aligned range, where its moving average would narrow it to the batches' range.
 pins = qat.align_input_grid(tk_model, narrow)["range_variables"]
 batches = tf.data.Dataset.from_tensors({"image": images[0][0] * 0.5, "depth": tf.ones((64, 96, 1)),
                                         "mask": tf.ones((64, 96, 1))}).batch(1).repeat()
-qat.fine_tune(narrow, batches, None, 2, 1e-6, log_every=2, teacher=tk_model, fixed_ranges=pins)
-kept_range = sorted(float(v.numpy().max()) for v, _ in pins)
-# With every range pinned (`--ranges calibrated`) none moves; with the input's alone the others follow
-# the batches' moving average.
 def range_change(fixed):
     before = [(v, v.numpy()) for v, _ in qat.range_pins(narrow)]
     qat.fine_tune(narrow, batches, None, 2, 1e-6, log_every=2, teacher=tk_model, fixed_ranges=fixed)
     return max(float(np.max(np.abs(v.numpy() - value))) for v, value in before)
-calibrated_range_change = range_change(qat.range_pins(narrow))
+# With the input's range alone pinned, the fine-tune keeps the aligned range, where its moving average
+# would narrow it to the batches' range, and the other ranges follow the batches' moving average; with
+# every range pinned (`--ranges calibrated`), none moves.
 moving_range_change = range_change(pins)
+kept_range = sorted(float(v.numpy().max()) for v, _ in pins)
+calibrated_range_change = range_change(qat.range_pins(narrow))
 # The shift taken back by the first convolution's BN: the float model computes the same function
 # (away from the zero padding of the last row and column).
 shifted = legacy.to_tf_keras(model, affine=True)

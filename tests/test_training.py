@@ -212,6 +212,8 @@ def test_resume_restores_state_and_data_order(kitti_root, tmp_path, monkeypatch)
                        learning_rate=1e-3, val_split="val", max_val_samples=2, checkpoint_every_steps=1)
     reference = Trainer(data, model, base, log=lambda *a: None)
     reference.run()
+    # Both epochs' validations ran one graph, traced once (a step made per epoch traces the model again).
+    assert reference.eval_step.experimental_get_tracing_count() == 1
 
     class StopAfter(list):
         def append(self, value):

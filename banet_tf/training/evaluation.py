@@ -91,7 +91,7 @@ def make_eval_step(model, with_baseline: bool = True):
     return step
 
 
-def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> dict:
+def evaluate(model, dataset, baseline_m: float | None = None, progress=None, step=None) -> dict:
     """The nine metrics of `model` (and of a constant prediction) on an eval dataset.
 
     Args:
@@ -100,18 +100,21 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None) -> 
         baseline_m: Depth of the constant baseline (the training median);
             None to skip it.
         progress: Optional `keras.utils.Progbar`-like object with `update(n)`.
+        step: `make_eval_step(model, with_baseline=baseline_m is not None)`,
+            to reuse across calls (its graph is traced once, on its first
+            call); None makes one for this call.
 
     Returns:
         `{"metrics", "baseline" (or None), "images", "ms_per_image"}`.
     """
-    step = make_eval_step(model, with_baseline=baseline_m is not None)
+    step = step or make_eval_step(model, with_baseline=baseline_m is not None)
     ours, constant = MetricAccumulator(), MetricAccumulator()
     seconds, timed_images = 0.0, 0
     for i, batch in enumerate(dataset):
         start = time.perf_counter()
         metrics, baseline, has_pixels = step(batch, tf.constant(baseline_m or 1.0, tf.float32))
         metrics = {k: v.numpy() for k, v in metrics.items()}
-        if i:  # the first call traces
+        if i:  # the first call may trace
             seconds += time.perf_counter() - start
             timed_images += int(has_pixels.shape[0])
         ours.update(metrics, has_pixels.numpy())

@@ -44,7 +44,7 @@ from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import format_metrics_table
 from banet_tf.training.distribute import is_chief, make_strategy, task
-from banet_tf.training.evaluation import evaluate, median_depth
+from banet_tf.training.evaluation import evaluate, make_eval_step, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
 from banet_tf.training.state import TrainingState, variables_by_name
 
@@ -219,6 +219,7 @@ class Trainer:
             raise ConfigError(
                 f"{train_index.describe()}: fewer samples than batch_size={self.train_config.batch_size}")
         val_ds = build_dataset(val_index, self.data, "eval", self.train_config.eval_batch_size)
+        self.eval_step = make_eval_step(model, with_baseline=False)  # traced once, for every epoch's validation
         train_step = self._train_step(model, optimizer, get_loss(self.train_config.loss,
                                                                  self.train_config.variance_focus))
         writer = tf.summary.create_file_writer(os.path.join(self.run_dir, "tensorboard")) if self.chief else None
@@ -236,7 +237,8 @@ class Trainer:
                     epoch_start = time.perf_counter()
                     images += self._train_epoch(train_index, steps, train_step, state, manager, log_file, writer)
                     train_seconds += time.perf_counter() - epoch_start
-                    result = evaluate(model, val_ds)  # the baseline is the same every epoch: scored once, at the end
+                    # The baseline is the same every epoch: scored once, at the end.
+                    result = evaluate(model, val_ds, step=self.eval_step)
                     self._end_epoch(state.value("epoch"), result, state, optimizer, model, writer)
                     state.epoch.assign_add(1)
                     state.step_in_epoch.assign(0)
