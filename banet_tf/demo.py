@@ -101,7 +101,7 @@ def run(args) -> dict:
     input_size = model.input_size
     network_input, placement = imaging.fit_to_input(rgb, input_size)
 
-    predict = tf.function(lambda x: model(x, training=False), reduce_retracing=True)
+    predict = tf.function(lambda x: model(x, training=False), reduce_retracing=True, autograph=False)
     batch = tf.constant(network_input[None])
     predict(batch)  # warm-up: tracing and graph optimisation
     latencies = []

@@ -281,6 +281,16 @@ def check_sizes(index: DatasetIndex, config: DataConfig) -> None:
                 "or a crop_size.")
 
 
+def _map(ds: tf.data.Dataset, fn, **kwargs) -> tf.data.Dataset:
+    """`ds.map(fn)`, without autograph.
+
+    The pipeline's functions branch in Python on the config alone, and on
+    tensors only through `tf.cond` and `tf.switch_case`: autograph has nothing
+    to convert in them, and took seconds per new pipeline to find that out.
+    """
+    return ds.map(tf.autograph.experimental.do_not_convert(fn), **kwargs)
+
+
 def _parsed(ds: tf.data.Dataset, config: DataConfig, mode: str, has_depth: bool, epoch: int) -> tf.data.Dataset:
     """Decoded samples to network inputs: augmented in training, images only for calibration."""
     if mode == "calibration" and not has_depth:
@@ -288,17 +298,18 @@ def _parsed(ds: tf.data.Dataset, config: DataConfig, mode: str, has_depth: bool,
             dummy = tf.zeros_like(sample["image"][..., :1], tf.float32)
             parsed = parse({**sample, "depth": dummy, "valid": dummy > 0}, config, training=False)
             return {"name": parsed["name"], "image": parsed["image"]}
-        ds = ds.map(parse_image, num_parallel_calls=tf.data.AUTOTUNE)
+        ds = _map(ds, parse_image, num_parallel_calls=tf.data.AUTOTUNE)
     elif mode == "train":
         # Each element gets its own augmentation seed from a running counter,
         # so a run is reproducible whatever the parallelism.
-        seeds = tf.data.Dataset.counter(start=epoch << 32).map(lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
-        ds = tf.data.Dataset.zip(ds, seeds).map(
-            lambda s, seed: parse(s, config, training=True, seed=seed), num_parallel_calls=tf.data.AUTOTUNE)
+        seeds = _map(tf.data.Dataset.counter(start=epoch << 32),
+                     lambda i: tf.stack([tf.cast(config.seed, tf.int64), i]))
+        ds = _map(tf.data.Dataset.zip(ds, seeds), lambda s, seed: parse(s, config, training=True, seed=seed),
+                  num_parallel_calls=tf.data.AUTOTUNE)
     else:
-        ds = ds.map(lambda s: parse(s, config, training=False), num_parallel_calls=tf.data.AUTOTUNE)
+        ds = _map(ds, lambda s: parse(s, config, training=False), num_parallel_calls=tf.data.AUTOTUNE)
         if mode == "calibration":
-            ds = ds.map(lambda s: {"name": s["name"], "image": s["image"]})
+            ds = _map(ds, lambda s: {"name": s["name"], "image": s["image"]})
     return ds
 
 
@@ -390,7 +401,7 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
         return decode(record)
 
     if config.cache:
-        ds = records.map(decode_record, num_parallel_calls=tf.data.AUTOTUNE).cache()
+        ds = _map(records, decode_record, num_parallel_calls=tf.data.AUTOTUNE).cache()
     else:
         ds = records
     if training:
@@ -398,7 +409,7 @@ def build_dataset(index: DatasetIndex, config: DataConfig, mode: str = "train", 
                         reshuffle_each_iteration=True)
     ds = ds.repeat(repeat) if repeat != 1 else ds
     if not config.cache:
-        ds = ds.map(decode_record, num_parallel_calls=tf.data.AUTOTUNE)
+        ds = _map(ds, decode_record, num_parallel_calls=tf.data.AUTOTUNE)
     ds = _parsed(ds, config, mode, has_depth, epoch)
     if drop_remainder is None:
         drop_remainder = training

@@ -56,7 +56,7 @@ def _int8_interpreter(input_shapes, compute, threads: int):
 
     rng = np.random.default_rng(0)
     module = tf.Module()
-    module.compute = tf.function(compute)
+    module.compute = tf.function(compute, autograph=False)
     function = module.compute.get_concrete_function(*(tf.TensorSpec((1, *s), tf.float32) for s in input_shapes))
     converter = tf.lite.TFLiteConverter.from_concrete_functions([function], module)
     converter.optimizations = [tf.lite.Optimize.DEFAULT]

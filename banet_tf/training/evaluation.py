@@ -57,7 +57,7 @@ def evaluate_predictions(predict, dataset, progress=None) -> dict:
     Returns:
         `{"metrics", "images", "ms_per_image"}` (the time of `predict` alone).
     """
-    score = tf.function(score_predictions, reduce_retracing=True)
+    score = tf.function(score_predictions, reduce_retracing=True, autograph=False)
     ours, seconds = MetricAccumulator(), 0.0
     for i, batch in enumerate(dataset):
         start = time.perf_counter()
@@ -78,7 +78,7 @@ def make_eval_step(model, with_baseline: bool = True):
     `baseline_m`); without, the step returns None in their place.
     """
 
-    @tf.function(reduce_retracing=True)
+    @tf.function(reduce_retracing=True, autograph=False)
     def step(batch, baseline_m):
         pred = tf.cast(model(batch["image"], training=False), tf.float32)
         metrics, has_pixels = score_predictions(pred, batch)

@@ -183,7 +183,7 @@ class Trainer:
             optimizer.apply(grads, model.trainable_variables)
             return loss
 
-        @tf.function
+        @tf.function(autograph=False)  # as Keras' own steps: the model and the loss need no conversion
         def train_step(batch):
             per_replica = strategy.run(step_fn, args=(batch,))
             return strategy.reduce(tf.distribute.ReduceOp.MEAN, per_replica, axis=None)

@@ -13,7 +13,7 @@ def convert_qat(qat_model, input_size) -> bytes:
     from banet_tf.deploy.int8 import dynamic_range_convolutions
 
     h, w = input_size
-    function = tf.function(lambda images: qat_model(images, training=False))
+    function = tf.function(lambda images: qat_model(images, training=False), autograph=False)
     concrete = function.get_concrete_function(tf.TensorSpec((1, h, w, 3), tf.float32, name="images"))
     # The converter saves what it is given as a SavedModel first. Given the Keras model, that traces every
     # layer's call again (about 80 % of the conversion's time); a module holding its variables alone

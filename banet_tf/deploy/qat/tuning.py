@@ -68,7 +68,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
     names = [name for name in variables if name != "__input__"]
     probe = tf_keras.Model(tk_model.input, [tk_model.get_layer(name).output for name in names])
 
-    @tf.function
+    @tf.function(autograph=False)
     def ranges(x):
         outputs = probe(x, training=False)
         outputs = outputs if isinstance(outputs, (list, tuple)) else [outputs]
@@ -224,7 +224,7 @@ def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log
     """
     optimizer = tf_keras.optimizers.Adam(learning_rate)
 
-    @tf.function
+    @tf.function(autograph=False)
     def step(images, depth, mask):
         target = None if teacher is None else tf.stop_gradient(teacher(images, training=False))
         with tf.GradientTape() as tape:
