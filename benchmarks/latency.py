@@ -9,9 +9,10 @@ export the SavedModel, convert float32 and int8 with the project's
 export code (builtin ops only; int8 calibrated on a few random frames), then
 time `invoke` under LiteRT with `--threads` threads: warm-up, then
 `--runs` (at least 50) rounds of one invocation of every model in turn.
-Prints a table with MACs, median latencies, the int8/float32 ratio and the
-int8 time and MAC throughput relative to vanilla int8 (each ratio the
-median of the ratios within a round, which hold on a shared host where the
+Prints a table with MACs, median latencies, the int8/float32 ratio, the
+int8 time and MAC throughput relative to vanilla int8 and the float32 MAC
+throughput relative to vanilla float32 (each ratio the median of the ratios
+within a round, which hold on a shared host where the
 medians move), the goals each variant meets, and writes it all as JSON
 with the CPU it ran on.
 A benchmark, not a test: nothing is asserted.
@@ -146,26 +147,33 @@ def time_models(rows: list[dict], args) -> None:
         int8 = by_model[row["variant"], "int8"]
         row["int8_over_float32"] = round(float(np.median(int8 / by_model[row["variant"], "float32"])), 3)
         row["int8_time_vs_vanilla"] = round(float(np.median(int8 / by_model["vanilla", "int8"])), 3)
+        row["float32_time_vs_vanilla"] = round(float(np.median(
+            by_model[row["variant"], "float32"] / by_model["vanilla", "float32"])), 3)
 
 
 def table(rows: list[dict]) -> str:
-    """The markdown table; fills in each row's MACs and int8 MAC throughput against vanilla's."""
+    """The markdown table; fills in each row's MACs and MAC throughputs against vanilla's."""
     vanilla = next(r for r in rows if r["variant"] == "vanilla")
     lines = ["| variant | G MACs | float32 ms | int8 ms | int8 / float32 | int8 time vs vanilla | "
-             "int8 MAC throughput vs vanilla | floor (MACs vs vanilla) |", "|---|---|---|---|---|---|---|---|"]
+             "int8 MAC throughput vs vanilla | float32 MAC throughput vs vanilla | floor (MACs vs vanilla) |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         macs = r["macs"] / vanilla["macs"]
         r["macs_vs_vanilla"] = round(macs, 3)
         r["int8_throughput_vs_vanilla"] = round(macs / r["int8_time_vs_vanilla"], 3)
+        r["float32_throughput_vs_vanilla"] = round(macs / r["float32_time_vs_vanilla"], 3)
         lines.append(f"| {r['variant']} | {r['macs'] / 1e9:.2f} | {r['float32']['median_ms']:.1f} | "
                      f"{r['int8']['median_ms']:.1f} | {r['int8_over_float32']:.2f} | "
-                     f"{r['int8_time_vs_vanilla']:.2f}x | {r['int8_throughput_vs_vanilla']:.0%} | {macs:.2f}x |")
+                     f"{r['int8_time_vs_vanilla']:.2f}x | {r['int8_throughput_vs_vanilla']:.0%} | "
+                     f"{r['float32_throughput_vs_vanilla']:.0%} | {macs:.2f}x |")
     return "\n".join(lines)
 
 
 # The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput, at <= 0.5x
 # its own float32 latency and at no more than vanilla's int8/float32 ratio (the head must not dilute
-# what int8 buys); with a DenseNet backbone, full int8 at <= 1.25x vanilla's time.
+# what int8 buys); with a DenseNet backbone, full int8 at <= 1.25x vanilla's time. On a CPU without
+# int8 dot products, float32's MAC throughput against vanilla float32's, >= 80 % too, stands in for
+# int8's on one that has them (float32 GEMMs are fast on both kinds).
 THROUGHPUT_GOAL = 0.8
 INT8_OVER_FLOAT_GOAL = 0.5
 DENSENET_FULL_GOAL = 1.25
@@ -177,6 +185,8 @@ def goals(rows: list[dict], backbone: str) -> dict:
     met = {
         f"int8_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
             {r["variant"]: r["int8_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
+        f"float32_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
+            {r["variant"]: r["float32_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
         f"int8_over_float32 <= {INT8_OVER_FLOAT_GOAL}":
             {r["variant"]: r["int8_over_float32"] <= INT8_OVER_FLOAT_GOAL for r in rows},
         f"int8_over_float32 <= vanilla's ({vanilla['int8_over_float32']:.2f})":

@@ -645,7 +645,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     from banet_tf.deploy.int8 import MIN_GAIN, selected
 
     alone = on["selection"][0]
-    assert alone["tried"] is None and not alone["float_groups"], alone
+    assert alone["tried"] is None and not alone["float_groups"], {k: v for k, v in alone.items() if k != "content"}
     assert alone["median_relative_difference"] > target, (alone["median_relative_difference"], sign, shares)
     final = selected(on["selection"])
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]

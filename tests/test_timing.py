@@ -47,13 +47,16 @@ def test_the_latency_benchmark_reads_its_goals_from_the_ratios_within_each_round
         return {"variant": variant, "macs": macs, "float32": {"median_ms": 40.0}, "int8": {"median_ms": 10.0}}
 
     rows = [row("vanilla", 10), row("full", 22)]
-    rows[0].update(int8_over_float32=0.5, int8_time_vs_vanilla=1.0)
-    rows[1].update(int8_over_float32=0.45, int8_time_vs_vanilla=2.5)
+    # Its float32 took 3x vanilla float32's time in each round: 73 % of vanilla's float32 MAC throughput.
+    rows[0].update(int8_over_float32=0.5, int8_time_vs_vanilla=1.0, float32_time_vs_vanilla=1.0)
+    rows[1].update(int8_over_float32=0.45, int8_time_vs_vanilla=2.5, float32_time_vs_vanilla=3.0)
     markdown = latency.table(rows)
     assert rows[1]["int8_throughput_vs_vanilla"] == pytest.approx(2.2 / 2.5)
-    assert "| full | 0.00 | 40.0 | 10.0 | 0.45 | 2.50x | 88% | 2.20x |" in markdown
+    assert rows[1]["float32_throughput_vs_vanilla"] == pytest.approx(2.2 / 3.0, abs=1e-3)
+    assert "| full | 0.00 | 40.0 | 10.0 | 0.45 | 2.50x | 88% | 73% | 2.20x |" in markdown
     met = latency.goals(rows, "mobilenet_v2")
     assert met["int8_throughput_vs_vanilla >= 0.8"] == {"vanilla": True, "full": True}
+    assert met["float32_throughput_vs_vanilla >= 0.8"] == {"vanilla": True, "full": False}
     assert met["int8_over_float32 <= vanilla's (0.50)"] == {"vanilla": True, "full": True}
     rows[1]["int8_time_vs_vanilla"] = 2.9  # 76 %
     latency.table(rows)

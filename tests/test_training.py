@@ -358,6 +358,21 @@ def test_evaluate_writes_the_table_row(reference_run):
 
 
 @pytest.mark.slow
+def test_evaluate_refuses_a_step_made_for_the_other_baseline_setting():
+    # A step made without the baseline returns None in its place; with a baseline depth asked for, evaluate
+    # would report no baseline. A step made with it would score one nobody asked for. Both are refused.
+    from banet_tf.training.evaluation import evaluate, make_eval_step
+
+    with pytest.raises(ValueError, match=r"with_baseline=False cannot score baseline_m=5.0"):
+        evaluate(None, [], baseline_m=5.0, step=make_eval_step(None, with_baseline=False))
+    with pytest.raises(ValueError, match=r"with_baseline=True cannot score baseline_m=None"):
+        evaluate(None, [], step=make_eval_step(None, with_baseline=True))
+    with pytest.raises(ValueError, match=r"with_baseline=None"):
+        evaluate(None, [], step=lambda batch, baseline_m: None)
+    with pytest.raises(ValueError, match="no image with valid ground truth"):  # accepted: the empty data fails
+        evaluate(None, [], step=make_eval_step(None, with_baseline=False))
+
+
 def test_evaluate_a_model_file_on_its_own_range(reference_run, kitti_root, tmp_path, capsys):
     from banet_tf.training import evaluate
 

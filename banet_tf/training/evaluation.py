@@ -88,6 +88,7 @@ def make_eval_step(model, with_baseline: bool = True):
         baseline, _ = depth_metrics_tf(constant, batch["depth_full"], batch["mask_full"])
         return metrics, baseline, has_pixels
 
+    step.with_baseline = with_baseline
     return step
 
 
@@ -107,7 +108,12 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None, ste
     Returns:
         `{"metrics", "baseline" (or None), "images", "ms_per_image"}`.
     """
-    step = step or make_eval_step(model, with_baseline=baseline_m is not None)
+    if step is None:
+        step = make_eval_step(model, with_baseline=baseline_m is not None)
+    elif getattr(step, "with_baseline", None) != (baseline_m is not None):
+        raise ValueError(f"evaluate: a step made with with_baseline={getattr(step, 'with_baseline', None)} "
+                         f"cannot score baseline_m={baseline_m}; make it with "
+                         f"with_baseline={baseline_m is not None}")
     ours, constant = MetricAccumulator(), MetricAccumulator()
     seconds, timed_images = 0.0, 0
     for i, batch in enumerate(dataset):
