@@ -169,29 +169,33 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-# The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput, at <= 0.5x
-# its own float32 latency and at no more than vanilla's int8/float32 ratio (the head must not dilute
-# what int8 buys); with a DenseNet backbone, full int8 at <= 1.25x vanilla's time. On a CPU without
-# int8 dot products, float32's MAC throughput against vanilla float32's, >= 80 % too, stands in for
-# int8's on one that has them (float32 GEMMs are fast on both kinds).
+# The speed goals: every variant's int8 model at >= 80 % of vanilla int8's MAC throughput and at no
+# more than vanilla's int8/float32 ratio (the head must not dilute what int8 buys); with a DenseNet
+# backbone, full int8 at <= 1.25x vanilla's time. Where int8 has dot products, int8 at <= 0.5x its own
+# float32 latency too. Where it has none (int8 GEMMs no faster than float32), float32's MAC throughput
+# against vanilla float32's, >= 80 % too, stands in for int8's on a CPU that has them (float32 GEMMs
+# are fast on both kinds).
 THROUGHPUT_GOAL = 0.8
 INT8_OVER_FLOAT_GOAL = 0.5
 DENSENET_FULL_GOAL = 1.25
 
 
-def goals(rows: list[dict], backbone: str) -> dict:
-    """Which variants meet each speed goal (after `table`, which fills in the ratios)."""
+def goals(rows: list[dict], backbone: str, int8_dot_product: str | None) -> dict:
+    """Which variants meet each speed goal of this CPU's kind (after `table`, which fills in the ratios).
+
+    `int8_dot_product` is `cpu_description`'s: None on a CPU whose int8 GEMMs are no faster than float32.
+    """
     vanilla = next(r for r in rows if r["variant"] == "vanilla")
-    met = {
-        f"int8_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
-            {r["variant"]: r["int8_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
-        f"float32_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
-            {r["variant"]: r["float32_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows},
-        f"int8_over_float32 <= {INT8_OVER_FLOAT_GOAL}":
-            {r["variant"]: r["int8_over_float32"] <= INT8_OVER_FLOAT_GOAL for r in rows},
-        f"int8_over_float32 <= vanilla's ({vanilla['int8_over_float32']:.2f})":
-            {r["variant"]: r["int8_over_float32"] <= vanilla["int8_over_float32"] for r in rows},
-    }
+    met = {f"int8_throughput_vs_vanilla >= {THROUGHPUT_GOAL}":
+           {r["variant"]: r["int8_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows}}
+    if int8_dot_product:
+        met[f"int8_over_float32 <= {INT8_OVER_FLOAT_GOAL}"] = {
+            r["variant"]: r["int8_over_float32"] <= INT8_OVER_FLOAT_GOAL for r in rows}
+    else:
+        met[f"float32_throughput_vs_vanilla >= {THROUGHPUT_GOAL} (no int8 dot products: the stand-in)"] = {
+            r["variant"]: r["float32_throughput_vs_vanilla"] >= THROUGHPUT_GOAL for r in rows}
+    met[f"int8_over_float32 <= vanilla's ({vanilla['int8_over_float32']:.2f})"] = {
+        r["variant"]: r["int8_over_float32"] <= vanilla["int8_over_float32"] for r in rows}
     if backbone.startswith("densenet"):
         met[f"int8_time_vs_vanilla <= {DENSENET_FULL_GOAL} (full)"] = {
             r["variant"]: r["int8_time_vs_vanilla"] <= DENSENET_FULL_GOAL for r in rows if r["variant"] == "full"}
@@ -211,7 +215,7 @@ def main(argv=None) -> int:
         time_models(rows, args)
     markdown = table(rows)
     print(markdown)
-    met = goals(rows, args.backbone)
+    met = goals(rows, args.backbone, cpu["int8_dot_product"])
     for goal, by_variant in met.items():
         print(f"{goal}: met by {', '.join(v for v, ok in by_variant.items() if ok) or 'none'}; "
               f"not by {', '.join(v for v, ok in by_variant.items() if not ok) or 'none'}")

@@ -54,13 +54,19 @@ def test_the_latency_benchmark_reads_its_goals_from_the_ratios_within_each_round
     assert rows[1]["int8_throughput_vs_vanilla"] == pytest.approx(2.2 / 2.5)
     assert rows[1]["float32_throughput_vs_vanilla"] == pytest.approx(2.2 / 3.0, abs=1e-3)
     assert "| full | 0.00 | 40.0 | 10.0 | 0.45 | 2.50x | 88% | 73% | 2.20x |" in markdown
-    met = latency.goals(rows, "mobilenet_v2")
+    # Without int8 dot products float32's throughput stands in; with them, int8 at <= 0.5x float32 counts.
+    met = latency.goals(rows, "mobilenet_v2", None)
     assert met["int8_throughput_vs_vanilla >= 0.8"] == {"vanilla": True, "full": True}
-    assert met["float32_throughput_vs_vanilla >= 0.8"] == {"vanilla": True, "full": False}
+    assert met["float32_throughput_vs_vanilla >= 0.8 (no int8 dot products: the stand-in)"] == {
+        "vanilla": True, "full": False}
     assert met["int8_over_float32 <= vanilla's (0.50)"] == {"vanilla": True, "full": True}
+    assert not any(goal.startswith("int8_over_float32 <= 0.5") for goal in met)
+    met = latency.goals(rows, "mobilenet_v2", "avx512_vnni")
+    assert met["int8_over_float32 <= 0.5"] == {"vanilla": True, "full": True}
+    assert not any(goal.startswith("float32_throughput") for goal in met)
     rows[1]["int8_time_vs_vanilla"] = 2.9  # 76 %
     latency.table(rows)
-    met = latency.goals(rows, "densenet121")
+    met = latency.goals(rows, "densenet121", "avx512_vnni")
     assert met["int8_throughput_vs_vanilla >= 0.8"]["full"] is False
     assert met["int8_time_vs_vanilla <= 1.25 (full)"] == {"full": False}
     assert np.isclose(rows[1]["int8_throughput_vs_vanilla"], 0.759)
