@@ -357,7 +357,6 @@ def test_evaluate_writes_the_table_row(reference_run):
     assert report["paper"]["table"] == "Table IV: KITTI val" and report["paper"]["row"]["d25"] == 93.75
 
 
-@pytest.mark.slow
 def test_evaluate_refuses_a_step_made_for_the_other_baseline_setting():
     # A step made without the baseline returns None in its place; with a baseline depth asked for, evaluate
     # would report no baseline. A step made with it would score one nobody asked for. Both are refused.
@@ -373,6 +372,7 @@ def test_evaluate_refuses_a_step_made_for_the_other_baseline_setting():
         evaluate(None, [], step=make_eval_step(None, with_baseline=False))
 
 
+@pytest.mark.slow
 def test_evaluate_a_model_file_on_its_own_range(reference_run, kitti_root, tmp_path, capsys):
     from banet_tf.training import evaluate
 
