@@ -614,25 +614,29 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     model = load_model(str(trained_run / "best.keras"))
     data = from_dict(DataConfig, json.loads((trained_run / "config.json").read_text())["data"])
     images = calibration_images(index_dataset(data, "train", progress=False), data, 16)
-    # One outlier layer: stage 5's feature module with 100 times its weights. Its map then spans 100 times
-    # the range of the four others, which share its int8 scale in the stack, and its own int8 steps are
-    # 100 times coarser (2.6-4.7 % median relative difference all-int8, against 0.1 % unchanged). The
-    # target is set below that, so that the selection runs whatever this briefly trained model gives.
-    # The logits sum_i A_i f_i then follow A_5 f_5's sign. Where they are large and positive, the sigmoid
-    # saturates at the far end and hides every error (0.0 % all-int8 was seen, and 0.4 % once when the
-    # sign followed the mean of A_5 f_5); towards the camera a logit error is a relative depth error. So
-    # the factor's sign is the one that leaves the fewer pixels near the far end.
+    # One outlier layer: stage 5's feature module with 30 or 100 times its weights. Its map then spans that
+    # many times the range of the four others, which share its int8 scale in the stack, and its own int8
+    # steps are as much coarser (2.6-4.7 % median relative difference all-int8 at 100 times, 3.1 % at 30
+    # times on one trained model, against 0.1 % unchanged).
+    # The target is set below that, so that the selection runs whatever this briefly trained model gives.
+    # The logits sum_i A_i f_i then follow A_5 f_5. The depth, 80 sigmoid(logit), hides every error where
+    # it saturates: at the far end (a logit above 4, within 2 % of 80 m) and at the near end, where the
+    # depth is under the relative difference's floor of 1e-6 m (a logit below -18). A median over pixels
+    # half of which saturate reads nothing (0.0 % all-int8 was seen at the far end, 0.3 % with 46 % of the
+    # pixels below -18 at 100 times). So the factor is the one of +-30 and +-100 that leaves the most
+    # pixels between the two ends (all of them at +30 on one trained model, half at +100).
     conv = model.get_layer("d2s_feature_5_conv")
     logits = keras.Model(model.inputs, model.get_layer("depth_logits").output)
     kernel, batch = conv.kernel.numpy(), np.concatenate(list(images())[:4])
 
-    def far_end(sign):  # the share of the pixels whose sigmoid is within 2 % of 1
-        conv.kernel.assign(kernel * 100.0 * sign)
-        return float(np.mean(logits.predict(batch, verbose=0) > 4.0))
+    def unsaturated(factor):  # the share of the pixels whose depth shows a logit error
+        conv.kernel.assign(kernel * factor)
+        values = logits.predict(batch, verbose=0)
+        return float(np.mean((values > -18.0) & (values < 4.0)))
 
-    shares = {sign: far_end(sign) for sign in (1.0, -1.0)}
-    sign = min(shares, key=shares.get)
-    conv.kernel.assign(kernel * 100.0 * sign)
+    shares = {factor: unsaturated(factor) for factor in (30.0, -30.0, 100.0, -100.0)}
+    factor = max(shares, key=shares.get)
+    conv.kernel.assign(kernel * factor)
     saved = export_saved_model(model, str(tmp_path / "saved_model"))
     float_content = convert(saved, "float32")
     on, target = {}, 0.005
@@ -646,7 +650,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
 
     alone = on["selection"][0]
     assert alone["tried"] is None and not alone["float_groups"], {k: v for k, v in alone.items() if k != "content"}
-    assert alone["median_relative_difference"] > target, (alone["median_relative_difference"], sign, shares)
+    assert alone["median_relative_difference"] > target, (alone["median_relative_difference"], factor, shares)
     final = selected(on["selection"])
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
     assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
