@@ -143,12 +143,14 @@ def time_models(rows: list[dict], args) -> None:
                          "ops": len(model.op_names())})
         print(f"  {row['variant']} {fmt}: {row[fmt]['median_ms']:.1f} ms median of {args.runs} "
               f"({row[fmt]['ops']} ops)", flush=True)
+    def ratio(model, reference):  # the median of the two models' ratios within each round
+        return round(float(np.median(by_model[model] / by_model[reference])), 3)
+
     for row in rows:
-        int8 = by_model[row["variant"], "int8"]
-        row["int8_over_float32"] = round(float(np.median(int8 / by_model[row["variant"], "float32"])), 3)
-        row["int8_time_vs_vanilla"] = round(float(np.median(int8 / by_model["vanilla", "int8"])), 3)
-        row["float32_time_vs_vanilla"] = round(float(np.median(
-            by_model[row["variant"], "float32"] / by_model["vanilla", "float32"])), 3)
+        variant = row["variant"]
+        row["int8_over_float32"] = ratio((variant, "int8"), (variant, "float32"))
+        row["int8_time_vs_vanilla"] = ratio((variant, "int8"), ("vanilla", "int8"))
+        row["float32_time_vs_vanilla"] = ratio((variant, "float32"), ("vanilla", "float32"))
 
 
 def table(rows: list[dict]) -> str:

@@ -108,12 +108,12 @@ def evaluate(model, dataset, baseline_m: float | None = None, progress=None, ste
     Returns:
         `{"metrics", "baseline" (or None), "images", "ms_per_image"}`.
     """
+    wanted = baseline_m is not None
     if step is None:
-        step = make_eval_step(model, with_baseline=baseline_m is not None)
-    elif getattr(step, "with_baseline", None) != (baseline_m is not None):
-        raise ValueError(f"evaluate: a step made with with_baseline={getattr(step, 'with_baseline', None)} "
-                         f"cannot score baseline_m={baseline_m}; make it with "
-                         f"with_baseline={baseline_m is not None}")
+        step = make_eval_step(model, with_baseline=wanted)
+    elif (made := getattr(step, "with_baseline", None)) != wanted:
+        raise ValueError(f"evaluate: a step made with with_baseline={made} cannot score baseline_m={baseline_m}; "
+                         f"make it with with_baseline={wanted}")
     ours, constant = MetricAccumulator(), MetricAccumulator()
     seconds, timed_images = 0.0, 0
     for i, batch in enumerate(dataset):
