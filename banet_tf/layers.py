@@ -455,15 +455,18 @@ class DirectionalAttention(keras.layers.Layer):
             the layer computes, not what.
         grouped: Whether outputs that see few maps run as one grouped
             convolution (`directional_attention`); also how, not what.
+        split: Whether the outputs run as two convolutions where that
+            executes fewer MACs (`directional_attention`); how, not what.
     """
 
-    def __init__(self, direction, markov=False, kernel_size=9, block=ATTENTION_BLOCK, grouped=True, **kwargs):
+    def __init__(self, direction, markov=False, kernel_size=9, block=ATTENTION_BLOCK, grouped=True, split=True,
+                 **kwargs):
         super().__init__(**kwargs)
         attention_inputs(1, 0, direction)  # validates the direction
         if not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
             raise ValueError(f"kernel_size must be a positive odd int. Received: kernel_size={kernel_size!r}")
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
-        self.block, self.grouped = block_shape(block), bool(grouped)
+        self.block, self.grouped, self.split = block_shape(block), bool(grouped), bool(split)
 
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         """`[lo, hi)` of the maps that output i sees, for each of the n outputs."""
@@ -488,7 +491,7 @@ class DirectionalAttention(keras.layers.Layer):
     def convolve(self, inputs, kernels, biases):
         """The n convolutions with these kernels and biases (the tf_keras twin passes its own)."""
         return directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block,
-                                     self.grouped)
+                                     self.grouped, self.split)
 
     def call(self, inputs):
         """Eq. 1: `a_i = conv_9x9(s_lo..s_hi) + b_i`, each over its own maps; on blocks (tests/test_blocks.py)."""
@@ -503,7 +506,8 @@ class DirectionalAttention(keras.layers.Layer):
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
-                "kernel_size": self.kernel_size, "block": list(self.block), "grouped": self.grouped}
+                "kernel_size": self.kernel_size, "block": list(self.block), "grouped": self.grouped,
+                "split": self.split}
 
 
 class MapwiseInputs:

@@ -88,9 +88,9 @@ def trained_like_statistics(model, seed: int = 0) -> None:
 
 
 def convert_variant(variant: str, args, workdir: str) -> dict:
-    from banet_tf.deploy.export import convert, export_saved_model
+    from banet_tf.deploy.export import convert, export_saved_models
     from banet_tf.deploy.fold import fold_output_batchnorms
-    from banet_tf.deploy.forms import choose_forms, describe
+    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe
     from banet_tf.models.estimator import build_banet
     from banet_tf.summary import summarize
 
@@ -98,8 +98,11 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     trained_like_statistics(model)
     macs = summarize(model)["macs"]["total"]
     fold_output_batchnorms(model)  # as the export does
-    forms = choose_forms(model, args.threads)
-    saved = export_saved_model(model, os.path.join(workdir, variant, "saved_model"))
+    # Each precision's forms timed and kept, as the export does.
+    forms = {precision: {"formats": [precision], "chosen": choose_forms(model, args.threads, precision=precision)}
+             for precision in PRECISIONS}
+    folder = os.path.join(workdir, variant)
+    saved = export_saved_models(model, folder, forms, folder)
     rng = np.random.default_rng(0)
     frames = [rng.uniform(0, 255, (1, *args.input_size, 3)).astype(np.float32)
               for _ in range(args.calibration_samples)]
@@ -107,15 +110,18 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     float_content = None
     for fmt in ("float32", "int8"):
         start = time.perf_counter()
+        if fmt == "int8" and saved["int8"] != saved["float32"]:
+            float_content = convert(saved["int8"], "float32")  # int8's forms: it names the tensors that stay float
         # All int8 but the float tail: the float-layer selection needs trained weights and real images.
-        content = convert(saved, fmt, (lambda: iter(frames)) if fmt == "int8" else None, float_content=float_content,
-                          select=False)
+        content = convert(saved[fmt], fmt, (lambda: iter(frames)) if fmt == "int8" else None,
+                          float_content=float_content, select=False)
         float_content = float_content or content
-        path = os.path.join(workdir, variant, f"{fmt}.tflite")
+        path = os.path.join(folder, f"{fmt}.tflite")
         fileio.write_bytes(path, content)
         row[fmt] = {"path": path, "size_mb": round(len(content) / 1e6, 2),
                     "convert_s": round(time.perf_counter() - start, 1)}
-    print(f"  {variant}: converted float32 and int8; head forms, {describe(forms)}", flush=True)
+    print(f"  {variant}: converted float32 and int8; head forms, "
+          + "; ".join(f"{precision}: {describe(report['chosen'])}" for precision, report in forms.items()), flush=True)
     return row
 
 

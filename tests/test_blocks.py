@@ -80,11 +80,14 @@ def test_mapwise_convolution_is_one_convolution_per_map(rng):
     assert sum(int(np.prod(w.shape)) for w in layer.trainable_weights) == N * (81 + 1)
 
 
-@pytest.mark.parametrize("size,block,grouped", [((24, 40), (2, 4), True), ((24, 40), (4, 4), True),
-                                                ((24, 40), (4, 4), False), ((10, 14), (2, 4), True)])  # the forms
+@pytest.mark.parametrize("size,block,grouped,split", [((24, 40), (2, 4), True, True), ((24, 40), (4, 4), True, True),
+                                                      ((24, 40), (4, 4), False, True), ((24, 40), (2, 4), False, False),
+                                                      ((24, 40), (4, 4), True, False),
+                                                      ((10, 14), (2, 4), True, True)])  # the forms
 # the export chooses from, and the dense fallback
 @pytest.mark.parametrize("inputs", ["mapwise", "markov-forward", "markov-backward", "forward", "backward"])
-def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, block, grouped, inputs, rng):
+def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(size, block, grouped, split, inputs,
+                                                                                rng):
     """The grouped convolution has no CPU gradient in TensorFlow; its own must be exact."""
     import tensorflow as tf
 
@@ -111,7 +114,7 @@ def test_attention_convolution_gradients_are_those_of_the_separate_convolutions(
                           for kernel, bias, (lo, hi) in zip(kernels, biases, ranges, strict=True)], axis=-1)
 
     def formed():
-        return directional_attention(maps, kernels, biases, ranges, block=block, grouped=grouped)
+        return directional_attention(maps, kernels, biases, ranges, block=block, grouped=grouped, split=split)
 
     np.testing.assert_allclose(np.asarray(formed()), np.asarray(separate()), rtol=1e-4, atol=1e-4)
     got_gradients = gradients(formed)

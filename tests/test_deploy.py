@@ -87,11 +87,26 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         assert (description["input"]["dtype"], description["input"]["scale"],
                 description["input"]["zero_point"]) == expected_input
     assert metadata.read_file(str(folder / "banet_int8.tflite"))["float_layers"]["selected"] == int8_groups
-    # The head's forms, timed here: the faster of each kept, the timings recorded.
-    for what, forms in (("fusion", {"1x4 blocks", "1x2 blocks", "plain"}), ("attention", {"2x4 blocks", "4x4 blocks"})):
-        timed = report["forms"][what]
-        assert set(timed["int8_ms"]) == forms
-        assert timed["kept"] == min(timed["int8_ms"], key=timed["int8_ms"].get)
+    # The head's forms, timed here in each precision: the faster of each kept, the timings recorded, and
+    # each file computed in its precision's forms (the attention as one convolution per direction, or two).
+    from ai_edge_litert.interpreter import Interpreter
+
+    from banet_tf.deploy.forms import ATTENTION_FORMS
+    from banet_tf.runtime.litert import op_details
+
+    attention = {"2x4 blocks", "4x4 blocks", "2x4 blocks, one convolution", "4x4 blocks, one convolution"}
+    for fmt in ("float32", "int8"):
+        assert report["forms"][fmt]["formats"] == [fmt]
+        chosen = report["forms"][fmt]["chosen"]
+        for what, forms in (("fusion", {"1x4 blocks", "1x2 blocks", "plain"}), ("attention", attention)):
+            timed = chosen[what][f"{fmt}_ms"]
+            assert set(timed) == forms
+            assert chosen[what]["kept"] == min(timed, key=timed.get)
+        interpreter = Interpreter(model_path=str(folder / f"banet_{fmt}.tflite"))
+        names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
+        convolutions = [op for op in op_details(interpreter) if op["op_name"] == "CONV_2D"
+                        and "/forward_attention" in names[op["outputs"][0]]]
+        assert len(convolutions) == (2 if ATTENTION_FORMS[chosen["attention"]["kept"]]["split"] else 1), fmt
     # The float tail: the int8 model's depth is not cut to the 256 levels of an int8 tensor.
     from banet_tf.data.middlebury import load_motorcycle
     from banet_tf.runtime.imaging import fit_to_input

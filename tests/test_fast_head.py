@@ -160,25 +160,73 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
         assert report[what]["kept"] == min(report[what]["int8_ms"], key=report[what]["int8_ms"].get)
     assert model.get_layer("attention_logits").block == forms.FUSION_FORMS[report["fusion"]["kept"]]["block"]
     kept = forms.ATTENTION_FORMS[report["attention"]["kept"]]
-    assert {(layer.block, layer.grouped) for layer in attention} == {(kept["block"], kept["grouped"])}
+    assert {(layer.block, layer.grouped, layer.split) for layer in attention} == {
+        (kept["block"], kept["grouped"], kept["split"])}
     # Timed as if the smallest blocks were the faster (as on an AVX2 CPU without VNNI): they are kept.
-    monkeypatch.setattr(forms, "_time_forms", lambda shapes, compute, options, threads, runs: {
+    monkeypatch.setattr(forms, "_time_forms", lambda shapes, compute, options, threads, runs, precision: {
         name: float(np.prod(form["block"])) - 0.5 * form.get("grouped", False) for name, form in options.items()})
     report = forms.choose_forms(model, threads=1)
     assert (report["fusion"]["kept"], report["attention"]["kept"]) == ("plain", "2x4 blocks")
     assert model.get_layer("attention_logits").block == (1, 1)
-    assert {(layer.block, layer.grouped) for layer in attention} == {((2, 4), True)}
+    assert {(layer.block, layer.grouped, layer.split) for layer in attention} == {((2, 4), True, True)}
     # The stage 1x1 convolutions with few outputs (4 at stage 1, 16 at stage 2), each stage on its own.
     assert [key for key in report if key.startswith("stage")] == ["stage 1 1x1 convs", "stage 2 1x1 convs"]
     assert report["stage 1 1x1 convs"]["layers"] == [f"d2s_{role}_1_conv" for role in ("forward", "backward",
                                                                                       "feature")]
     assert report["stage 1 1x1 convs"]["kept"] == "plain"
     assert model.get_layer("d2s_feature_1_conv").block == (1, 1)
-    # A model with no grouped convolution is not timed without them.
+    # A model with no grouped convolution is not timed without them; one with nothing to split, not unsplit.
     full = forms.choose_forms(build_banet("full", "mobilenet_v2", (H, W)), threads=1)
-    assert set(full["attention"]["int8_ms"]) == {"2x4 blocks", "4x4 blocks"}
+    assert set(full["attention"]["int8_ms"]) == {"2x4 blocks", "4x4 blocks", "2x4 blocks, one convolution",
+                                                 "4x4 blocks, one convolution"}
     assert forms.choose_forms(build_banet("vanilla", "mobilenet_v2", (H, W)), threads=1) == {"fusion": None,
                                                                                               "attention": None}
+
+
+def test_each_precision_keeps_its_own_forms_and_either_is_set_again(monkeypatch):
+    """float32 and int8 are timed apart (as on the AVX2 EPYCs, where float32 runs the attention unsplit)."""
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+    from banet_tf.layers import DirectionalAttention
+
+    model = build_banet("full", "mobilenet_v2", (H, W))
+    attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+
+    def timed(shapes, compute, options, threads, runs, precision):  # float32 unsplit and plain, int8 not
+        assert precision in ("int8", "float32")
+        faster = (lambda form: not form.get("split", True)) if precision == "float32" else (
+            lambda form: form.get("split", True))
+        return {name: 1.0 + np.prod(form["block"]) / 100 - faster(form) for name, form in options.items()}
+
+    monkeypatch.setattr(forms, "_time_forms", timed)
+    int8 = forms.choose_forms(model, threads=1)
+    float32 = forms.choose_forms(model, threads=1, precision="float32")
+    assert int8["attention"]["kept"] == "2x4 blocks" and "float32_ms" not in int8["attention"]
+    assert float32["attention"]["kept"] == "2x4 blocks, one convolution" and set(float32["attention"]) == {
+        "kept", "float32_ms", "layers", "threads"}
+    assert forms.differ(int8, float32) and not forms.differ(int8, int8)
+    assert {layer.split for layer in attention} == {False}  # the last choice is set
+    forms.apply_forms(model, int8)
+    assert {(layer.block, layer.split) for layer in attention} == {((2, 4), True)}
+    forms.apply_forms(model, float32)
+    assert {(layer.block, layer.split) for layer in attention} == {((2, 4), False)}
+    with pytest.raises(ValueError, match="not this model's"):
+        forms.apply_forms(build_banet("markov", "mobilenet_v2", (H, W)), {**float32, "attention": None})
+    with pytest.raises(ValueError, match="Unknown precision 'float16'"):
+        forms.choose_forms(model, threads=1, precision="float16")
+    assert "float32 here: 2x4 blocks" in forms.describe(float32)
+    forms.apply_forms(build_banet("vanilla", "mobilenet_v2", (H, W)), {"fusion": None, "attention": None})  # none
+
+
+@pytest.mark.parametrize("precision,dtype", [("int8", np.int8), ("float32", np.float32)])
+def test_the_forms_are_timed_in_the_precision_asked_for(precision, dtype):
+    from banet_tf.deploy import forms
+    from banet_tf.runtime.litert import op_counts
+
+    interpreter = forms._interpreter([(8, 8, 4)], lambda x: x * 2.0 + 1.0, 1, precision)
+    assert interpreter.get_input_details()[0]["dtype"] == dtype
+    assert interpreter.get_output_details()[0]["dtype"] == dtype
+    assert "QUANTIZE" not in op_counts(interpreter)
 
 
 def test_the_attention_forms_are_timed_on_the_planes_the_model_gives_them(rng):

@@ -92,6 +92,31 @@ def export_saved_model(model, path: str) -> str:
     return path
 
 
+def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str, str]:
+    """The SavedModel to convert each format from, `{format: folder}`, each with its precision's head forms.
+
+    `forms` is `{precision: {"formats": [...], "chosen":
+    deploy.forms.choose_forms's report}}`, float32 always among them.
+    `<out>/saved_model/` is the model with float32's forms: the SavedModel a
+    TensorFlow user serves, and the float32 and float16 files' source. Where
+    int8's forms differ, a second SavedModel with those goes to `scratch`,
+    the int8 and dynamic-range files' source; where they agree, every format
+    comes from `saved_model/`. The model keeps the forms of the last one written.
+    """
+    from banet_tf.deploy.forms import apply_forms, differ
+
+    apply_forms(model, forms["float32"]["chosen"])
+    float_model = export_saved_model(model, os.path.join(out, "saved_model"))
+    folders = dict.fromkeys(forms["float32"]["formats"], float_model)
+    int8 = forms.get("int8")
+    if int8 and differ(int8["chosen"], forms["float32"]["chosen"]):
+        apply_forms(model, int8["chosen"])
+        folders.update(dict.fromkeys(int8["formats"], export_saved_model(model, os.path.join(scratch, "int8"))))
+    elif int8:
+        folders.update(dict.fromkeys(int8["formats"], float_model))
+    return folders
+
+
 def _converter(saved_model_dir: str):
     converter = tf.lite.TFLiteConverter.from_saved_model(saved_model_dir, signature_keys=["serving_default"])
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]

@@ -260,6 +260,9 @@ def _factor(depth_scales: dict, fmt: str) -> float | None:
 def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
+    What needs no keeping (a second SavedModel, where int8's head forms
+    differ from float32's) goes to a temporary folder, removed at the end.
+
     Returns:
         `(files, int8_report, all_int8, depth_scales)`: the `.tflite` path of
         each format, the int8 selection's report (empty without int8), the
@@ -271,19 +274,34 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
     Raises:
         ExportError: a format that cannot be exported for a device, or QAT failed.
     """
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="banet_export_") as scratch:
+        return _export_all(args, model, model_path, data, train_split, train_index, loss, out, scratch)
+
+
+def _export_all(args, model, model_path, data, train_split, train_index, loss, out, scratch):
+    """`export_all`, with `scratch` a temporary folder."""
     from banet_tf.deploy import fold
-    from banet_tf.deploy.export import ExportError, convert, export_saved_model, input_size_of, model_description
-    from banet_tf.deploy.forms import choose_forms, describe
+    from banet_tf.deploy.export import ExportError, convert, export_saved_models, input_size_of, model_description
+    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
 
     training = training_description(data, train_split, model_path)
     folded = fold.fold_output_batchnorms(model)
     print(f"  output BNs, {fold.describe(folded)}")
-    forms = choose_forms(model, args.threads)
-    print(f"  head forms, {describe(forms)}")
-    saved_model = export_saved_model(model, os.path.join(out, "saved_model"))
-    print("  saved_model/ written")
+    forms = {}
+    for precision, formats in PRECISIONS.items():
+        if any(fmt in formats for fmt in args.formats):
+            forms[precision] = {"formats": [fmt for fmt in args.formats if fmt in formats],
+                                "chosen": choose_forms(model, args.threads, precision=precision)}
+            print(f"  head forms for {', '.join(forms[precision]['formats'])}, "
+                  f"{describe(forms[precision]['chosen'])}")
+    saved_models = export_saved_models(model, out, forms, scratch)
+    second = sorted(fmt for fmt, folder in saved_models.items() if folder != saved_models["float32"])
+    print("  saved_model/ written" + (f"; {', '.join(second)} from a second SavedModel with int8's forms"
+                                      if second else ""))
     calibration = calibration_images(train_index, data, args.calibration_samples) if "int8" in args.formats else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "output_batchnorms": folded, "forms": forms, "files": {}}
@@ -307,7 +325,13 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         return content
 
     for fmt in args.formats:
-        content = convert(saved_model, fmt, calibration, float_content=float_content,
+        saved_model = saved_models[fmt]
+        if fmt == "int8" and saved_model != saved_models["float32"]:
+            # The float-layer selection reads the float32 model's op names: those of int8's forms.
+            float_reference = convert(saved_model, "float32")
+        else:
+            float_reference = float_content
+        content = convert(saved_model, fmt, calibration, float_content=float_reference,
                           select=not args.all_int8, report=int8_report if fmt == "int8" else None,
                           target=args.int8_target / 100.0)
         if fmt == "float32":

@@ -11,19 +11,25 @@ faster depends on the CPU:
   1 x 8 pixels (`BlockConvolution` too);
 - the attention's 9x9 convolutions of Eq. 1 and BANet-Local's context
   (`banet_tf.layers.DirectionalAttention`, `MapwiseConvolution`): on blocks
-  of 2 x 4 or of 4 x 4 pixels, and, where each output sees few maps
+  of 2 x 4 or of 4 x 4 pixels; where each output sees few maps
   (BANet-Markov, the local context), as one grouped convolution or as
-  dense ones with zeros between the maps.
+  dense ones with zeros between the maps; and where two convolutions
+  execute fewer MACs than one (the forward and backward attention), as
+  those two or as one.
 
 Where int8 has dot-product instructions (AVX-512 VNNI, AVX-VNNI, Arm's
 dotprod) the wider blocks fill the GEMM kernels and run faster, and grouped
 int8 convolutions run slower than dense ones with twice their MACs; on AVX2
-without VNNI the narrower and grouped forms measured faster
-(benchmarks/README.md). The export therefore times each form of the model's
-own layers, in int8 under LiteRT at the model's size, one invocation of
-each form in turn, and keeps the faster; `export.json` records the timings
-and the forms kept (`forms`). A form changes how a layer computes,
-not what (tests/test_blocks.py).
+without VNNI the narrower and grouped forms measured faster in int8, while
+float32 there ran the attention faster as one dense convolution and
+BANet-Markov's without the grouped one (benchmarks/README.md). Which form
+is fastest differs between the precisions as well as between CPUs, so the
+export times each form of the model's own layers under LiteRT at the
+model's size, once in int8 (for the int8 and dynamic-range files) and once
+in float32 (for the float32 and float16 files, `PRECISIONS`), one
+invocation of each form in turn, and keeps the faster of each;
+`export.json` records the timings and the forms kept (`forms`). A form
+changes how a layer computes, not what (tests/test_blocks.py).
 """
 
 from __future__ import annotations
@@ -35,18 +41,29 @@ import numpy as np
 FUSION_LAYER = "attention_logits"
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
 FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "1x2 blocks": {"block": (1, 2)}, "plain": {"block": (1, 1)}}
-ATTENTION_FORMS = {"2x4 blocks": {"block": (2, 4), "grouped": True}, "4x4 blocks": {"block": (4, 4), "grouped": True},
-                   "2x4 blocks, no grouped convolutions": {"block": (2, 4), "grouped": False},
-                   "4x4 blocks, no grouped convolutions": {"block": (4, 4), "grouped": False}}
+ATTENTION_FORMS = {
+    "2x4 blocks": {"block": (2, 4), "grouped": True, "split": True},
+    "4x4 blocks": {"block": (4, 4), "grouped": True, "split": True},
+    "2x4 blocks, no grouped convolutions": {"block": (2, 4), "grouped": False, "split": True},
+    "4x4 blocks, no grouped convolutions": {"block": (4, 4), "grouped": False, "split": True},
+    "2x4 blocks, one convolution": {"block": (2, 4), "grouped": False, "split": False},
+    "4x4 blocks, one convolution": {"block": (4, 4), "grouped": False, "split": False},
+}
 # The D2S modules' stage 1x1 convolutions with at most this many outputs (stride^2: 4 at stage 1, 16 at
 # stage 2) are timed on blocks too; wider ones keep the GEMM kernels busy as they are.
 STAGE_CONV_FORMS = {"plain": {"block": (1, 1)}, "1x4 blocks": {"block": (1, 4)}, "1x8 blocks": {"block": (1, 8)}}
 STAGE_CONV_MAX_FILTERS = 16
 TIMED_RUNS = 100  # interleaved rounds of one invocation of each form
+# The precision each form choice is timed in, and the export formats that take its choice: float16
+# weights run float32 kernels under XNNPACK; dynamic-range weights are int8.
+PRECISIONS = {"int8": ("int8", "dynamic"), "float32": ("float32", "float16")}
 
 
-def _int8_interpreter(input_shapes, compute, threads: int):
-    """An int8 LiteRT interpreter of `compute(*inputs)` (its weights are constants) on inputs of these shapes."""
+def _interpreter(input_shapes, compute, threads: int, precision: str):
+    """A LiteRT interpreter of `compute(*inputs)` (its weights are constants) on inputs of these shapes.
+
+    `precision` "int8": weights and maps int8, int8 in and out; "float32": float32 throughout.
+    """
     import warnings
 
     import tensorflow as tf
@@ -59,12 +76,13 @@ def _int8_interpreter(input_shapes, compute, threads: int):
     module.compute = tf.function(compute, autograph=False)
     function = module.compute.get_concrete_function(*(tf.TensorSpec((1, *s), tf.float32) for s in input_shapes))
     converter = tf.lite.TFLiteConverter.from_concrete_functions([function], module)
-    converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    converter.representative_dataset = lambda: ([rng.normal(size=(1, *s)).astype(np.float32) for s in input_shapes]
-                                                for _ in range(2))
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-    # int8 in and out: the convolutions alone are timed, not a quantization of their inputs.
-    converter.inference_input_type = converter.inference_output_type = tf.int8
+    if precision == "int8":
+        converter.optimizations = [tf.lite.Optimize.DEFAULT]
+        converter.representative_dataset = lambda: ([rng.normal(size=(1, *s)).astype(np.float32)
+                                                     for s in input_shapes] for _ in range(2))
+        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
+        # int8 in and out: the convolutions alone are timed, not a quantization of their inputs.
+        converter.inference_input_type = converter.inference_output_type = tf.int8
     with native_output(), warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Statistics for quantized inputs")
         content = converter.convert()
@@ -75,15 +93,15 @@ def _int8_interpreter(input_shapes, compute, threads: int):
     return interpreter
 
 
-def _time_forms(input_shapes, compute, forms: dict, threads: int, runs: int) -> dict[str, float]:
-    """The median int8 latency in ms of `compute(form)` for each of `forms`, timed in turn.
+def _time_forms(input_shapes, compute, forms: dict, threads: int, runs: int, precision: str) -> dict[str, float]:
+    """The median latency in ms, in `precision`, of `compute(form)` for each of `forms`, timed in turn.
 
     One invocation of each form per round (`interleaved_times_ms`), so that
     a busy neighbour slows all of them alike and does not pick the form.
     """
     from banet_tf.runtime.litert import interleaved_times_ms
 
-    interpreters = [_int8_interpreter(input_shapes, compute(form), threads) for form in forms.values()]
+    interpreters = [_interpreter(input_shapes, compute(form), threads, precision) for form in forms.values()]
     times = interleaved_times_ms([interpreter.invoke for interpreter in interpreters], runs, warmup=5)
     return {name: float(np.median(t)) for name, t in zip(forms, times, strict=True)}
 
@@ -120,53 +138,83 @@ def _attention_timing(layers):
                for layer in layers]
     return [(n, h * w) for h, w, n in maps], lambda form: lambda *planes: [
         to_planes(directional_attention(from_planes(x, h, w), kernels, biases, layer.ranges, block=form["block"],
-                                        grouped=form["grouped"]))
+                                        grouped=form["grouped"], split=form["split"]))
         for x, (h, w, _), layer, (kernels, biases) in zip(planes, maps, layers, weights, strict=True)]
 
 
-def _choose(layers, forms, timing, threads, runs) -> dict | None:
+def _set(layers, form: dict) -> None:
+    for layer in layers:
+        for attribute, value in form.items():
+            setattr(layer, attribute, value)
+
+
+def _choose(layers, forms, timing, threads, runs, precision) -> dict | None:
     """Times `layers` in each of `forms` (`_time_forms`), sets the fastest on them."""
     if not layers:
         return None
     shapes, compute = timing(layers)
-    medians = {name: round(ms, 3) for name, ms in _time_forms(shapes, compute, forms, threads, runs).items()}
+    medians = {name: round(ms, 3)
+               for name, ms in _time_forms(shapes, compute, forms, threads, runs, precision).items()}
     kept = min(medians, key=medians.get)
-    for layer in layers:
-        for attribute, value in forms[kept].items():
-            setattr(layer, attribute, value)
-    return {"kept": kept, "int8_ms": medians, "layers": [layer.name for layer in layers], "threads": threads}
+    _set(layers, forms[kept])
+    return {"kept": kept, f"{precision}_ms": medians, "layers": [layer.name for layer in layers],
+            "threads": threads}
 
 
-def choose_forms(model, threads: int, runs: int = TIMED_RUNS) -> dict:
-    """Sets `model`'s fusion, attention and few-output stage convolutions to their fastest forms here.
-
-    Returns what was timed and kept.
-
-    Returns:
-        `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
-        stages whose convolutions have few outputs), each None where the
-        model has no such layer (vanilla), else `{"kept": form, "int8_ms":
-        {form: median ms}, "layers": [names], "threads": threads}`.
-    """
-    from banet_tf.fast.blocks import windowed
+def _groups(model) -> dict:
+    """`{what: (layers, forms, timing)}` of the model's layers that have forms to choose from (see `choose_forms`)."""
+    from banet_tf.fast.blocks import attention_parts, windowed
     from banet_tf.layers import BlockConvolution, DirectionalAttention
 
     convolutions = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
-    fusion = [layer for layer in convolutions if layer.name == FUSION_LAYER]
     attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
     forms = ATTENTION_FORMS
     if not any(windowed(layer.ranges) for layer in attention):  # no grouped convolution to leave out
-        forms = {name: form for name, form in forms.items() if form["grouped"]}
-    chosen = {"fusion": _choose(fusion, FUSION_FORMS, _convolution_timing, threads, runs),
-              "attention": _choose(attention, forms, _attention_timing, threads, runs)}
+        forms = {name: form for name, form in forms.items() if form["grouped"] or not form["split"]}
+    if not any(len(attention_parts(layer.ranges)) > 1 for layer in attention):  # nothing to split
+        forms = {name: form for name, form in forms.items() if form["split"]}
+    groups = {"fusion": ([layer for layer in convolutions if layer.name == FUSION_LAYER], FUSION_FORMS,
+                         _convolution_timing),
+              "attention": (attention, forms, _attention_timing)}
     stages: dict[int, list] = {}
     for layer in convolutions:
         match = re.fullmatch(r"d2s_[a-z]+_(\d+)_conv", layer.name)
         if match and layer.filters <= STAGE_CONV_MAX_FILTERS:
             stages.setdefault(int(match.group(1)), []).append(layer)
     for stage, layers in sorted(stages.items()):
-        chosen[f"stage {stage} 1x1 convs"] = _choose(layers, STAGE_CONV_FORMS, _convolution_timing, threads, runs)
-    return chosen
+        groups[f"stage {stage} 1x1 convs"] = (layers, STAGE_CONV_FORMS, _convolution_timing)
+    return groups
+
+
+def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "int8") -> dict:
+    """Sets `model`'s fusion, attention and few-output stage convolutions to their fastest forms here.
+
+    Each form is timed in `precision` (one of `PRECISIONS`) under LiteRT.
+    Returns what was timed and kept; `apply_forms` sets a choice again.
+
+    Returns:
+        `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
+        stages whose convolutions have few outputs), each None where the
+        model has no such layer (vanilla), else `{"kept": form,
+        "<precision>_ms": {form: median ms}, "layers": [names], "threads":
+        threads}`.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(PRECISIONS)}.")
+    return {what: _choose(layers, forms, timing, threads, runs, precision)
+            for what, (layers, forms, timing) in _groups(model).items()}
+
+
+def apply_forms(model, chosen: dict) -> None:
+    """Sets on `model` the forms that `choose_forms` kept (for the same model), e.g. another precision's."""
+    for what, (layers, forms, _) in _groups(model).items():
+        report = chosen.get(what)
+        if not layers and report is None:  # nothing to choose (vanilla)
+            continue
+        if report is None or [layer.name for layer in layers] != report["layers"]:
+            raise ValueError(f"the forms given are not this model's: {what!r} covers "
+                             f"{report and report['layers']}, the model has {[layer.name for layer in layers]}")
+        _set(layers, forms[report["kept"]])
 
 
 def describe(forms: dict) -> str:
@@ -174,6 +222,12 @@ def describe(forms: dict) -> str:
     parts = []
     for what, report in forms.items():
         if report:
-            timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in report["int8_ms"].items())
-            parts.append(f"{what}: {report['kept']} (int8 here: {timed})")
+            (key, timings), = ((k, v) for k, v in report.items() if k.endswith("_ms"))
+            timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in timings.items())
+            parts.append(f"{what}: {report['kept']} ({key[:-3]} here: {timed})")
     return "; ".join(parts) or "no head forms to choose (vanilla)"
+
+
+def differ(a: dict, b: dict) -> bool:
+    """Whether two `choose_forms` reports of one model kept a different form anywhere."""
+    return any((a[what] or {}).get("kept") != (b[what] or {}).get("kept") for what in a)

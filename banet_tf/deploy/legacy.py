@@ -154,10 +154,11 @@ class DirectionalAttention(tf_keras.layers.Layer):
     that a QuantizeConfig can replace each with its fake-quantized value.
     """
 
-    def __init__(self, direction, markov=False, kernel_size=9, block=blocks.ATTENTION_BLOCK, grouped=True, **kwargs):
+    def __init__(self, direction, markov=False, kernel_size=9, block=blocks.ATTENTION_BLOCK, grouped=True, split=True,
+                 **kwargs):
         super().__init__(**kwargs)
         self.direction, self.markov, self.kernel_size = direction, bool(markov), kernel_size
-        self.block, self.grouped = blocks.block_shape(block), bool(grouped)
+        self.block, self.grouped, self.split = blocks.block_shape(block), bool(grouped), bool(split)
 
     def input_ranges(self, n: int) -> list[tuple[int, int]]:
         return [banet_layers.attention_inputs(n, i, self.direction, self.markov) for i in range(n)]
@@ -183,11 +184,12 @@ class DirectionalAttention(tf_keras.layers.Layer):
 
     def convolve(self, inputs, kernels, biases):
         return blocks.directional_attention(inputs, kernels, biases, self.ranges, self.compute_dtype, self.block,
-                                            self.grouped)
+                                            self.grouped, self.split)
 
     def get_config(self):
         return {**super().get_config(), "direction": self.direction, "markov": self.markov,
-                "kernel_size": self.kernel_size, "block": list(self.block), "grouped": self.grouped}
+                "kernel_size": self.kernel_size, "block": list(self.block), "grouped": self.grouped,
+                "split": self.split}
 
 
 class MapwiseConvolution(banet_layers.MapwiseInputs, DirectionalAttention):

@@ -200,7 +200,8 @@ def attention_parts(ranges) -> list[tuple[int, int]]:
     return min([[(0, n)], *([(0, t), (t, n)] for t in range(1, n))], key=key)
 
 
-def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK, grouped=True):
+def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=ATTENTION_BLOCK, grouped=True,
+                          split=True):
     """`a_1..a_n` of Eq. 1 on the stacked maps (B, H, W, n): output i is a `same`-padded convolution of maps `[lo, hi)`.
 
     The n convolutions run on `block`s (2x4 pixels unless told), in the form that executes the
@@ -213,7 +214,9 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
       slow the export turns `grouped` off (`banet_tf.deploy.forms`);
     - when two convolutions, each for a run of outputs and the maps they see,
       execute fewer map pairs than one (`attention_parts`: the forward and
-      backward attention), those two (`split_convolution`);
+      backward attention) and `split`, those two (`split_convolution`); where
+      float32 runs one dense convolution faster than two smaller ones (the
+      AVX2 EPYCs) the export turns `split` off;
     - otherwise one dense convolution (`conv_same_on_blocks`).
     """
     kernels = [tf.cast(kernel, dtype) for kernel in kernels]
@@ -223,7 +226,7 @@ def directional_attention(maps, kernels, biases, ranges, dtype="float32", block=
     if h is not None and w is not None and not h % rows and not w % columns:
         if grouped and windowed(ranges):
             return windowed_convolution(maps, kernels, bias, ranges, block)
-        parts = attention_parts(ranges)
+        parts = attention_parts(ranges) if split else [(0, len(ranges))]
         if len(parts) > 1:
             return split_convolution(maps, kernels, bias, ranges, parts, block)
     return conv_same_on_blocks(maps, assemble_attention_kernel(kernels, ranges, dtype), bias, block)
