@@ -218,6 +218,38 @@ def test_each_precision_keeps_its_own_forms_and_either_is_set_again(monkeypatch)
     forms.apply_forms(build_banet("vanilla", "mobilenet_v2", (H, W)), {"fusion": None, "attention": None})  # none
 
 
+def test_the_formats_of_each_precision_are_converted_from_a_savedmodel_of_its_forms(tmp_path, monkeypatch):
+    from ai_edge_litert.interpreter import Interpreter
+
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+    from banet_tf.deploy.export import convert, export_saved_models
+    from banet_tf.runtime.litert import op_details
+
+    def attention_convolutions(content):
+        interpreter = Interpreter(model_content=content)
+        names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
+        return sum(op["op_name"] == "CONV_2D" and "/backward_attention" in names[op["outputs"][0]]
+                   for op in op_details(interpreter))
+
+    model = build_banet("backward", "mobilenet_v2", (H, W))
+    monkeypatch.setattr(forms, "_time_forms", lambda shapes, compute, options, threads, runs, precision: {
+        name: 1.0 + (form.get("split", True) == (precision == "float32")) for name, form in options.items()})
+    chosen = {precision: {"formats": list(formats), "chosen": forms.choose_forms(model, threads=1, precision=precision)}
+              for precision, formats in forms.PRECISIONS.items()}
+    assert chosen["float32"]["chosen"]["attention"]["kept"] == "2x4 blocks, one convolution"
+    folders = export_saved_models(model, str(tmp_path / "export"), chosen, str(tmp_path / "scratch"))
+    assert folders["float32"] == folders["float16"] == str(tmp_path / "export" / "saved_model")
+    assert folders["int8"] == folders["dynamic"] == str(tmp_path / "scratch" / "int8")
+    assert attention_convolutions(convert(folders["float32"], "float32")) == 1  # one convolution
+    assert attention_convolutions(convert(folders["int8"], "float32")) == 2  # split, int8's form
+    # Where the two precisions agree, every format comes from saved_model/.
+    chosen["int8"]["chosen"] = chosen["float32"]["chosen"]
+    folders = export_saved_models(model, str(tmp_path / "again"), chosen, str(tmp_path / "scratch2"))
+    assert set(folders.values()) == {str(tmp_path / "again" / "saved_model")}
+    assert not (tmp_path / "scratch2").exists()
+
+
 @pytest.mark.parametrize("precision,dtype", [("int8", np.int8), ("float32", np.float32)])
 def test_the_forms_are_timed_in_the_precision_asked_for(precision, dtype):
     from banet_tf.deploy import forms
