@@ -207,6 +207,14 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
                 float_island and float_island.search(source["name"])), source["name"]
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
+    # The attention forms that the int8 export kept, in the QAT model too (one or two convolutions).
+    from banet_tf.deploy.forms import qat_forms
+
+    chosen = json.loads((folder / "export.json").read_text())["forms"]["int8"]["chosen"]
+    assert qat["forms"] == qat_forms(chosen) and set(qat["forms"]) == {"forward_attention", "backward_attention"}
+    convolutions = [op for op in op_details(qat_model) if op["op_name"] == "CONV_2D"
+                    and "/quant_forward_attention/" in tensors[op["outputs"][0]]["name"]]
+    assert len(convolutions) == (2 if qat["forms"]["forward_attention"]["split"] else 1)
     assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
     # The fine-tune moved what it trains: every kernel, bias and BN scale and offset.
     assert qat["ranges"] == "calibrated"

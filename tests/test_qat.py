@@ -209,3 +209,78 @@ def test_the_fine_tune_keeps_the_aligned_input_range(fidelity):
 def test_the_fine_tune_keeps_every_calibrated_range_unless_told_to_move_them(fidelity):
     assert fidelity["calibrated_range_change"] == 0, fidelity["calibrated_range_change"]
     assert fidelity["moving_range_change"] > 1e-6, fidelity["moving_range_change"]  # an average of 0.999
+
+
+FORMS_CHECK = r"""
+import json, os, re
+os.environ["TF_USE_LEGACY_KERAS"] = "1"
+import numpy as np
+from ai_edge_litert.interpreter import Interpreter
+from banet_tf.deploy import legacy, qat
+from banet_tf.deploy.forms import set_layer_forms
+from banet_tf.runtime.litert import op_details
+from banet_tf.models.estimator import build_banet
+
+model = build_banet("markov", "mobilenet_v2", (64, 96), max_depth=80.0)
+dense = {"block": [4, 4], "grouped": False, "split": False}
+set_layer_forms(model, {"forward_attention": dense, "backward_attention": dense})
+tk_model = legacy.to_tf_keras(model, affine=True)
+rng = np.random.default_rng(0)
+images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(2)]
+qat_model = qat.quantize_model(tk_model)
+qat.initialise_ranges(tk_model, qat_model, images)
+interpreter = Interpreter(model_content=qat.convert_qat(qat_model, (64, 96)))
+interpreter.allocate_tensors()
+tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+produced = {i for op in op_details(interpreter) for i in op["outputs"]}
+attention = [(op["op_name"], [int(d) for d in tensors[op["inputs"][1]]["shape"]] if op["op_name"] == "CONV_2D"
+               else None, bool(op["inputs"][1] not in produced) if op["op_name"] == "CONV_2D" else None)
+             for op in op_details(interpreter)
+             if re.search(r"/quant_(forward|backward)_attention/", tensors[op["outputs"][0]]["name"])]
+inp = interpreter.get_input_details()[0]
+interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype(np.uint8))
+interpreter.invoke()
+deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).reshape(-1)
+simulated = qat_model(images[0], training=False).numpy().reshape(-1)
+print(json.dumps({"attention": attention,
+                  "layers": {n: [list(tk_model.get_layer(n).block), tk_model.get_layer(n).grouped,
+                                 tk_model.get_layer(n).split] for n in ("forward_attention", "backward_attention")},
+                  "median_relative_difference": float(np.median(np.abs(deployed / simulated - 1)))}))
+"""
+
+
+@pytest.mark.slow
+def test_the_qat_model_takes_the_attention_forms_it_is_given():
+    """BANet-Markov's attention as one dense convolution on 4x4 blocks (the VNNI CPUs' int8 choice)."""
+    result = subprocess.run([sys.executable, "-c", FORMS_CHECK], capture_output=True, text=True, timeout=900,
+                            cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["layers"] == {"forward_attention": [[4, 4], False, False],
+                                "backward_attention": [[4, 4], False, False]}
+    convolutions = [op for op in report["attention"] if op[0] == "CONV_2D"]
+    # One convolution per direction, 5 maps on 4x4 blocks in and out, its filter a constant.
+    assert len(convolutions) == 2, report["attention"]
+    assert all(shape[0] == 5 * 16 and shape[-1] == 5 * 16 and constant for _, shape, constant in convolutions)
+    assert report["median_relative_difference"] < 0.01, report
+
+
+def test_the_qat_forms_are_the_int8_attention_forms_and_bad_ones_are_refused():
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+    from banet_tf.errors import ConfigError
+
+    model = build_banet("full", "mobilenet_v2", (64, 96))
+    chosen = {"fusion": {"kept": "1x2 blocks", "layers": ["attention_logits"]},
+              "attention": {"kept": "4x4 blocks, one convolution", "layers": ["forward_attention",
+                                                                           "backward_attention"]}}
+    layer_forms = forms.qat_forms(chosen)
+    assert layer_forms == {name: {"block": [4, 4], "grouped": False, "split": False}
+                           for name in ("forward_attention", "backward_attention")}  # no fusion: stock in QAT
+    forms.set_layer_forms(model, layer_forms)
+    assert (model.get_layer("forward_attention").block, model.get_layer("backward_attention").split) == ((4, 4), False)
+    with pytest.raises(ConfigError, match="'attention_logits', which is no attention layer"):
+        forms.set_layer_forms(model, {"attention_logits": {"block": [1, 2]}})
+    with pytest.raises(ConfigError, match="forward_attention.block to \\(3, 3\\)"):
+        forms.set_layer_forms(model, {"forward_attention": {"block": [3, 3]}})
+    assert forms.qat_forms({"fusion": None, "attention": None}) == {}

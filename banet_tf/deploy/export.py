@@ -109,7 +109,7 @@ def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str,
     float_model = export_saved_model(model, os.path.join(out, "saved_model"))
     folders = dict.fromkeys(forms["float32"]["formats"], float_model)
     int8 = forms.get("int8")
-    if int8 and differ(int8["chosen"], forms["float32"]["chosen"]):
+    if int8 and int8["formats"] and differ(int8["chosen"], forms["float32"]["chosen"]):
         apply_forms(model, int8["chosen"])
         folders.update(dict.fromkeys(int8["formats"], export_saved_model(model, os.path.join(scratch, "int8"))))
     elif int8:

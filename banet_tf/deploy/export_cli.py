@@ -137,11 +137,12 @@ def _sources(parser, args):
 
 
 def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path: str, report_path: str,
-            float_groups=()) -> int:
+            float_groups=(), layer_forms=None) -> int:
     """Runs `banet_tf.deploy.qat` in its own process (tfmot turns tf.keras into tf_keras process-wide).
 
     `float_groups`: the names (`int8.FLOAT_CANDIDATES`) of what the int8
-    export kept float; the QAT model keeps them float too.
+    export kept float; the QAT model keeps them float too. `layer_forms`:
+    `forms.qat_forms` of int8's choice, which the QAT model takes too.
     """
     import dataclasses
     import subprocess
@@ -156,6 +157,8 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
     patterns = dict(FLOAT_CANDIDATES)
     if float_groups:
         command += ["--float-layers", "|".join(f"(?:{patterns[name]})" for name in float_groups)]
+    if layer_forms:
+        command += ["--forms", json.dumps(layer_forms)]
     print(f"  QAT: {args.qat_steps} steps of fake-quantized fine-tuning in its own process", flush=True)
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
@@ -284,7 +287,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     """`export_all`, with `scratch` a temporary folder."""
     from banet_tf.deploy import fold
     from banet_tf.deploy.export import ExportError, convert, export_saved_models, input_size_of, model_description
-    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe
+    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe, qat_forms
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
 
@@ -293,11 +296,12 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     print(f"  output BNs, {fold.describe(folded)}")
     forms = {}
     for precision, formats in PRECISIONS.items():
-        if any(fmt in formats for fmt in args.formats):
-            forms[precision] = {"formats": [fmt for fmt in args.formats if fmt in formats],
+        taking = [fmt for fmt in args.formats if fmt in formats] + (["qat_int8"] if precision == "int8" and args.qat
+                                                                    else [])  # its attention forms: QAT_GROUPS
+        if taking:
+            forms[precision] = {"formats": [fmt for fmt in taking if fmt != "qat_int8"],
                                 "chosen": choose_forms(model, args.threads, precision=precision)}
-            print(f"  head forms for {', '.join(forms[precision]['formats'])}, "
-                  f"{describe(forms[precision]['chosen'])}")
+            print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
     saved_models = export_saved_models(model, out, forms, scratch)
     second = sorted(fmt for fmt, folder in saved_models.items() if folder != saved_models["float32"])
     print("  saved_model/ written" + (f"; {', '.join(second)} from a second SavedModel with int8's forms"
@@ -354,7 +358,8 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     if args.qat:
         path = os.path.join(out, "banet_qat_int8.tflite")
         kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
-        code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"), kept)
+        code = run_qat(args, model_path, data, train_split, loss, path, os.path.join(out, "qat.json"), kept,
+                       qat_forms(forms["int8"]["chosen"]))
         if code:
             raise ExportError(f"QAT failed (exit {code}); see its output above")
         with open(path, "rb") as f:

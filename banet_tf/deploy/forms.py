@@ -217,6 +217,47 @@ def apply_forms(model, chosen: dict) -> None:
         _set(layers, forms[report["kept"]])
 
 
+# What the QAT model takes of int8's choice: its attention layers are the tf_keras twins of the same
+# forms (`banet_tf.deploy.legacy`), while tfmot's registry quantizes the fusion and the stage
+# convolutions as stock Conv2D layers, which compute plain.
+QAT_GROUPS = ("attention",)
+
+
+def qat_forms(chosen: dict) -> dict[str, dict]:
+    """`{layer name: {attribute: value}}` of int8's kept forms that the QAT model can take (`QAT_GROUPS`).
+
+    JSON-ready (a block as a list), for `python -m banet_tf.deploy.qat --forms`.
+    """
+    forms = {"attention": ATTENTION_FORMS}
+    return {name: {attribute: list(value) if isinstance(value, tuple) else value
+                   for attribute, value in forms[what][chosen[what]["kept"]].items()}
+            for what in QAT_GROUPS if chosen.get(what) for name in chosen[what]["layers"]}
+
+
+def set_layer_forms(model, layer_forms: dict[str, dict]) -> None:
+    """Sets `qat_forms`'s `{layer name: {attribute: value}}` on `model`'s attention layers.
+
+    Raises:
+        ConfigError: a name that is no attention layer of `model`, or an
+            attribute or value that is none of `ATTENTION_FORMS`'.
+    """
+    from banet_tf.errors import ConfigError
+    from banet_tf.layers import DirectionalAttention
+
+    layers = {layer.name: layer for layer in model.layers if isinstance(layer, DirectionalAttention)}
+    allowed = {(attribute, tuple(value) if isinstance(value, list | tuple) else value)
+               for form in ATTENTION_FORMS.values() for attribute, value in form.items()}
+    for name, attributes in layer_forms.items():
+        if name not in layers:
+            raise ConfigError(f"--forms names {name!r}, which is no attention layer of {model.name} "
+                             f"(those are {', '.join(layers) or 'none'})")
+        for attribute, value in attributes.items():
+            value = tuple(value) if isinstance(value, list) else value
+            if (attribute, value) not in allowed:
+                raise ConfigError(f"--forms sets {name}.{attribute} to {value!r}, which is no attention form's")
+            setattr(layers[name], attribute, value)
+
+
 def describe(forms: dict) -> str:
     """One line: each kept form with the timings it was chosen on."""
     parts = []

@@ -30,6 +30,9 @@ def parse_args(argv=None):
     qat_options.add_arguments(parser)
     parser.add_argument("--float-layers", help="regular expression of the layer names to keep float, as the "
                              "post-training int8 export's float-layer selection did (default: the float tail only)")
+    parser.add_argument("--forms", help="JSON object {layer name: {attribute: value}}: the attention layers' "
+                             "forms that the post-training int8 export kept (banet_tf.deploy.forms.qat_forms; "
+                             "default: the layers' own)")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
     parser.add_argument("--held-out-samples", type=int, default=16,
@@ -48,15 +51,26 @@ def parse_args(argv=None):
         parser.error(f"--data is not JSON ({error}): {args.data[:200]!r}")
     if not isinstance(args.data, dict):
         parser.error(f"--data must be a JSON object of DataConfig fields, got {type(args.data).__name__}")
+    try:
+        args.forms = json.loads(args.forms) if args.forms else {}
+    except json.JSONDecodeError as error:
+        parser.error(f"--forms is not JSON ({error}): {args.forms[:200]!r}")
+    if not isinstance(args.forms, dict) or not all(isinstance(v, dict) for v in args.forms.values()):
+        parser.error(f"--forms must be a JSON object of {{layer name: {{attribute: value}}}}, got {args.forms!r}")
     return args
 
 
 def _rebuild(args, index, data):
     """The run's model rebuilt in tf_keras, its input size, the calibration images and the rebuild's report."""
     from banet_tf.data.pipeline import build_dataset
+    from banet_tf.deploy.forms import set_layer_forms
     from banet_tf.models.estimator import load_model
 
     model = load_model(args.model)
+    set_layer_forms(model, args.forms)
+    if args.forms:
+        kept = sorted({json.dumps(form, sort_keys=True) for form in args.forms.values()})
+        print(f"attention forms of the int8 export: {'; '.join(kept)} ({', '.join(args.forms)})", flush=True)
     tk_model = legacy.to_tf_keras(model, affine=True)
     calibration = [np.asarray(b["image"], np.float32)
                    for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
@@ -137,7 +151,7 @@ def main(argv=None) -> int:
         fileio.write_json(args.report, {"model": os.path.abspath(args.model), "steps": args.steps,
                                         "batch_size": args.batch_size, "learning_rate": args.learning_rate,
                                         "target": args.target, "ranges": args.ranges,
-                                        "float_layers": args.float_layers, **report})
+                                        "float_layers": args.float_layers, "forms": args.forms, **report})
     return 0
 
 
