@@ -212,6 +212,7 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
 
     chosen = json.loads((folder / "export.json").read_text())["forms"]["int8"]["chosen"]
     assert qat["forms"] == qat_forms(chosen) and set(qat["forms"]) == {"forward_attention", "backward_attention"}
+    assert qat["output_batchnorms"] == {"folded": ["d2s_forward_out_bn", "d2s_backward_out_bn"], "kept": {}}
     convolutions = [op for op in op_details(qat_model) if op["op_name"] == "CONV_2D"
                     and "/quant_forward_attention/" in tensors[op["outputs"][0]]["name"]]
     assert len(convolutions) == (2 if qat["forms"]["forward_attention"]["split"] else 1)

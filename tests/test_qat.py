@@ -221,11 +221,37 @@ from banet_tf.deploy.forms import set_layer_forms
 from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
 
-model = build_banet("markov", "mobilenet_v2", (64, 96), max_depth=80.0)
+import keras
+from banet_tf.deploy.fold import fold_output_batchnorms
+
+def trained_like(model, rng):  # BNs of their own statistics, scales and offsets (the fold's s and o)
+    for layer in model.layers + model.backbone.layers:
+        if isinstance(layer, keras.layers.BatchNormalization):
+            n = layer.moving_mean.shape[0]
+            layer.set_weights([rng.uniform(0.5, 1.5, n) * rng.choice([-1, 1], n), rng.normal(0, 0.2, n),
+                               rng.normal(0, 0.2, n), rng.uniform(0.5, 1.5, n)])
+    return model
+
+rng = np.random.default_rng(0)
+# BANet-Local's folded context: its biases take the BN; the rebuild computes the folded model's function.
+local = trained_like(build_banet("local", "mobilenet_v2", (64, 96), max_depth=80.0), rng)
+x = rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32)
+unfolded = np.asarray(local(x, training=False))
+local_folded = fold_output_batchnorms(local)["folded"]
+local_gap = legacy.max_difference(local, legacy.to_tf_keras(local, affine=True), x)
+local_fold_gap = float(np.max(np.abs(np.asarray(local(x, training=False)) - unfolded)))
+try:
+    legacy.to_tf_keras(local, affine=False)
+    refused = ""
+except legacy.TranslationError as error:
+    refused = str(error)
+
+model = trained_like(build_banet("markov", "mobilenet_v2", (64, 96), max_depth=80.0), rng)
 dense = {"block": [4, 4], "grouped": False, "split": False}
 set_layer_forms(model, {"forward_attention": dense, "backward_attention": dense})
+folded = fold_output_batchnorms(model)["folded"]
 tk_model = legacy.to_tf_keras(model, affine=True)
-rng = np.random.default_rng(0)
+rebuild_gap = legacy.max_difference(model, tk_model, x)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(2)]
 qat_model = qat.quantize_model(tk_model)
 qat.initialise_ranges(tk_model, qat_model, images)
@@ -237,25 +263,34 @@ attention = [(op["op_name"], [int(d) for d in tensors[op["inputs"][1]]["shape"]]
                else None, bool(op["inputs"][1] not in produced) if op["op_name"] == "CONV_2D" else None)
              for op in op_details(interpreter)
              if re.search(r"/quant_(forward|backward)_attention/", tensors[op["outputs"][0]]["name"])]
+maps = [op["op_name"] for op in op_details(interpreter)
+        if re.search(r"/quant_d2s_(forward|backward)_(maps|out_bn|add)/", tensors[op["outputs"][0]]["name"])]
 inp = interpreter.get_input_details()[0]
 interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype(np.uint8))
 interpreter.invoke()
 deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).reshape(-1)
 simulated = qat_model(images[0], training=False).numpy().reshape(-1)
-print(json.dumps({"attention": attention,
+print(json.dumps({"attention": attention, "maps": maps, "folded": folded, "rebuild_gap": rebuild_gap,
+                  "local_folded": local_folded, "local_gap": local_gap, "local_fold_gap": local_fold_gap,
+                  "refused": refused,
                   "layers": {n: [list(tk_model.get_layer(n).block), tk_model.get_layer(n).grouped,
                                  tk_model.get_layer(n).split] for n in ("forward_attention", "backward_attention")},
                   "median_relative_difference": float(np.median(np.abs(deployed / simulated - 1)))}))
 """
 
 
-@pytest.mark.slow
-def test_the_qat_model_takes_the_attention_forms_it_is_given():
-    """BANet-Markov's attention as one dense convolution on 4x4 blocks (the VNNI CPUs' int8 choice)."""
+@pytest.fixture(scope="module")
+def forms_and_folds():
     result = subprocess.run([sys.executable, "-c", FORMS_CHECK], capture_output=True, text=True, timeout=900,
                             cwd=ROOT, env={**os.environ, "PYTHONPATH": ROOT})
     assert result.returncode == 0, result.stderr[-3000:]
-    report = json.loads(result.stdout.strip().splitlines()[-1])
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+def test_the_qat_model_takes_the_attention_forms_it_is_given(forms_and_folds):
+    """BANet-Markov's attention as one dense convolution on 4x4 blocks (the VNNI CPUs' int8 choice)."""
+    report = forms_and_folds
     assert report["layers"] == {"forward_attention": [[4, 4], False, False],
                                 "backward_attention": [[4, 4], False, False]}
     convolutions = [op for op in report["attention"] if op[0] == "CONV_2D"]
@@ -263,6 +298,20 @@ def test_the_qat_model_takes_the_attention_forms_it_is_given():
     assert len(convolutions) == 2, report["attention"]
     assert all(shape[0] == 5 * 16 and shape[-1] == 5 * 16 and constant for _, shape, constant in convolutions)
     assert report["median_relative_difference"] < 0.01, report
+
+
+@pytest.mark.slow
+def test_the_output_bns_are_folded_into_the_qat_model_too(forms_and_folds):
+    report = forms_and_folds
+    assert report["folded"] == ["d2s_forward_out_bn", "d2s_backward_out_bn"]
+    # ReLU(local' + context'): one ADD with the ReLU fused, where the BN was a depthwise convolution over the maps.
+    assert [op for op in report["maps"] if op != "RESHAPE"] == ["ADD", "ADD"], report["maps"]
+    assert report["rebuild_gap"] < 80.0 * 1e-5  # the same function, negative scales included
+    assert report["local_folded"] == ["d2s_forward_out_bn", "d2s_backward_out_bn"]
+    assert report["local_fold_gap"] < 80.0 * 1e-5 and report["local_gap"] < 80.0 * 1e-5, report
+    # The deployed QAT model computes its fake-quantized graph.
+    assert report["median_relative_difference"] < 0.01, report
+    assert "translates for QAT only" in report["refused"]
 
 
 def test_the_qat_forms_are_the_int8_attention_forms_and_bad_ones_are_refused():

@@ -287,7 +287,7 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
     """
     import keras
 
-    translated: dict[int, tuple] = {}  # id(Keras 3 layer) -> (Keras 3 layer, tf_keras layer, weights)
+    translated: dict[int, tuple] = {}  # id(Keras 3 layer) -> (Keras 3 layer, [(tf_keras layer, weights), ...])
 
     def operation_fn(layer):
         # Keras 3 has no public graph walk; `_run_through_graph` is how Functional calls itself.
@@ -295,10 +295,19 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
             return lambda *args, **kwargs: layer._run_through_graph(args[0] if len(args) == 1 else list(args),
                                                                      operation_fn)
         if id(layer) not in translated:
-            translated[id(layer)] = (layer, *_translate(layer, affine))
-        target = translated[id(layer)][1]
-        # Keras 3 records its call defaults (mask=None, ...), which tf_keras layers may not take.
-        return lambda *args, **kwargs: target(*args, **{k: v for k, v in kwargs.items() if v is not None})
+            translated[id(layer)] = (layer, _translate(layer, affine))
+        steps = [target for target, _ in translated[id(layer)][1]]
+
+        def call(*args, **kwargs):
+            if not steps:  # a folded output BN: the identity
+                return args[0]
+            # Keras 3 records its call defaults (mask=None, ...), which tf_keras layers may not take.
+            x = steps[0](*args, **{k: v for k, v in kwargs.items() if v is not None})
+            for step in steps[1:]:
+                x = step(x)
+            return x
+
+        return call
 
     shape = tuple(model.input.shape[1:])
     images = tf_keras.Input(shape, name=model.input.name)
@@ -308,13 +317,14 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise TranslationError(f"{model.name}: layer names {duplicates} occur twice once the backbone is inlined")
-    for source, target, weights in translated.values():
-        if len(weights) != len(target.weights) or any(
-                tuple(w.shape) != tuple(v.shape) for w, v in zip(weights, target.weights, strict=True)):
-            raise TranslationError(
-                f"layer {source.name!r}: weights {[w.shape for w in weights]} do not match the tf_keras layer's "
-                f"{[tuple(v.shape) for v in target.weights]}")
-        target.set_weights(weights)
+    for source, steps in translated.values():
+        for target, weights in steps:
+            if len(weights) != len(target.weights) or any(
+                    tuple(w.shape) != tuple(v.shape) for w, v in zip(weights, target.weights, strict=True)):
+                raise TranslationError(
+                    f"layer {source.name!r}: weights {[w.shape for w in weights]} do not match the tf_keras "
+                    f"layer {target.name!r}'s {[tuple(v.shape) for v in target.weights]}")
+            target.set_weights(weights)
     return result
 
 
@@ -327,10 +337,20 @@ def _after_convolution(layer) -> bool:
     return any(isinstance(t._keras_history[0], convolutions) for t in node.input_tensors)
 
 
-def _translate(layer, affine: bool) -> tuple:
-    """`(tf_keras layer, its weights)` for one Keras 3 layer; with `affine`, a per-pixel affine layer as a conv."""
+def _translate(layer, affine: bool) -> list[tuple]:
+    """`[(tf_keras layer, its weights), ...]`, applied in turn, for one Keras 3 layer; none for a folded BN.
+
+    With `affine`, a per-pixel affine layer becomes a conv, and the export's
+    output-BN folds (`banet_tf.deploy.fold`) go into the weights (`_folded`).
+    """
     import keras
 
+    fold = getattr(layer, "output_bn_fold", None)
+    if fold is not None or getattr(layer, "folded", False):
+        if not affine:
+            raise TranslationError(f"layer {layer.name!r} has an output BN folded in: such a model translates "
+                                   "for QAT only (affine=True), where the BNs are frozen")
+        return _folded(layer, fold)
     batchnorm = isinstance(layer, keras.layers.BatchNormalization)
     rewrite = affine and not (batchnorm and _after_convolution(layer))
     weights = _affine_weights(layer) if rewrite else None
@@ -338,12 +358,50 @@ def _translate(layer, affine: bool) -> tuple:
         # A per-channel scale is a 1x1 depthwise convolution; the preprocessing's 3x3 matrix a 1x1 one.
         target = (tf_keras.layers.DepthwiseConv2D(1, name=layer.name) if batchnorm
                   else tf_keras.layers.Conv2D(weights[0].shape[-1], 1, name=layer.name))
-        return target, list(weights)
+        return [(target, list(weights))]
     cls, kwargs = _layer_config(layer, affine)
     target = cls(**kwargs)
     if affine and isinstance(target, tf_keras.layers.BatchNormalization):
         target.trainable = False
-    return target, layer.get_weights()
+    return [(target, layer.get_weights())]
+
+
+def _folded(layer, fold) -> list[tuple]:
+    """The QAT translation of a layer that an output BN `x * s + o` was folded into, its share in the weights.
+
+    The BN is frozen in QAT, so `s` and `o` are constants (`fold.affine`), and
+    each Keras 3 layer's fold (`banet_tf.layers.OutputBatchNormFold`) becomes:
+
+    - the folded BN itself: nothing (the identity);
+    - stage i's 1x1 convolution: its kernel times `s_i`;
+    - the global context's pooling, which now pools `s * local`: the pooling,
+      then `1 / s` (0 where `s` is 0) on the cells, a 1x1 depthwise
+      convolution on (H/32) x (W/32) cells named `<layer>_fold`;
+    - its upsampling: `cells * s + o` as such a convolution, then the upsampling;
+    - BANet-Local's context convolutions: bias i becomes `s_i * b_i + o_i`.
+    """
+    if fold is None:  # the BN
+        return []
+    scale, offset = (np.asarray(t, np.float64) for t in fold.affine(tf.float32))
+    name = type(layer).__name__
+    cls, kwargs = _layer_config(layer, affine=True)
+    weights = layer.get_weights()
+    if name == "BlockConvolution":
+        return [(cls(**kwargs), [(weights[0] * scale[fold.map_index]).astype(np.float32), *weights[1:]])]
+    if name == "MapwiseConvolution":
+        n = len(weights) // 2
+        biases = [(scale[i] * b + offset[i]).astype(np.float32) for i, b in enumerate(weights[n:])]
+        return [(cls(**kwargs), [*weights[:n], *biases])]
+    cells = scale.shape[0]
+    if name == "ContextPooling":
+        inverse = np.divide(1.0, scale, out=np.zeros_like(scale), where=scale != 0)
+        rescale = tf_keras.layers.DepthwiseConv2D(1, use_bias=False, name=f"{layer.name}_fold")
+        return [(cls(**kwargs), weights), (rescale, [inverse.reshape(1, 1, cells, 1).astype(np.float32)])]
+    if name == "ContextUpsampling":
+        affine = tf_keras.layers.DepthwiseConv2D(1, name=f"{layer.name}_fold")
+        return [(affine, [scale.reshape(1, 1, cells, 1).astype(np.float32), offset.astype(np.float32)]),
+                (cls(**kwargs), weights)]
+    raise TranslationError(f"layer {layer.name!r} ({name}) has an output BN folded in, which QAT cannot take")
 
 
 def max_difference(model, tk_model, images: np.ndarray) -> float:

@@ -21,7 +21,13 @@ depth scale against the float32 `.tflite`, as for post-training int8
 The per-pixel affine layers (the input normalisation and the BNs that no
 convolution precedes) become 1x1 convolutions of the same function, so that
 they are quantized like any convolution rather than left float; BN
-statistics are frozen during the fine-tune. What is quantized mirrors the
+statistics are frozen during the fine-tune. As in the post-training export,
+the attention D2S modules' output BNs are folded into the layers before
+them (`banet_tf.deploy.fold`; frozen, their scales and offsets go into
+those layers' weights), and the attention layers take the forms that the
+int8 export kept (`--forms`); the fusion, the stage convolutions and the
+global context's pooling and upsampling are tfmot's stock layers, computed
+plain. What is quantized mirrors the
 PTQ export: the backbone, the D2S modules and the
 attention convolutions are int8; Eq. 2's softmax, Eq. 3's product and sum,
 the sigmoid and the scaling to metres are left without fake-quantization, so

@@ -63,6 +63,7 @@ def parse_args(argv=None):
 def _rebuild(args, index, data):
     """The run's model rebuilt in tf_keras, its input size, the calibration images and the rebuild's report."""
     from banet_tf.data.pipeline import build_dataset
+    from banet_tf.deploy import fold
     from banet_tf.deploy.forms import set_layer_forms
     from banet_tf.models.estimator import load_model
 
@@ -71,13 +72,16 @@ def _rebuild(args, index, data):
     if args.forms:
         kept = sorted({json.dumps(form, sort_keys=True) for form in args.forms.values()})
         print(f"attention forms of the int8 export: {'; '.join(kept)} ({', '.join(args.forms)})", flush=True)
+    # As the post-training export does; the rebuild takes the folds into its weights (legacy._folded).
+    folded = fold.fold_output_batchnorms(model)
+    print(f"output BNs, {fold.describe(folded)}", flush=True)
     tk_model = legacy.to_tf_keras(model, affine=True)
     calibration = [np.asarray(b["image"], np.float32)
                    for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
     gap = legacy.max_difference(model, tk_model, calibration[0])
     print(f"tf_keras rebuild of {model.name}: {len(tk_model.layers)} layers, max |depth difference| "
           f"{gap:.2e} m against Keras 3", flush=True)
-    return tk_model, model.input_size, calibration, {"keras3_tf_keras_max_diff_m": gap}
+    return tk_model, model.input_size, calibration, {"keras3_tf_keras_max_diff_m": gap, "output_batchnorms": folded}
 
 
 def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) -> dict:

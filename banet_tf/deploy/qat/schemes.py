@@ -164,7 +164,10 @@ def _config_for(layer, float_layers=None):
         # int8. Fake-quantized, each kernel would be an int8 tensor of its own scale, assembled at run
         # time by concatenations that requantize (and clip) all of them to one scale.
         return OutputQuantizeConfig()
-    if isinstance(layer, legacy.MapAddition):  # as tfmot quantizes Add
+    if isinstance(layer, legacy.MapAddition):  # as tfmot quantizes Add; before a ReLU (a folded output BN's
+        # module), as tfmot quantizes Add + ReLU: the ReLU's range only, so that the converter fuses the two
+        if len(consumers) == 1 and isinstance(consumers[0], tf_keras.layers.ReLU):
+            return NoQuantizeConfig()
         return OutputQuantizeConfig()
     return None
 
