@@ -265,12 +265,17 @@ attention = [(op["op_name"], [int(d) for d in tensors[op["inputs"][1]]["shape"]]
              if re.search(r"/quant_(forward|backward)_attention/", tensors[op["outputs"][0]]["name"])]
 maps = [op["op_name"] for op in op_details(interpreter)
         if re.search(r"/quant_d2s_(forward|backward)_(maps|out_bn|add)/", tensors[op["outputs"][0]]["name"])]
+context = [(op["op_name"], tensors[op["outputs"][0]]["dtype"].__name__,
+            int(np.prod(tensors[op["outputs"][0]]["shape"]))) for op in op_details(interpreter)
+           if re.search(r"/quant_d2s_forward_context_(pool|upsample)", tensors[op["outputs"][0]]["name"])]
+all_ops = sorted({op["op_name"] for op in op_details(interpreter)})
 inp = interpreter.get_input_details()[0]
 interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype(np.uint8))
 interpreter.invoke()
 deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).reshape(-1)
 simulated = qat_model(images[0], training=False).numpy().reshape(-1)
-print(json.dumps({"attention": attention, "maps": maps, "folded": folded, "rebuild_gap": rebuild_gap,
+print(json.dumps({"attention": attention, "maps": maps, "context": context, "all_ops": all_ops,
+                  "folded": folded, "rebuild_gap": rebuild_gap,
                   "local_folded": local_folded, "local_gap": local_gap, "local_fold_gap": local_fold_gap,
                   "refused": refused,
                   "layers": {n: [list(tk_model.get_layer(n).block), tk_model.get_layer(n).grouped,
@@ -304,14 +309,27 @@ def test_the_qat_model_takes_the_attention_forms_it_is_given(forms_and_folds):
 def test_the_output_bns_are_folded_into_the_qat_model_too(forms_and_folds):
     report = forms_and_folds
     assert report["folded"] == ["d2s_forward_out_bn", "d2s_backward_out_bn"]
-    # ReLU(local' + context'): one ADD with the ReLU fused, where the BN was a depthwise convolution over the maps.
-    assert [op for op in report["maps"] if op != "RESHAPE"] == ["ADD", "ADD"], report["maps"]
+    # ReLU(local' + context'): one ADD with the ReLU fused, where the BN was a depthwise convolution over the maps
+    # (then the maps go from planes to pixels, for the dense attention form's space-to-depth).
+    assert [op for op in report["maps"] if op not in ("RESHAPE", "TRANSPOSE")] == ["ADD", "ADD"], report["maps"]
     assert report["rebuild_gap"] < 80.0 * 1e-5  # the same function, negative scales included
     assert report["local_folded"] == ["d2s_forward_out_bn", "d2s_backward_out_bn"]
     assert report["local_fold_gap"] < 80.0 * 1e-5 and report["local_gap"] < 80.0 * 1e-5, report
     # The deployed QAT model computes its fake-quantized graph.
     assert report["median_relative_difference"] < 0.01, report
     assert "translates for QAT only" in report["refused"]
+
+
+@pytest.mark.slow
+def test_the_global_context_is_pooled_and_upsampled_by_int8_matrix_products_in_the_qat_model(forms_and_folds):
+    # As in the post-training int8 model: two FULLY_CONNECTED ops each way, on the planes the stacking makes
+    # and the map addition takes (no transpose of the full-resolution maps), in place of average pooling,
+    # RESIZE_BILINEAR and their transposes.
+    report = forms_and_folds
+    assert not {"AVERAGE_POOL_2D", "RESIZE_BILINEAR"} & set(report["all_ops"])
+    products = [op for op in report["context"] if op[0] == "FULLY_CONNECTED"]
+    assert len(products) == 4 and all(dtype == "int8" for _, dtype, _ in products), report["context"]
+    assert not [op for op in report["context"] if op[0] == "TRANSPOSE" and op[2] >= 64 * 96], report["context"]
 
 
 def test_the_qat_forms_are_the_int8_attention_forms_and_bad_ones_are_refused():

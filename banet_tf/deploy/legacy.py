@@ -106,7 +106,7 @@ class BlockConvolution(tf_keras.layers.Conv2D):
 
 
 class ContextPooling(tf_keras.layers.Layer):
-    """tf_keras twin of `banet_tf.layers.ContextPooling` (QAT takes the stock AveragePooling2D)."""
+    """tf_keras twin of `banet_tf.layers.ContextPooling` (QAT takes stock layers of the same products)."""
 
     def __init__(self, pool, **kwargs):
         super().__init__(**kwargs)
@@ -120,7 +120,7 @@ class ContextPooling(tf_keras.layers.Layer):
 
 
 class ContextUpsampling(tf_keras.layers.Layer):
-    """tf_keras twin of `banet_tf.layers.ContextUpsampling` (QAT takes the stock bilinear UpSampling2D)."""
+    """tf_keras twin of `banet_tf.layers.ContextUpsampling` (QAT takes stock layers of the same products)."""
 
     def __init__(self, factor, **kwargs):
         super().__init__(**kwargs)
@@ -204,14 +204,52 @@ CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace,
 
 
 # For QAT (`to_tf_keras(affine=True)`): the twins that tfmot's registry would not know, as stock layers.
-# Each as `(stock class, its config from the twin's)`.
+# Each as `(stock class, its config from the twin's)`. The global context's pooling and upsampling
+# become stock layers too, several each (`_context_products`).
 QAT_STOCK = {
     BlockConvolution: (tf_keras.layers.Conv2D, lambda config: config),
     StageBatchNormalization: (tf_keras.layers.BatchNormalization, lambda config: config),
-    ContextPooling: (tf_keras.layers.AveragePooling2D, lambda config: {**config, "pool_size": config["pool"]}),
-    ContextUpsampling: (tf_keras.layers.UpSampling2D,
-                        lambda config: {**config, "size": config["factor"], "interpolation": "bilinear"}),
 }
+
+
+def _context_products(layer) -> list[tuple]:
+    """QAT's stock layers for the global context's pooling or upsampling (`ContextPooling`, `ContextUpsampling`).
+
+    The same matrix products on the maps' planes as the Keras 3 layers'
+    (`banet_tf.fast.planes`), each a `Dense` with the matrix as its frozen
+    kernel between `Permute`s: tfmot fake-quantizes each product's kernel and
+    output, as the post-training converter quantizes the FULLY_CONNECTED ops
+    the Keras 3 layers become, and the permutes of the maps cost nothing in
+    int8 where the stacking's cancel them.
+    """
+    h, w, n = (int(d) for d in layer.input.shape[1:])
+    name = layer.name
+    layers = tf_keras.layers
+
+    def product(i, matrix):
+        dense = layers.Dense(matrix.shape[1], use_bias=False, name=f"{name}_product_{i}")
+        dense.trainable = False
+        return dense, [matrix.astype(np.float32)]
+
+    def step(cls, *args, suffix):
+        return cls(*args, name=f"{name}_{suffix}" if suffix else name), []
+
+    if type(layer).__name__ == "ContextPooling":
+        p = layer.pool
+        cell = np.full((p, 1), 1.0 / p)
+        # To planes as `planes.to_planes` (the transpose the converter cancels against the stacking's), then
+        # (N, H, W) @ (W, w) over the columns, (N, w, H) @ (H, h) over the rows, and (h, w, N).
+        return [step(layers.Reshape, (h * w, n), suffix="pixels"), step(layers.Permute, (2, 1), suffix="planes"),
+                step(layers.Reshape, (n, h, w), suffix="maps"), product(1, np.kron(np.eye(w // p), cell)),
+                step(layers.Permute, (1, 3, 2), suffix="transpose"), product(2, np.kron(np.eye(h // p), cell)),
+                step(layers.Permute, (3, 2, 1), suffix=None)]
+    f = layer.factor
+    # (N, w, h) @ (h, H) along the rows, (N, H, w) @ (w, W) along the columns, then from planes as
+    # `planes.from_planes` (the transpose the map addition cancels).
+    return [step(layers.Permute, (3, 2, 1), suffix="cells"), product(1, planes.bilinear_matrix(h, f).T),
+            step(layers.Permute, (1, 3, 2), suffix="transpose"), product(2, planes.bilinear_matrix(w, f).T),
+            step(layers.Reshape, (n, h * f * w * f), suffix="planes"), step(layers.Permute, (2, 1), suffix="pixels"),
+            step(layers.Reshape, (h * f, w * f, n), suffix=None)]
 
 
 class TranslationError(BanetError, ValueError):
@@ -351,6 +389,8 @@ def _translate(layer, affine: bool) -> list[tuple]:
             raise TranslationError(f"layer {layer.name!r} has an output BN folded in: such a model translates "
                                    "for QAT only (affine=True), where the BNs are frozen")
         return _folded(layer, fold)
+    if affine and type(layer).__name__ in ("ContextPooling", "ContextUpsampling"):
+        return _context_products(layer)
     batchnorm = isinstance(layer, keras.layers.BatchNormalization)
     rewrite = affine and not (batchnorm and _after_convolution(layer))
     weights = _affine_weights(layer) if rewrite else None
@@ -384,11 +424,11 @@ def _folded(layer, fold) -> list[tuple]:
         return []
     scale, offset = (np.asarray(t, np.float64) for t in fold.affine(tf.float32))
     name = type(layer).__name__
-    cls, kwargs = _layer_config(layer, affine=True)
     weights = layer.get_weights()
-    if name == "BlockConvolution":
-        return [(cls(**kwargs), [(weights[0] * scale[fold.map_index]).astype(np.float32), *weights[1:]])]
-    if name == "MapwiseConvolution":
+    if name in ("BlockConvolution", "MapwiseConvolution"):
+        cls, kwargs = _layer_config(layer, affine=True)
+        if name == "BlockConvolution":
+            return [(cls(**kwargs), [(weights[0] * scale[fold.map_index]).astype(np.float32), *weights[1:]])]
         n = len(weights) // 2
         biases = [(scale[i] * b + offset[i]).astype(np.float32) for i, b in enumerate(weights[n:])]
         return [(cls(**kwargs), [*weights[:n], *biases])]
@@ -396,11 +436,11 @@ def _folded(layer, fold) -> list[tuple]:
     if name == "ContextPooling":
         inverse = np.divide(1.0, scale, out=np.zeros_like(scale), where=scale != 0)
         rescale = tf_keras.layers.DepthwiseConv2D(1, use_bias=False, name=f"{layer.name}_fold")
-        return [(cls(**kwargs), weights), (rescale, [inverse.reshape(1, 1, cells, 1).astype(np.float32)])]
+        return [*_context_products(layer), (rescale, [inverse.reshape(1, 1, cells, 1).astype(np.float32)])]
     if name == "ContextUpsampling":
         affine = tf_keras.layers.DepthwiseConv2D(1, name=f"{layer.name}_fold")
         return [(affine, [scale.reshape(1, 1, cells, 1).astype(np.float32), offset.astype(np.float32)]),
-                (cls(**kwargs), weights)]
+                *_context_products(layer)]
     raise TranslationError(f"layer {layer.name!r} ({name}) has an output BN folded in, which QAT cannot take")
 
 

@@ -25,9 +25,10 @@ statistics are frozen during the fine-tune. As in the post-training export,
 the attention D2S modules' output BNs are folded into the layers before
 them (`banet_tf.deploy.fold`; frozen, their scales and offsets go into
 those layers' weights), and the attention layers take the forms that the
-int8 export kept (`--forms`); the fusion, the stage convolutions and the
-global context's pooling and upsampling are tfmot's stock layers, computed
-plain. What is quantized mirrors the
+int8 export kept (`--forms`). The fusion and the stage convolutions are
+stock Conv2D layers, computed plain; the global context's pooling and
+upsampling are the Keras 3 layers' matrix products on the maps' planes, as
+stock Dense layers with frozen kernels. What is quantized mirrors the
 PTQ export: the backbone, the D2S modules and the
 attention convolutions are int8; Eq. 2's softmax, Eq. 3's product and sum,
 the sigmoid and the scaling to metres are left without fake-quantization, so
