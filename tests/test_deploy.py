@@ -203,7 +203,7 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
         if op["op_name"] == "QUANTIZE" and source["dtype"] == np.float32:
             assert float_island and float_island.search(source["name"]), source["name"]
         if op["op_name"] == "DEQUANTIZE":
-            assert re.search(r"/quant_(attention|depth_logits)/", source["name"]) or (
+            assert re.search(r"/quant_(attention|depth_logits|features)/", source["name"]) or (
                 float_island and float_island.search(source["name"])), source["name"]
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
