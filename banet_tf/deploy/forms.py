@@ -217,21 +217,19 @@ def apply_forms(model, chosen: dict) -> None:
         _set(layers, forms[report["kept"]])
 
 
-# What the QAT model takes of int8's choice: its attention layers are the tf_keras twins of the same
-# forms (`banet_tf.deploy.legacy`), while tfmot's registry quantizes the fusion and the stage
-# convolutions as stock Conv2D layers, which compute plain.
-QAT_GROUPS = ("attention",)
-
-
 def qat_forms(chosen: dict) -> dict[str, dict]:
-    """`{layer name: {attribute: value}}` of int8's kept forms that the QAT model can take (`QAT_GROUPS`).
+    """`{layer name: {attribute: value}}` of the attention forms that `chosen` (int8's) kept, JSON-ready.
 
-    JSON-ready (a block as a list), for `python -m banet_tf.deploy.qat --forms`.
+    What the QAT model takes of int8's choice, for `python -m banet_tf.deploy.qat --forms`: its attention
+    layers are the tf_keras twins of the same forms (`banet_tf.deploy.legacy`), while tfmot's registry
+    quantizes the fusion and the stage convolutions as stock Conv2D layers, which compute plain.
     """
-    forms = {"attention": ATTENTION_FORMS}
-    return {name: {attribute: list(value) if isinstance(value, tuple) else value
-                   for attribute, value in forms[what][chosen[what]["kept"]].items()}
-            for what in QAT_GROUPS if chosen.get(what) for name in chosen[what]["layers"]}
+    report = chosen.get("attention")
+    if not report:
+        return {}
+    form = {attribute: list(value) if isinstance(value, tuple) else value
+            for attribute, value in ATTENTION_FORMS[report["kept"]].items()}
+    return {name: dict(form) for name in report["layers"]}
 
 
 def set_layer_forms(model, layer_forms: dict[str, dict]) -> None:
