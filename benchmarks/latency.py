@@ -88,7 +88,7 @@ def trained_like_statistics(model, seed: int = 0) -> None:
 
 
 def convert_variant(variant: str, args, workdir: str) -> dict:
-    from banet_tf.deploy.export import convert, export_saved_models
+    from banet_tf.deploy.export import convert, export_saved_models, int8_float_reference
     from banet_tf.deploy.fold import fold_output_batchnorms
     from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe
     from banet_tf.models.estimator import build_banet
@@ -110,11 +110,10 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     float_content = None
     for fmt in ("float32", "int8"):
         start = time.perf_counter()
-        if fmt == "int8" and saved["int8"] != saved["float32"]:
-            float_content = convert(saved["int8"], "float32")  # int8's forms: it names the tensors that stay float
         # All int8 but the float tail: the float-layer selection needs trained weights and real images.
         content = convert(saved[fmt], fmt, (lambda: iter(frames)) if fmt == "int8" else None,
-                          float_content=float_content, select=False)
+                          float_content=int8_float_reference(saved, float_content) if fmt == "int8" else None,
+                          select=False)
         float_content = float_content or content
         path = os.path.join(folder, f"{fmt}.tflite")
         fileio.write_bytes(path, content)

@@ -223,7 +223,7 @@ def test_the_formats_of_each_precision_are_converted_from_a_savedmodel_of_its_fo
 
     from banet_tf import build_banet
     from banet_tf.deploy import forms
-    from banet_tf.deploy.export import convert, export_saved_models
+    from banet_tf.deploy.export import convert, export_saved_models, int8_float_reference
     from banet_tf.runtime.litert import op_details
 
     def attention_convolutions(content):
@@ -241,13 +241,16 @@ def test_the_formats_of_each_precision_are_converted_from_a_savedmodel_of_its_fo
     folders = export_saved_models(model, str(tmp_path / "export"), chosen, str(tmp_path / "scratch"))
     assert folders["float32"] == folders["float16"] == str(tmp_path / "export" / "saved_model")
     assert folders["int8"] == folders["dynamic"] == str(tmp_path / "scratch" / "int8")
-    assert attention_convolutions(convert(folders["float32"], "float32")) == 1  # one convolution
-    assert attention_convolutions(convert(folders["int8"], "float32")) == 2  # split, int8's form
-    # Where the two precisions agree, every format comes from saved_model/.
+    float32 = convert(folders["float32"], "float32")
+    assert attention_convolutions(float32) == 1  # one convolution
+    # int8's float32 reference, whose op names its float-layer selection reads, has int8's forms: split.
+    assert attention_convolutions(int8_float_reference(folders, float32)) == 2
+    # Where the two precisions agree, every format comes from saved_model/, and the float32 file is the reference.
     chosen["int8"]["chosen"] = chosen["float32"]["chosen"]
     folders = export_saved_models(model, str(tmp_path / "again"), chosen, str(tmp_path / "scratch2"))
     assert set(folders.values()) == {str(tmp_path / "again" / "saved_model")}
     assert not (tmp_path / "scratch2").exists()
+    assert int8_float_reference(folders, float32) is float32
 
 
 @pytest.mark.parametrize("precision,dtype", [("int8", np.int8), ("float32", np.float32)])

@@ -217,7 +217,7 @@ os.environ["TF_USE_LEGACY_KERAS"] = "1"
 import numpy as np
 from ai_edge_litert.interpreter import Interpreter
 from banet_tf.deploy import legacy, qat
-from banet_tf.deploy.forms import set_layer_forms
+from banet_tf.deploy.qat.cli import rebuild
 from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
 
@@ -246,11 +246,11 @@ try:
 except legacy.TranslationError as error:
     refused = str(error)
 
+# As the QAT command prepares its model, with --forms of a non-default choice.
 model = trained_like(build_banet("markov", "mobilenet_v2", (64, 96), max_depth=80.0), rng)
 dense = {"block": [4, 4], "grouped": False, "split": False}
-set_layer_forms(model, {"forward_attention": dense, "backward_attention": dense})
-folded = fold_output_batchnorms(model)["folded"]
-tk_model = legacy.to_tf_keras(model, affine=True)
+tk_model, folded = rebuild(model, {"forward_attention": dense, "backward_attention": dense})
+folded = folded["folded"]
 rebuild_gap = legacy.max_difference(model, tk_model, x)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(2)]
 qat_model = qat.quantize_model(tk_model)

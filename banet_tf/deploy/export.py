@@ -117,6 +117,19 @@ def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str,
     return folders
 
 
+def int8_float_reference(saved_models: dict[str, str], float_content: bytes) -> bytes:
+    """The float32 `.tflite` that int8's conversion takes as `float_content`, for `export_saved_models`' folders.
+
+    The float-layer selection names the tensors that stay float by the
+    float32 model's op names, so it needs a float32 file of int8's forms:
+    `float_content` (the float32 file) where int8 converts from the same
+    SavedModel, else one converted from int8's own.
+    """
+    if saved_models["int8"] != saved_models["float32"]:
+        return convert(saved_models["int8"], "float32")
+    return float_content
+
+
 def _converter(saved_model_dir: str):
     converter = tf.lite.TFLiteConverter.from_saved_model(saved_model_dir, signature_keys=["serving_default"])
     converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]

@@ -286,7 +286,14 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
 def _export_all(args, model, model_path, data, train_split, train_index, loss, out, scratch):
     """`export_all`, with `scratch` a temporary folder."""
     from banet_tf.deploy import fold
-    from banet_tf.deploy.export import ExportError, convert, export_saved_models, input_size_of, model_description
+    from banet_tf.deploy.export import (
+        ExportError,
+        convert,
+        export_saved_models,
+        input_size_of,
+        int8_float_reference,
+        model_description,
+    )
     from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe, qat_forms
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
@@ -329,13 +336,8 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         return content
 
     for fmt in args.formats:
-        saved_model = saved_models[fmt]
-        if fmt == "int8" and saved_model != saved_models["float32"]:
-            # The float-layer selection reads the float32 model's op names: those of int8's forms.
-            float_reference = convert(saved_model, "float32")
-        else:
-            float_reference = float_content
-        content = convert(saved_model, fmt, calibration, float_content=float_reference,
+        float_reference = int8_float_reference(saved_models, float_content) if fmt == "int8" else None
+        content = convert(saved_models[fmt], fmt, calibration, float_content=float_reference,
                           select=not args.all_int8, report=int8_report if fmt == "int8" else None,
                           target=args.int8_target / 100.0)
         if fmt == "float32":

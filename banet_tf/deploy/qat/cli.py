@@ -60,22 +60,32 @@ def parse_args(argv=None):
     return args
 
 
+def rebuild(model, layer_forms: dict):
+    """`(tf_keras model, fold report)`: the Keras 3 `model` in the post-training int8 export's head, rebuilt.
+
+    The attention layers take `layer_forms` (`--forms`, `forms.qat_forms` of
+    int8's choice) and the output BNs are folded, as the int8 export does;
+    the rebuild takes the folds into its weights (`legacy._folded`).
+    """
+    from banet_tf.deploy import fold
+    from banet_tf.deploy.forms import set_layer_forms
+
+    set_layer_forms(model, layer_forms)
+    if layer_forms:
+        kept = sorted({json.dumps(form, sort_keys=True) for form in layer_forms.values()})
+        print(f"attention forms of the int8 export: {'; '.join(kept)} ({', '.join(layer_forms)})", flush=True)
+    folded = fold.fold_output_batchnorms(model)
+    print(f"output BNs, {fold.describe(folded)}", flush=True)
+    return legacy.to_tf_keras(model, affine=True), folded
+
+
 def _rebuild(args, index, data):
     """The run's model rebuilt in tf_keras, its input size, the calibration images and the rebuild's report."""
     from banet_tf.data.pipeline import build_dataset
-    from banet_tf.deploy import fold
-    from banet_tf.deploy.forms import set_layer_forms
     from banet_tf.models.estimator import load_model
 
     model = load_model(args.model)
-    set_layer_forms(model, args.forms)
-    if args.forms:
-        kept = sorted({json.dumps(form, sort_keys=True) for form in args.forms.values()})
-        print(f"attention forms of the int8 export: {'; '.join(kept)} ({', '.join(args.forms)})", flush=True)
-    # As the post-training export does; the rebuild takes the folds into its weights (legacy._folded).
-    folded = fold.fold_output_batchnorms(model)
-    print(f"output BNs, {fold.describe(folded)}", flush=True)
-    tk_model = legacy.to_tf_keras(model, affine=True)
+    tk_model, folded = rebuild(model, args.forms)
     calibration = [np.asarray(b["image"], np.float32)
                    for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
     gap = legacy.max_difference(model, tk_model, calibration[0])
