@@ -207,11 +207,13 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
                 float_island and float_island.search(source["name"])), source["name"]
     float32 = json.loads((folder / "export.json").read_text())["files"]["float32"]
     assert info["size_bytes"] <= 0.3 * float32["size_bytes"]
-    # The attention forms that the int8 export kept, in the QAT model too (one or two convolutions).
+    # The head forms that the int8 export kept, in the QAT model too: the attention's (one or two
+    # convolutions), the fusion's and the finest stage convolutions' blocks.
     from banet_tf.deploy.forms import qat_forms
 
     chosen = json.loads((folder / "export.json").read_text())["forms"]["int8"]["chosen"]
-    assert qat["forms"] == qat_forms(chosen) and set(qat["forms"]) == {"forward_attention", "backward_attention"}
+    assert qat["forms"] == qat_forms(chosen)
+    assert {"forward_attention", "backward_attention", "attention_logits", "d2s_forward_1_conv"} <= set(qat["forms"])
     assert qat["output_batchnorms"] == {"folded": ["d2s_forward_out_bn", "d2s_backward_out_bn"], "kept": {}}
     convolutions = [op for op in op_details(qat_model) if op["op_name"] == "CONV_2D"
                     and "/quant_forward_attention/" in tensors[op["outputs"][0]]["name"]]

@@ -246,10 +246,23 @@ try:
 except legacy.TranslationError as error:
     refused = str(error)
 
-# As the QAT command prepares its model, with --forms of a non-default choice.
+# With a float-layer selection, the fusion before the float tail is still int8 (a plain one: local's).
+selected = qat.quantize_model(legacy.to_tf_keras(local, affine=True), "d2s_feature_5_conv")
+qat.initialise_ranges(legacy.to_tf_keras(local, affine=True), selected, [x])
+selected_interpreter = Interpreter(model_content=qat.convert_qat(selected, (64, 96)))
+selected_tensors = {t["index"]: t for t in selected_interpreter.get_tensor_details()}
+selected_fusion = [[selected_tensors[i]["dtype"].__name__ for i in op["inputs"][:2]]
+                   for op in op_details(selected_interpreter) if op["op_name"] == "CONV_2D"
+                   and "/quant_attention_logits/" in selected_tensors[op["outputs"][0]]["name"]]
+
+# As the QAT command prepares its model, with --forms of a non-default choice: the attention dense on
+# 4x4 blocks, the fusion on 1x2 blocks, stage 1's convolutions on 1x4 blocks (two with a BN folded in).
 model = trained_like(build_banet("markov", "mobilenet_v2", (64, 96), max_depth=80.0), rng)
 dense = {"block": [4, 4], "grouped": False, "split": False}
-tk_model, folded = rebuild(model, {"forward_attention": dense, "backward_attention": dense})
+tk_model, folded = rebuild(model, {"forward_attention": dense, "backward_attention": dense,
+                                   "attention_logits": {"block": [1, 2]},
+                                   **{f"d2s_{role}_1_conv": {"block": [1, 4]}
+                                      for role in ("forward", "backward", "feature")}})
 folded = folded["folded"]
 rebuild_gap = legacy.max_difference(model, tk_model, x)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(2)]
@@ -263,6 +276,10 @@ attention = [(op["op_name"], [int(d) for d in tensors[op["inputs"][1]]["shape"]]
                else None, bool(op["inputs"][1] not in produced) if op["op_name"] == "CONV_2D" else None)
              for op in op_details(interpreter)
              if re.search(r"/quant_(forward|backward)_attention/", tensors[op["outputs"][0]]["name"])]
+on_blocks = [([int(d) for d in tensors[op["inputs"][0]]["shape"]], [int(d) for d in tensors[op["inputs"][1]]["shape"]],
+              tensors[op["inputs"][1]]["dtype"].__name__, bool(op["inputs"][1] not in produced))
+             for op in op_details(interpreter) if op["op_name"] == "CONV_2D"
+             and re.search(r"/quant_(attention_logits|d2s_[a-z]+_1_conv)/", tensors[op["outputs"][0]]["name"])]
 maps = [op["op_name"] for op in op_details(interpreter)
         if re.search(r"/quant_d2s_(forward|backward)_(maps|out_bn|add)/", tensors[op["outputs"][0]]["name"])]
 context = [(op["op_name"], tensors[op["outputs"][0]]["dtype"].__name__,
@@ -274,7 +291,9 @@ interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype
 interpreter.invoke()
 deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).reshape(-1)
 simulated = qat_model(images[0], training=False).numpy().reshape(-1)
-print(json.dumps({"attention": attention, "maps": maps, "context": context, "all_ops": all_ops,
+print(json.dumps({"attention": attention, "on_blocks": on_blocks, "selected_fusion": selected_fusion,
+                  "blocks": {n: list(tk_model.get_layer(n).block) for n in ("attention_logits", "d2s_forward_1_conv")},
+                  "maps": maps, "context": context, "all_ops": all_ops,
                   "folded": folded, "rebuild_gap": rebuild_gap,
                   "local_folded": local_folded, "local_gap": local_gap, "local_fold_gap": local_fold_gap,
                   "refused": refused,
@@ -293,8 +312,9 @@ def forms_and_folds():
 
 
 @pytest.mark.slow
-def test_the_qat_model_takes_the_attention_forms_it_is_given(forms_and_folds):
-    """BANet-Markov's attention as one dense convolution on 4x4 blocks (the VNNI CPUs' int8 choice)."""
+def test_the_qat_model_takes_the_head_forms_it_is_given(forms_and_folds):
+    """BANet-Markov's attention as one dense convolution on 4x4 blocks (the VNNI CPUs' int8 choice), the fusion
+    on 1x2 blocks and stage 1's convolutions on 1x4 blocks."""
     report = forms_and_folds
     assert report["layers"] == {"forward_attention": [[4, 4], False, False],
                                 "backward_attention": [[4, 4], False, False]}
@@ -302,7 +322,20 @@ def test_the_qat_model_takes_the_attention_forms_it_is_given(forms_and_folds):
     # One convolution per direction, 5 maps on 4x4 blocks in and out, its filter a constant.
     assert len(convolutions) == 2, report["attention"]
     assert all(shape[0] == 5 * 16 and shape[-1] == 5 * 16 and constant for _, shape, constant in convolutions)
+    # The convolutions on blocks stay the tf_keras twins, int8 with constant int8 block kernels: the fusion
+    # 10 -> 5 maps on 1x2 blocks (20 -> 10 channels, 64 x 48 blocks), stage 1 96 -> 4 on 1x4 (384 -> 16, 32 x 12).
+    assert report["blocks"] == {"attention_logits": [1, 2], "d2s_forward_1_conv": [1, 4]}
+    on_blocks = sorted((x[1:], w, dtype, constant) for x, w, dtype, constant in report["on_blocks"])
+    assert on_blocks == [([32, 12, 384], [16, 1, 1, 384], "int8", True)] * 3 + [
+        ([64, 48, 20], [10, 3, 3, 20], "int8", True)], report["on_blocks"]
     assert report["median_relative_difference"] < 0.01, report
+
+
+@pytest.mark.slow
+def test_a_float_layer_selection_leaves_the_fusion_int8_in_the_qat_model(forms_and_folds):
+    # The fusion's only consumer is the float tail: int8 in post-training int8, and so in QAT, where it
+    # was a float convolution of dequantized maps while the selection kept anything float.
+    assert forms_and_folds["selected_fusion"] == [["int8", "int8"]]
 
 
 @pytest.mark.slow
@@ -332,7 +365,7 @@ def test_the_global_context_is_pooled_and_upsampled_by_int8_matrix_products_in_t
     assert not [op for op in report["context"] if op[0] == "TRANSPOSE" and op[2] >= 64 * 96], report["context"]
 
 
-def test_the_qat_forms_are_the_int8_attention_forms_and_bad_ones_are_refused():
+def test_the_qat_forms_are_the_int8_head_forms_and_bad_ones_are_refused():
     from banet_tf import build_banet
     from banet_tf.deploy import forms
     from banet_tf.errors import ConfigError
@@ -342,12 +375,19 @@ def test_the_qat_forms_are_the_int8_attention_forms_and_bad_ones_are_refused():
               "attention": {"kept": "4x4 blocks, one convolution", "layers": ["forward_attention",
                                                                            "backward_attention"]}}
     layer_forms = forms.qat_forms(chosen)
-    assert layer_forms == {name: {"block": [4, 4], "grouped": False, "split": False}
-                           for name in ("forward_attention", "backward_attention")}  # no fusion: stock in QAT
+    assert layer_forms == {"attention_logits": {"block": [1, 2]},
+                           **{name: {"block": [4, 4], "grouped": False, "split": False}
+                              for name in ("forward_attention", "backward_attention")}}
     forms.set_layer_forms(model, layer_forms)
     assert (model.get_layer("forward_attention").block, model.get_layer("backward_attention").split) == ((4, 4), False)
-    with pytest.raises(ConfigError, match="'attention_logits', which is no attention layer"):
-        forms.set_layer_forms(model, {"attention_logits": {"block": [1, 2]}})
+    assert model.get_layer("attention_logits").block == (1, 2)
+    forms.set_layer_forms(model, forms.qat_forms({"stage 1 1x1 convs": {"kept": "1x8 blocks",
+                                                                        "layers": ["d2s_forward_1_conv"]}}))
+    assert model.get_layer("d2s_forward_1_conv").block == (1, 8)
+    with pytest.raises(ConfigError, match="'d2s_forward_5_conv', which is no layer of banet_full_\\w+ with forms"):
+        forms.set_layer_forms(model, {"d2s_forward_5_conv": {"block": [1, 4]}})  # 1024 outputs: no forms
     with pytest.raises(ConfigError, match="forward_attention.block to \\(3, 3\\)"):
         forms.set_layer_forms(model, {"forward_attention": {"block": [3, 3]}})
+    with pytest.raises(ConfigError, match="attention_logits.split to False"):
+        forms.set_layer_forms(model, {"attention_logits": {"split": False}})
     assert forms.qat_forms({"fusion": None, "attention": None}) == {}

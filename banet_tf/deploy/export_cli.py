@@ -304,7 +304,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     forms = {}
     for precision, formats in PRECISIONS.items():
         taking = [fmt for fmt in args.formats if fmt in formats] + (["qat_int8"] if precision == "int8" and args.qat
-                                                                    else [])  # its attention forms: forms.qat_forms
+                                                                    else [])  # its head forms: forms.qat_forms
         if taking:
             forms[precision] = {"formats": [fmt for fmt in taking if fmt != "qat_int8"],
                                 "chosen": choose_forms(model, args.threads, precision=precision)}

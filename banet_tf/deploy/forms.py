@@ -217,43 +217,56 @@ def apply_forms(model, chosen: dict) -> None:
         _set(layers, forms[report["kept"]])
 
 
+def _forms_of(what: str) -> dict:
+    """The forms of a `choose_forms` group, by its name."""
+    if what == "fusion":
+        return FUSION_FORMS
+    if what == "attention":
+        return ATTENTION_FORMS
+    if re.fullmatch(r"stage \d+ 1x1 convs", what):
+        return STAGE_CONV_FORMS
+    raise ValueError(f"no head forms are called {what!r}")
+
+
 def qat_forms(chosen: dict) -> dict[str, dict]:
-    """`{layer name: {attribute: value}}` of the attention forms that `chosen` (int8's) kept, JSON-ready.
+    """`{layer name: {attribute: value}}` of every form that `chosen` (int8's) kept, JSON-ready.
 
     What the QAT model takes of int8's choice, for `python -m banet_tf.deploy.qat --forms`: its attention
-    layers are the tf_keras twins of the same forms (`banet_tf.deploy.legacy`), while tfmot's registry
-    quantizes the fusion and the stage convolutions as stock Conv2D layers, which compute plain.
+    layers are the tf_keras twins of the same forms, and so are the fusion and stage convolutions on
+    blocks, while a plain one is tfmot's stock Conv2D (`banet_tf.deploy.legacy`).
     """
-    report = chosen.get("attention")
-    if not report:
-        return {}
-    form = {attribute: list(value) if isinstance(value, tuple) else value
-            for attribute, value in ATTENTION_FORMS[report["kept"]].items()}
-    return {name: dict(form) for name in report["layers"]}
+    layer_forms = {}
+    for what, report in chosen.items():
+        if report:
+            form = {attribute: list(value) if isinstance(value, tuple) else value
+                    for attribute, value in _forms_of(what)[report["kept"]].items()}
+            layer_forms.update({name: dict(form) for name in report["layers"]})
+    return layer_forms
 
 
 def set_layer_forms(model, layer_forms: dict[str, dict]) -> None:
-    """Sets `qat_forms`'s `{layer name: {attribute: value}}` on `model`'s attention layers.
+    """Sets `qat_forms`'s `{layer name: {attribute: value}}` on `model`'s layers that have forms.
 
     Raises:
-        ConfigError: a name that is no attention layer of `model`, or an
-            attribute or value that is none of `ATTENTION_FORMS`'.
+        ConfigError: a name that is no layer of `model` with forms to choose
+            from (`choose_forms`' groups), or an attribute or value that is
+            none of its forms'.
     """
     from banet_tf.errors import ConfigError
-    from banet_tf.layers import DirectionalAttention
 
-    layers = {layer.name: layer for layer in model.layers if isinstance(layer, DirectionalAttention)}
-    allowed = {(attribute, tuple(value) if isinstance(value, list | tuple) else value)
-               for form in ATTENTION_FORMS.values() for attribute, value in form.items()}
+    layers = {layer.name: (layer, forms) for layers, forms, _ in _groups(model).values() for layer in layers}
     for name, attributes in layer_forms.items():
         if name not in layers:
-            raise ConfigError(f"--forms names {name!r}, which is no attention layer of {model.name} "
+            raise ConfigError(f"--forms names {name!r}, which is no layer of {model.name} with forms "
                              f"(those are {', '.join(layers) or 'none'})")
+        layer, forms = layers[name]
+        allowed = {(attribute, tuple(value) if isinstance(value, list | tuple) else value)
+                   for form in forms.values() for attribute, value in form.items()}
         for attribute, value in attributes.items():
             value = tuple(value) if isinstance(value, list) else value
             if (attribute, value) not in allowed:
-                raise ConfigError(f"--forms sets {name}.{attribute} to {value!r}, which is no attention form's")
-            setattr(layers[name], attribute, value)
+                raise ConfigError(f"--forms sets {name}.{attribute} to {value!r}, which is none of its forms'")
+            setattr(layer, attribute, value)
 
 
 def describe(forms: dict) -> str:

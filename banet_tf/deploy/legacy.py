@@ -90,8 +90,10 @@ class StageBatchNormalization(_AffineInferenceBatchNormalization):
 class BlockConvolution(tf_keras.layers.Conv2D):
     """tf_keras twin of `banet_tf.layers.BlockConvolution`: the same weights, computed on the same blocks.
 
-    For QAT the translation takes a plain Conv2D instead (`_translate`), the
-    layer tfmot's registry quantizes.
+    For QAT a plain one (a `(1, 1)` block) becomes a stock Conv2D instead
+    (`QAT_STOCK`), the layer tfmot's registry quantizes; one on blocks stays
+    this twin, which `banet_tf.deploy.qat.schemes` quantizes as tfmot
+    quantizes a Conv2D.
     """
 
     def __init__(self, filters, kernel_size, block=banet_layers.FUSION_BLOCK, **kwargs):
@@ -204,8 +206,9 @@ CUSTOM_LAYERS = {cls.__name__: cls for cls in (ImagePreprocessing, DepthToSpace,
 
 
 # For QAT (`to_tf_keras(affine=True)`): the twins that tfmot's registry would not know, as stock layers.
-# Each as `(stock class, its config from the twin's)`. The global context's pooling and upsampling
-# become stock layers too, several each (`_context_products`).
+# Each as `(stock class, its config from the twin's)`; a BlockConvolution only where it computes plain
+# (`_stock_for_qat`). The global context's pooling and upsampling become stock layers too, several each
+# (`_context_products`).
 QAT_STOCK = {
     BlockConvolution: (tf_keras.layers.Conv2D, lambda config: config),
     StageBatchNormalization: (tf_keras.layers.BatchNormalization, lambda config: config),
@@ -256,6 +259,15 @@ class TranslationError(BanetError, ValueError):
     """A layer of the Keras 3 model that has no tf_keras counterpart here."""
 
 
+def _stock_for_qat(cls, config: dict) -> bool:
+    """Whether QAT takes `QAT_STOCK`'s stock layer for a twin of this config: a BlockConvolution on blocks
+    stays the twin, so that the QAT file computes the fusion and stage convolutions in the form that the
+    post-training int8 export kept (`banet_tf.deploy.forms.qat_forms`)."""
+    if cls is BlockConvolution:
+        return tuple(config.get("block", (1, 1))) == (1, 1)
+    return cls in QAT_STOCK
+
+
 def _layer_config(layer, affine: bool = False) -> tuple[type, dict]:
     """The tf_keras class of a Keras 3 layer and the config arguments that class takes (`QAT_STOCK`'s with `affine`)."""
     name = type(layer).__name__
@@ -263,7 +275,7 @@ def _layer_config(layer, affine: bool = False) -> tuple[type, dict]:
     if cls is None:
         raise TranslationError(f"layer {layer.name!r} ({name}) has no tf_keras counterpart")
     config = layer.get_config()
-    if affine and cls in QAT_STOCK:
+    if affine and _stock_for_qat(cls, config):
         cls, translate = QAT_STOCK[cls]
         config = translate(config)
     # A twin passes most of its arguments on to its stock base class: those count as taken too.

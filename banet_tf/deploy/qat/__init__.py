@@ -24,9 +24,10 @@ they are quantized like any convolution rather than left float; BN
 statistics are frozen during the fine-tune. As in the post-training export,
 the attention D2S modules' output BNs are folded into the layers before
 them (`banet_tf.deploy.fold`; frozen, their scales and offsets go into
-those layers' weights), and the attention layers take the forms that the
-int8 export kept (`--forms`). The fusion and the stage convolutions are
-stock Conv2D layers, computed plain; the global context's pooling and
+those layers' weights), and the head takes the forms that the int8 export
+kept (`--forms`): the attention layers', and the fusion and stage
+convolutions on blocks where int8 keeps them so (plain ones are stock
+Conv2D layers); the global context's pooling and
 upsampling are the Keras 3 layers' matrix products on the maps' planes, as
 stock Dense layers with frozen kernels. What is quantized mirrors the
 PTQ export: the backbone, the D2S modules and the

@@ -30,9 +30,9 @@ def parse_args(argv=None):
     qat_options.add_arguments(parser)
     parser.add_argument("--float-layers", help="regular expression of the layer names to keep float, as the "
                              "post-training int8 export's float-layer selection did (default: the float tail only)")
-    parser.add_argument("--forms", help="JSON object {layer name: {attribute: value}}: the attention layers' "
-                             "forms that the post-training int8 export kept (banet_tf.deploy.forms.qat_forms; "
-                             "default: the layers' own)")
+    parser.add_argument("--forms", help="JSON object {layer name: {attribute: value}}: the head's forms (the "
+                             "attention's, the fusion's and the stage convolutions' blocks) that the post-training "
+                             "int8 export kept (banet_tf.deploy.forms.qat_forms; default: the layers' own)")
     parser.add_argument("--calibration-samples", type=int, default=16,
                         help="images whose float ranges start the fake-quantizers (default 16)")
     parser.add_argument("--held-out-samples", type=int, default=16,
@@ -63,7 +63,7 @@ def parse_args(argv=None):
 def rebuild(model, layer_forms: dict):
     """`(tf_keras model, fold report)`: the Keras 3 `model` in the post-training int8 export's head, rebuilt.
 
-    The attention layers take `layer_forms` (`--forms`, `forms.qat_forms` of
+    The head's layers take `layer_forms` (`--forms`, `forms.qat_forms` of
     int8's choice) and the output BNs are folded, as the int8 export does;
     the rebuild takes the folds into its weights (`legacy._folded`).
     """
@@ -73,7 +73,7 @@ def rebuild(model, layer_forms: dict):
     set_layer_forms(model, layer_forms)
     if layer_forms:
         kept = sorted({json.dumps(form, sort_keys=True) for form in layer_forms.values()})
-        print(f"attention forms of the int8 export: {'; '.join(kept)} ({', '.join(layer_forms)})", flush=True)
+        print(f"head forms of the int8 export: {'; '.join(kept)} ({', '.join(layer_forms)})", flush=True)
     folded = fold.fold_output_batchnorms(model)
     print(f"output BNs, {fold.describe(folded)}", flush=True)
     return legacy.to_tf_keras(model, affine=True), folded

@@ -3,7 +3,8 @@
 Depthwise kernels per output channel (`DepthwiseWeightsQuantizer`), the
 float tail without fake-quantization, the stage convolutions whose maps stay
 float with their weights fake-quantized only (`WeightsOnlyQuantizeConfig`),
-and the attention kernels left for the converter to fold (`_config_for`).
+and the kernels of the attention and of the convolutions on blocks left for
+the converter to fold (`_config_for`).
 """
 
 from __future__ import annotations
@@ -153,7 +154,16 @@ def _config_for(layer, float_layers=None):
     feeds_int8 = any(not is_float(c.name) for c in consumers)
     if float_layers and re.fullmatch(float_layers, layer.name):
         return OutputQuantizeConfig() if feeds_int8 else NoQuantizeConfig()
-    if float_layers and consumers and not feeds_int8 and isinstance(layer, tf_keras.layers.Conv2D) \
+    # A convolution whose consumers the selection keeps float (a stage's, before the map stacks); not one
+    # before the float tail alone (the fusion), which post-training int8 computes in int8 and dequantizes.
+    float_output = bool(float_layers and consumers and all(re.fullmatch(float_layers, c.name) for c in consumers))
+    if isinstance(layer, legacy.BlockConvolution):
+        # On blocks (a plain one is a stock Conv2D): the kernel without fake-quantization, as the
+        # attention's, for the converter to quantize the constant block kernel per output channel (a
+        # fake-quantized kernel before the block kernel's assembly does not convert); the output as tfmot
+        # quantizes a Conv2D's, or float.
+        return NoQuantizeConfig() if float_output else OutputQuantizeConfig()
+    if float_output and isinstance(layer, tf_keras.layers.Conv2D) \
             and not isinstance(layer, tf_keras.layers.DepthwiseConv2D):
         return WeightsOnlyQuantizeConfig()
     if layer.name in FLOAT_LAYERS or isinstance(layer, SCALE_PRESERVING):
