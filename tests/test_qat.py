@@ -178,7 +178,7 @@ def test_the_input_normalisation_keeps_the_range_of_every_input_value(fidelity):
 @pytest.mark.slow
 def test_fake_quant_ranges_start_at_the_float_models_calibrated_ranges(fidelity):
     # tfmot starts each at [-6, 6]; a PTQ-like start is the float model's range on the calibration images.
-    assert fidelity["ranges_checked"] >= 18  # the head's (the maps that a stack quantizes have none of their own)
+    assert fidelity["ranges_checked"] >= 20  # the head's
     assert max(fidelity["range_errors"]) < 1e-4, fidelity["range_errors"]
     assert fidelity["input_range"] == [0.0, 255.0]
 
@@ -287,7 +287,7 @@ context = [(op["op_name"], tensors[op["outputs"][0]]["dtype"].__name__,
            if re.search(r"/quant_d2s_forward_context_(pool|upsample)", tensors[op["outputs"][0]]["name"])]
 all_ops = sorted({op["op_name"] for op in op_details(interpreter)})
 requantized = [tensors[op["inputs"][0]]["name"] for op in op_details(interpreter) if op["op_name"] == "QUANTIZE"
-               and tensors[op["inputs"][0]]["dtype"] == np.int8]  # int8 to int8 (the input is uint8)
+               and tensors[op["inputs"][0]]["dtype"] != np.float32]
 inp = interpreter.get_input_details()[0]
 interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype(np.uint8))
 interpreter.invoke()
