@@ -286,8 +286,6 @@ context = [(op["op_name"], tensors[op["outputs"][0]]["dtype"].__name__,
             int(np.prod(tensors[op["outputs"][0]]["shape"]))) for op in op_details(interpreter)
            if re.search(r"/quant_d2s_forward_context_(pool|upsample)", tensors[op["outputs"][0]]["name"])]
 all_ops = sorted({op["op_name"] for op in op_details(interpreter)})
-requantized = [tensors[op["inputs"][0]]["name"] for op in op_details(interpreter) if op["op_name"] == "QUANTIZE"
-               and tensors[op["inputs"][0]]["dtype"] != np.float32]
 inp = interpreter.get_input_details()[0]
 interpreter.set_tensor(inp["index"], np.clip(np.round(images[0]), 0, 255).astype(np.uint8))
 interpreter.invoke()
@@ -295,7 +293,7 @@ deployed = interpreter.get_tensor(interpreter.get_output_details()[0]["index"]).
 simulated = qat_model(images[0], training=False).numpy().reshape(-1)
 print(json.dumps({"attention": attention, "on_blocks": on_blocks, "selected_fusion": selected_fusion,
                   "blocks": {n: list(tk_model.get_layer(n).block) for n in ("attention_logits", "d2s_forward_1_conv")},
-                  "maps": maps, "requantized": requantized, "context": context, "all_ops": all_ops,
+                  "maps": maps, "context": context, "all_ops": all_ops,
                   "folded": folded, "rebuild_gap": rebuild_gap,
                   "local_folded": local_folded, "local_gap": local_gap, "local_fold_gap": local_fold_gap,
                   "refused": refused,
@@ -331,14 +329,6 @@ def test_the_qat_model_takes_the_head_forms_it_is_given(forms_and_folds):
     assert on_blocks == [([32, 12, 384], [16, 1, 1, 384], "int8", True)] * 3 + [
         ([64, 48, 20], [10, 3, 3, 20], "int8", True)], report["on_blocks"]
     assert report["median_relative_difference"] < 0.01, report
-
-
-@pytest.mark.slow
-def test_the_stacked_maps_take_the_stacks_scale_in_the_qat_model(forms_and_folds):
-    # The stage convolutions' maps and the attention's, each stacked for the next step, have no range of
-    # their own: the converter gives them the stack's, as in post-training int8, where a range of their own
-    # made it requantize each stage's full-resolution map (and the attention's) before the stacking.
-    assert forms_and_folds["requantized"] == []
 
 
 @pytest.mark.slow

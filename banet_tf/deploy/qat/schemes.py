@@ -64,15 +64,13 @@ class NoQuantizeConfig(OutputQuantizeConfig):
 
 
 class WeightsOnlyQuantizeConfig(OutputQuantizeConfig):
-    """The kernel fake-quantized per output channel, as the converter quantizes it; the output without a range.
+    """The kernel fake-quantized per output channel, as the converter quantizes it; the output left float.
 
     For a convolution whose every consumer stays float: with its output
     fake-quantized, the converter would carry that int8 scale on through the
     float layers' scale-preserving ops (depth-to-space, reshape) up to their
     concatenation, and quantize the concatenation at one input's scale,
     clipping the others; the float model the fine-tune saw has no such clip.
-    And for a stage convolution whose map the int8 stacking quantizes: the
-    converter gives its output the stack's scale (`_config_for`).
     """
 
     def get_weights_and_quantizers(self, layer):
@@ -130,11 +128,6 @@ class QuantizeScheme(quantize.default_8bit.Default8BitQuantizeScheme):
         return QuantizeRegistry()
 
 
-# The head's layers whose maps are stacked (`_stacked`): the D2S modules' stage convolutions and the
-# attention (`models.head`); the backbone's quantization stays tfmot's.
-STACKED_LAYERS = re.compile(r"d2s_[a-z]+_\d+_conv|(?:forward|backward)_attention")
-# Layers that move a map without changing its values, between a layer and the stacking of its maps.
-_MOVES = (legacy.DepthToSpace, tf_keras.layers.Reshape, tf_keras.layers.Permute)
 SCALE_PRESERVING = (legacy.DepthToSpace, tf_keras.layers.AveragePooling2D, tf_keras.layers.UpSampling2D)
 
 
@@ -143,25 +136,6 @@ def quantize_configs() -> dict:
     return {**legacy.CUSTOM_LAYERS, "OutputQuantizeConfig": OutputQuantizeConfig,
             "NoQuantizeConfig": NoQuantizeConfig,
             "WeightsOnlyQuantizeConfig": WeightsOnlyQuantizeConfig}
-
-
-def _stacked(layer, is_float) -> bool:
-    """Whether `layer`'s maps go, moved only (`_MOVES`), into an int8 concatenation and nowhere else.
-
-    A D2S module's stage convolution (its depth-to-space, then the stacking of
-    the five stages, `models.head.concatenate_maps`) and the attention of
-    BANet-Full, Markov and Local (stacked with the other direction's for the
-    fusion). Without a range of its own the converter gives the layer's
-    output the stack's scale, as post-training int8 does; with one it
-    requantizes each of the stack's full-resolution inputs.
-    """
-    consumers = [node.outbound_layer for node in layer._outbound_nodes]
-    for consumer in consumers:
-        while isinstance(consumer, _MOVES) and len(consumer._outbound_nodes) == 1:
-            consumer = consumer._outbound_nodes[0].outbound_layer
-        if not isinstance(consumer, tf_keras.layers.Concatenate) or is_float(consumer.name):
-            return False
-    return bool(consumers)
 
 
 def _config_for(layer, float_layers=None):
@@ -183,14 +157,13 @@ def _config_for(layer, float_layers=None):
     # A convolution whose consumers the selection keeps float (a stage's, before the map stacks); not one
     # before the float tail alone (the fusion), which post-training int8 computes in int8 and dequantizes.
     float_output = bool(float_layers and consumers and all(re.fullmatch(float_layers, c.name) for c in consumers))
-    stacked = bool(STACKED_LAYERS.fullmatch(layer.name)) and _stacked(layer, is_float)
     if isinstance(layer, legacy.BlockConvolution):
         # On blocks (a plain one is a stock Conv2D): the kernel without fake-quantization, as the
         # attention's, for the converter to quantize the constant block kernel per output channel (a
         # fake-quantized kernel before the block kernel's assembly does not convert); the output as tfmot
-        # quantizes a Conv2D's, or not at all.
-        return NoQuantizeConfig() if float_output or stacked else OutputQuantizeConfig()
-    if (float_output or stacked) and isinstance(layer, tf_keras.layers.Conv2D) \
+        # quantizes a Conv2D's, or float.
+        return NoQuantizeConfig() if float_output else OutputQuantizeConfig()
+    if float_output and isinstance(layer, tf_keras.layers.Conv2D) \
             and not isinstance(layer, tf_keras.layers.DepthwiseConv2D):
         return WeightsOnlyQuantizeConfig()
     if layer.name in FLOAT_LAYERS or isinstance(layer, SCALE_PRESERVING):
@@ -199,9 +172,8 @@ def _config_for(layer, float_layers=None):
         # Kernels without fake-quantization: the converter then folds the n kernels into the constant
         # block kernels of the fast form and quantizes those per output channel, as for post-training
         # int8. Fake-quantized, each kernel would be an int8 tensor of its own scale, assembled at run
-        # time by concatenations that requantize (and clip) all of them to one scale. Stacked with the
-        # other direction's maps for the fusion, the maps take the stack's range (`_stacked`).
-        return NoQuantizeConfig() if stacked else OutputQuantizeConfig()
+        # time by concatenations that requantize (and clip) all of them to one scale.
+        return OutputQuantizeConfig()
     if isinstance(layer, legacy.MapAddition):  # as tfmot quantizes Add; before a ReLU (a folded output BN's
         # module), as tfmot quantizes Add + ReLU: the ReLU's range only, so that the converter fuses the two
         if len(consumers) == 1 and isinstance(consumers[0], tf_keras.layers.ReLU):
