@@ -92,8 +92,8 @@ class BlockConvolution(tf_keras.layers.Conv2D):
 
     For QAT a plain one (a `(1, 1)` block) becomes a stock Conv2D instead
     (`QAT_STOCK`), the layer tfmot's registry quantizes; one on blocks stays
-    this twin, which `banet_tf.deploy.qat.schemes` quantizes as tfmot
-    quantizes a Conv2D.
+    this twin, whose output `banet_tf.deploy.qat.schemes` fake-quantizes as
+    tfmot does a Conv2D's, its block kernel left for the converter.
     """
 
     def __init__(self, filters, kernel_size, block=banet_layers.FUSION_BLOCK, **kwargs):
