@@ -247,8 +247,9 @@ except legacy.TranslationError as error:
     refused = str(error)
 
 # With a float-layer selection, the fusion before the float tail is still int8 (a plain one: local's).
-selected = qat.quantize_model(legacy.to_tf_keras(local, affine=True), "d2s_feature_5_conv")
-qat.initialise_ranges(legacy.to_tf_keras(local, affine=True), selected, [x])
+local_rebuild = legacy.to_tf_keras(local, affine=True)
+selected = qat.quantize_model(local_rebuild, "d2s_feature_5_conv")
+qat.initialise_ranges(local_rebuild, selected, [x])
 selected_interpreter = Interpreter(model_content=qat.convert_qat(selected, (64, 96)))
 selected_tensors = {t["index"]: t for t in selected_interpreter.get_tensor_details()}
 selected_fusion = [[selected_tensors[i]["dtype"].__name__ for i in op["inputs"][:2]]

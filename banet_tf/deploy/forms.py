@@ -173,7 +173,8 @@ def _groups(model) -> dict:
         forms = {name: form for name, form in forms.items() if form["grouped"] or not form["split"]}
     if not any(len(attention_parts(layer.ranges)) > 1 for layer in attention):  # nothing to split
         forms = {name: form for name, form in forms.items() if form["split"]}
-    groups = {"fusion": ([layer for layer in convolutions if layer.name == FUSION_LAYER], FUSION_FORMS,
+    # The forms of the fusion and the stages are `_forms_of` their group's name, which `qat_forms` reads too.
+    groups = {"fusion": ([layer for layer in convolutions if layer.name == FUSION_LAYER], _forms_of("fusion"),
                          _convolution_timing),
               "attention": (attention, forms, _attention_timing)}
     stages: dict[int, list] = {}
@@ -182,7 +183,8 @@ def _groups(model) -> dict:
         if match and layer.filters <= STAGE_CONV_MAX_FILTERS:
             stages.setdefault(int(match.group(1)), []).append(layer)
     for stage, layers in sorted(stages.items()):
-        groups[f"stage {stage} 1x1 convs"] = (layers, STAGE_CONV_FORMS, _convolution_timing)
+        name = f"stage {stage} 1x1 convs"
+        groups[name] = (layers, _forms_of(name), _convolution_timing)
     return groups
 
 
@@ -218,7 +220,7 @@ def apply_forms(model, chosen: dict) -> None:
 
 
 def _forms_of(what: str) -> dict:
-    """The forms of a `choose_forms` group, by its name."""
+    """All the forms of a `choose_forms` group, by its name (`_groups` offers the attention a subset)."""
     if what == "fusion":
         return FUSION_FORMS
     if what == "attention":
