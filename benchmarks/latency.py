@@ -90,7 +90,7 @@ def trained_like_statistics(model, seed: int = 0) -> None:
 def convert_variant(variant: str, args, workdir: str) -> dict:
     from banet_tf.deploy.export import convert, export_saved_models, int8_float_reference
     from banet_tf.deploy.fold import fold_output_batchnorms
-    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe
+    from banet_tf.deploy.forms import GPU_PRECISIONS, PRECISIONS, choose_forms, describe
     from banet_tf.models.estimator import build_banet
     from banet_tf.summary import summarize
 
@@ -99,7 +99,8 @@ def convert_variant(variant: str, args, workdir: str) -> dict:
     macs = summarize(model)["macs"]["total"]
     fold_output_batchnorms(model)  # as the export does
     # Each precision's forms timed and kept, as the export does.
-    forms = {precision: {"formats": [precision], "chosen": choose_forms(model, args.threads, precision=precision)}
+    forms = {precision: {"formats": [precision], "chosen": choose_forms(model, args.threads, precision=precision,
+                                                                        gpu=precision in GPU_PRECISIONS)}
              for precision in PRECISIONS}
     folder = os.path.join(workdir, variant)
     saved = export_saved_models(model, folder, forms, folder)

@@ -204,6 +204,14 @@ def test_each_precision_keeps_its_own_forms_and_either_is_set_again(monkeypatch)
     assert int8["attention"]["kept"] == "2x4 blocks" and "float32_ms" not in int8["attention"]
     assert float32["attention"]["kept"] == "2x4 blocks, one convolution" and set(float32["attention"]) == {
         "kept", "float32_ms", "layers", "threads"}
+    # For a GPU, only the forms its delegate runs whole: int8's fastest split form is passed over, at its cost.
+    gpu = forms.choose_forms(model, threads=1, gpu=True)
+    assert gpu["attention"]["kept"] == "2x4 blocks, one convolution"
+    assert gpu["attention"]["gpu"] == {"fastest": "2x4 blocks", "cost": round(1.08 / 0.08, 4)}
+    assert "at 13.50x the CPU time of 2x4 blocks" in forms.describe(gpu)
+    assert [name for name, form in forms.ATTENTION_FORMS.items() if forms.gpu_runs(form)] == [
+        "2x4 blocks, one convolution", "4x4 blocks, one convolution"]
+    assert all(forms.gpu_runs(form) for form in [*forms.FUSION_FORMS.values(), *forms.STAGE_CONV_FORMS.values()])
     assert forms.differ(int8, float32) and not forms.differ(int8, int8)
     assert {layer.split for layer in attention} == {False}  # the last choice is set
     forms.apply_forms(model, int8)

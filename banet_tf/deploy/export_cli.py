@@ -294,7 +294,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         int8_float_reference,
         model_description,
     )
-    from banet_tf.deploy.forms import PRECISIONS, choose_forms, describe, qat_forms
+    from banet_tf.deploy.forms import GPU_PRECISIONS, PRECISIONS, choose_forms, describe, qat_forms
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
 
@@ -307,7 +307,8 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
                                                                     else [])  # its head forms: forms.qat_forms
         if taking:
             forms[precision] = {"formats": [fmt for fmt in taking if fmt != "qat_int8"],
-                                "chosen": choose_forms(model, args.threads, precision=precision)}
+                                "chosen": choose_forms(model, args.threads, precision=precision,
+                                                       gpu=precision in GPU_PRECISIONS)}
             print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
     saved_models = export_saved_models(model, out, forms, scratch)
     second = sorted(fmt for fmt, folder in saved_models.items() if folder != saved_models["float32"])

@@ -30,6 +30,13 @@ in float32 (for the float32 and float16 files, `PRECISIONS`), one
 invocation of each form in turn, and keeps the faster of each;
 `export.json` records the timings and the forms kept (`forms`). A form
 changes how a layer computes, not what (tests/test_blocks.py).
+
+The float32 and float16 files are the ones a GPU runs, so their choice is
+among the forms a GPU delegate takes whole (`gpu_runs`): the attention's
+grouped and split forms stack the maps' planes into 6-D blocks, which
+LiteRT's GPU delegate leaves to the CPU (measured on WebGPU,
+`banet_tf.runtime.browser`). Every form is still timed, and the report
+says what the GPU forms cost on this CPU against the fastest of all.
 """
 
 from __future__ import annotations
@@ -57,6 +64,20 @@ TIMED_RUNS = 100  # interleaved rounds of one invocation of each form
 # The precision each form choice is timed in, and the export formats that take its choice: float16
 # weights run float32 kernels under XNNPACK; dynamic-range weights are int8.
 PRECISIONS = {"int8": ("int8", "dynamic"), "float32": ("float32", "float16")}
+# The precisions whose files must run whole on a GPU: their forms are chosen among `gpu_runs` ones.
+GPU_PRECISIONS = ("float32",)
+
+
+def gpu_runs(form: dict) -> bool:
+    """Whether LiteRT's GPU delegate runs a form whole.
+
+    The attention's grouped and split forms go through `planes_to_blocks`,
+    a reshape and transpose of 6-D tensors, which the GPU delegate does not
+    take ("bad input dims size: 6"); its one-convolution forms and the
+    convolutions on blocks (`to_blocks`: `space_to_depth` and 4-D reshapes)
+    stay within 4-D.
+    """
+    return not form.get("grouped", False) and not form.get("split", False)
 
 
 def _interpreter(input_shapes, compute, threads: int, precision: str):
@@ -148,17 +169,22 @@ def _set(layers, form: dict) -> None:
             setattr(layer, attribute, value)
 
 
-def _choose(layers, forms, timing, threads, runs, precision) -> dict | None:
-    """Times `layers` in each of `forms` (`_time_forms`), sets the fastest on them."""
+def _choose(layers, forms, timing, threads, runs, precision, gpu: bool) -> dict | None:
+    """Times `layers` in each of `forms` (`_time_forms`), sets the fastest on them (of `gpu_runs` ones if `gpu`)."""
     if not layers:
         return None
     shapes, compute = timing(layers)
     medians = {name: round(ms, 3)
                for name, ms in _time_forms(shapes, compute, forms, threads, runs, precision).items()}
-    kept = min(medians, key=medians.get)
+    fastest = min(medians, key=medians.get)
+    kept = min((name for name in medians if gpu_runs(forms[name])), key=medians.get) if gpu else fastest
     _set(layers, forms[kept])
-    return {"kept": kept, f"{precision}_ms": medians, "layers": [layer.name for layer in layers],
-            "threads": threads}
+    report = {"kept": kept, f"{precision}_ms": medians, "layers": [layer.name for layer in layers],
+              "threads": threads}
+    if gpu:
+        # What running whole on a GPU costs on this CPU: the kept form's time against the fastest form's.
+        report["gpu"] = {"fastest": fastest, "cost": round(medians[kept] / medians[fastest], 4)}
+    return report
 
 
 def _groups(model) -> dict:
@@ -188,22 +214,25 @@ def _groups(model) -> dict:
     return groups
 
 
-def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "int8") -> dict:
+def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "int8", gpu: bool = False) -> dict:
     """Sets `model`'s fusion, attention and few-output stage convolutions to their fastest forms here.
 
-    Each form is timed in `precision` (one of `PRECISIONS`) under LiteRT.
-    Returns what was timed and kept; `apply_forms` sets a choice again.
+    Each form is timed in `precision` (one of `PRECISIONS`) under LiteRT;
+    with `gpu`, the fastest of those a GPU delegate runs whole is kept
+    (`gpu_runs`). Returns what was timed and kept; `apply_forms` sets a
+    choice again.
 
     Returns:
         `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
         stages whose convolutions have few outputs), each None where the
         model has no such layer (vanilla), else `{"kept": form,
         "<precision>_ms": {form: median ms}, "layers": [names], "threads":
-        threads}`.
+        threads}`, with `gpu`: `"gpu": {"fastest": form, "cost": kept's
+        time / fastest's}` too.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(PRECISIONS)}.")
-    return {what: _choose(layers, forms, timing, threads, runs, precision)
+    return {what: _choose(layers, forms, timing, threads, runs, precision, gpu)
             for what, (layers, forms, timing) in _groups(model).items()}
 
 
@@ -278,7 +307,10 @@ def describe(forms: dict) -> str:
         if report:
             (key, timings), = ((k, v) for k, v in report.items() if k.endswith("_ms"))
             timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in timings.items())
-            parts.append(f"{what}: {report['kept']} ({key[:-3]} here: {timed})")
+            gpu = report.get("gpu")
+            cost = "" if not gpu else "; a GPU runs it whole" + (
+                f", at {gpu['cost']:.2f}x the CPU time of {gpu['fastest']}" if gpu["fastest"] != report["kept"] else "")
+            parts.append(f"{what}: {report['kept']} ({key[:-3]} here: {timed}{cost})")
     return "; ".join(parts) or "no head forms to choose (vanilla)"
 
 
