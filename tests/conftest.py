@@ -112,3 +112,15 @@ def pytest_collection_modifyitems(config, items):
         return (0, *counts) if counts[1] else (2, 0, 0)
 
     items.sort(key=weight)  # stable: a unit's tests keep their order
+
+
+def require_browser():
+    """Skips, saying why, where Chromium, Node or web/'s npm packages are absent; CI (BANET_REQUIRE_WEB=1) fails."""
+    from banet_tf.runtime import browser
+
+    reason = browser.missing()
+    if reason is None:
+        return
+    if os.environ.get("BANET_REQUIRE_WEB") == "1":
+        pytest.fail(f"the browser tests must run here (BANET_REQUIRE_WEB=1): {reason}")
+    pytest.skip(f"the browser page's tests need Chromium, Node.js and `npm ci` in web/: {reason}")

@@ -793,3 +793,139 @@ def test_the_runtime_quantizes_integer_inputs_by_their_scale_and_zero_point(dtyp
     step = model.output_scale
     assert 0 < step < 0.1
     assert np.abs(depth - reference).max() < 12 * step and np.abs(depth - reference).mean() < 2 * step
+
+
+def _encoded(array: np.ndarray) -> str:
+    import base64
+
+    return base64.b64encode(np.ascontiguousarray(array).tobytes()).decode()
+
+
+def _decoded(text: str, shape, dtype=np.float32) -> np.ndarray:
+    import base64
+
+    return np.frombuffer(base64.b64decode(text), dtype).reshape(shape)
+
+
+def _page_call(function: str, **arguments) -> str:
+    return f"window.banet.{function}({json.dumps(arguments)})"
+
+
+@pytest.mark.slow
+def test_the_export_measures_where_webgpu_runs_each_files_ops(exported):
+    from conftest import require_browser
+
+    require_browser()
+    folder, result = exported
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    report = json.loads((folder / "export.json").read_text())
+    assert report["webgpu"]["measured"] and report["webgpu"]["runtime"].startswith("LiteRT.js ")
+    for fmt in ("float32", "int8", "qat_int8"):
+        placement = report["files"][fmt]["webgpu"]
+        assert placement["gpu"] + placement["cpu"] == placement["ops"] > 0, (fmt, placement)
+        assert f"banet_{fmt}.tflite on WebGPU: " in result.stdout
+    # float32 takes the head forms a GPU delegate runs whole, and does; the export says what they cost.
+    assert report["files"]["float32"]["webgpu"]["fully"], report["files"]["float32"]["webgpu"]
+    assert "gpu" in report["forms"]["float32"]["chosen"]["attention"]
+    assert "GPU-delegate compatible" not in result.stdout
+
+
+@pytest.mark.slow
+def test_the_browser_gives_the_python_runtimes_depth_on_wasm_and_webgpu(exported, tmp_path):
+    from conftest import require_browser
+
+    require_browser()
+    from banet_tf.data.middlebury import load_motorcycle
+    from banet_tf.runtime.browser import BrowserPage
+    from banet_tf.runtime.imaging import fit_to_input
+    from banet_tf.runtime.infer import predict_image
+    from banet_tf.runtime.litert import DepthModel
+
+    folder, _ = exported
+    rgb = np.ascontiguousarray(load_motorcycle()[0])
+    h, w = rgb.shape[:2]
+    runs = [("banet_float32.tflite", "wasm", None), ("banet_int8.tflite", "wasm", None),
+            ("banet_int8.tflite", "wasm", 2000.0), ("banet_float32.tflite", "webgpu", None)]
+    png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))[1]
+    jpeg = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])[1]
+    expressions = [_page_call("predictEncoded", model=name, backend=backend, threads=2, rgb=_encoded(rgb), width=w,
+                              height=h, focalPx=focal) for name, backend, focal in runs]
+    expressions += [_page_call("decodeEncoded", bytes=_encoded(png), name="photo.png", type="image/png"),
+                    _page_call("decodeEncoded", bytes=_encoded(jpeg), name="photo.jpg", type="image/jpeg")]
+    with BrowserPage(str(folder)) as page:
+        out = page.evaluate(expressions, query="model=banet_float32.tflite&backend=wasm")
+    assert out["exceptions"] == [], out["exceptions"]
+    network_input, _ = fit_to_input(rgb, (96, 320))
+    for (name, backend, focal), answer in zip(runs, out["results"], strict=False):
+        assert answer["ok"], (name, backend, answer)
+        model = DepthModel(str(folder / name), threads=2)
+        expected = predict_image(model, rgb, focal)
+        depth = _decoded(answer["value"]["depth"], (h, w))
+        network = _decoded(answer["value"]["network"], (96, 320))
+        # The network on the same fitted pixels, then the whole page: fitting, network, mapping back, camera.
+        if backend == "wasm":
+            np.testing.assert_allclose(network, model.predict(network_input), rtol=0, atol=1e-4)
+            np.testing.assert_allclose(depth, expected, rtol=0, atol=1e-4)
+        else:
+            assert answer["value"]["placementOf"]["fully"], answer["value"]["placementOf"]
+            np.testing.assert_allclose(depth, expected, rtol=1e-3, atol=0)
+    # The browser's decoders: PNG exactly OpenCV's pixels; JPEG within the decoders' rounding.
+    decoded_png, decoded_jpeg = (answer["value"] for answer in out["results"][len(runs):])
+    assert (decoded_png["width"], decoded_png["height"]) == (w, h)
+    np.testing.assert_array_equal(_decoded(decoded_png["rgb"], (h, w, 3), np.uint8), rgb)
+    opencv_jpeg = cv2.cvtColor(cv2.imdecode(jpeg, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB).astype(int)
+    difference = np.abs(_decoded(decoded_jpeg["rgb"], (h, w, 3), np.uint8).astype(int) - opencv_jpeg)
+    assert difference.mean() < 1.0 and difference.max() <= 16, (difference.mean(), difference.max())
+
+
+@pytest.mark.slow
+def test_the_page_reports_bad_input_and_a_missing_gpu_on_the_page(exported, tmp_path):
+    from conftest import require_browser
+
+    require_browser()
+    import keras
+    import tensorflow as tf
+
+    from banet_tf.runtime.browser import BrowserPage
+
+    folder, _ = exported
+    inputs = keras.Input((10,), batch_size=1)
+    vector = tf.lite.TFLiteConverter.from_keras_model(keras.Model(inputs, keras.layers.Dense(2)(inputs))).convert()
+    real = (folder / "banet_float32.tflite").read_bytes()
+    files = [("openPhoto", b"not an image at all", "notes.png", "notes.png is not an image this browser can decode"),
+             ("openTflite", b"\x00" * 64, "random.tflite", "random.tflite is not a .tflite model"),
+             ("openTflite", vector, "vector.tflite", "vector.tflite is not a BANet depth model: its input is 1x10"),
+             ("openTflite", real[: len(real) // 3], "cut.tflite", "cut.tflite: ")]
+    expressions = []
+    for function, content, name, _ in files:
+        expressions += [_page_call(function, bytes=_encoded(np.frombuffer(content, np.uint8)), name=name),
+                        "window.banet.errorText()"]
+    with BrowserPage(str(folder)) as page:
+        out = page.evaluate(expressions, query="model=banet_int8.tflite&backend=wasm")
+    assert out["exceptions"] == [], out["exceptions"]
+    for i, (_, _, name, message) in enumerate(files):
+        answer, shown = out["results"][2 * i: 2 * i + 2]
+        assert not answer["ok"] and message in answer["error"] and shown == answer["error"], (name, answer, shown)
+    # Without WebGPU the page says so, and runs on WASM.
+    with BrowserPage(str(folder), webgpu=False) as page:
+        out = page.evaluate(["window.banet.webgpuStatus()", "window.banet.errorText()", "window.banet.choice()"],
+                            query="model=banet_int8.tflite&backend=webgpu")
+    status, shown, choice = out["results"]
+    assert not status["available"] and "WebGPU is not available here" in shown, (status, shown)
+    assert choice == {"model": "banet_int8.tflite", "backend": "wasm"} and out["exceptions"] == []
+
+
+@pytest.mark.slow
+def test_the_pages_default_is_the_fastest_file_on_the_backend_it_finds(exported):
+    from conftest import require_browser
+
+    require_browser()
+    from banet_tf.runtime.browser import BrowserPage
+
+    folder, _ = exported
+    with BrowserPage(str(folder)) as page:
+        out = page.evaluate(["window.banet.choice()", "window.banet.timings()"], query="backend=wasm")
+    choice, rows = out["results"]
+    assert {row[0] for row in rows} == {"banet_float32.tflite", "banet_int8.tflite", "banet_qat_int8.tflite"}
+    fastest = min(rows, key=lambda row: float(row[2]))
+    assert choice == {"model": fastest[0], "backend": "wasm"} and out["exceptions"] == []

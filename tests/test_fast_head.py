@@ -208,7 +208,7 @@ def test_each_precision_keeps_its_own_forms_and_either_is_set_again(monkeypatch)
     gpu = forms.choose_forms(model, threads=1, gpu=True)
     assert gpu["attention"]["kept"] == "2x4 blocks, one convolution"
     assert gpu["attention"]["gpu"] == {"fastest": "2x4 blocks", "cost": round(1.08 / 0.08, 4)}
-    assert "at 13.50x the CPU time of 2x4 blocks" in forms.describe(gpu)
+    assert "kept for a GPU at 13.50x the CPU time of 2x4 blocks" in forms.describe(gpu)
     assert [name for name, form in forms.ATTENTION_FORMS.items() if forms.gpu_runs(form)] == [
         "2x4 blocks, one convolution", "4x4 blocks, one convolution"]
     assert all(forms.gpu_runs(form) for form in [*forms.FUSION_FORMS.values(), *forms.STAGE_CONV_FORMS.values()])

@@ -846,6 +846,33 @@ function api(fn) {
   };
 }
 
+function toBase64(typed) {
+  const bytes = new Uint8Array(typed.buffer, typed.byteOffset, typed.byteLength);
+  let text = '';
+  for (let i = 0; i < bytes.length; i += 32768) text += String.fromCharCode(...bytes.subarray(i, i + 32768));
+  return btoa(text);
+}
+
+function fromBase64(text) {
+  return Uint8Array.from(atob(text), (c) => c.charCodeAt(0));
+}
+
+/** `predict` with the RGB pixels in base64 and the depth maps returned in base64 (float32, little-endian). */
+async function predictEncoded({rgb, ...options}) {
+  const result = await predict({...options, rgb: fromBase64(rgb)});
+  return {...result, depth: toBase64(result.depth), network: toBase64(result.network)};
+}
+
+/** `decode` of base64 file bytes, the RGB pixels returned in base64. */
+async function decodeEncoded({bytes, name, type = ''}) {
+  const image = await decode(new Blob([fromBase64(bytes)], {type}), name);
+  return {...image, rgb: toBase64(image.rgb)};
+}
+
+function asFile({bytes, name}) {
+  return new File([fromBase64(bytes)], name);
+}
+
 wire();
 const ready = queued(start);
 window.banet = {
@@ -859,8 +886,12 @@ window.banet = {
   decode: api(decode),
   pickDefault: api(pickDefault),
   webgpuStatus,
-  openPhoto: api(openPhoto),
-  openTflite: api(openTflite),
+  predictEncoded: api(predictEncoded),
+  decodeEncoded: api(decodeEncoded),
+  openPhoto: api((file) => openPhoto(asFile(file))),
+  openTflite: api((file) => openTflite(asFile(file))),
+  choice: () => ({model: $('model').value, backend: $('backend').value}),
+  timings: () => [...$('timings').tBodies[0].rows].map((row) => [...row.cells].map((cell) => cell.textContent)),
   errorText: () => ($('error').hidden ? '' : $('error').textContent),
   log: () => state.log.slice(),
 };

@@ -10,7 +10,8 @@ Writes `<run>/export/`: `saved_model/` (signature `serving_default`, static
 and `qat.json`; the depth scale of both int8 files is corrected against the
 float32 depth on training images, `banet_tf.deploy.depth_scale`),
 `export.json` (ops, input/output
-types, GPU-delegate compatibility of each file), and the parity report
+types of each file, and where LiteRT.js's WebGPU runtime puts its ops,
+measured in headless Chromium where it is at hand), and the parity report
 `parity.json` / `parity.md`: the Keras model, the float32 `.tflite` and each
 quantized one scored with the same metric code on the run's validation split
 and on the real Middlebury scene, with size, LiteRT latency and each metric's
@@ -69,6 +70,10 @@ def parse_args(argv=None):
                         help="timed invocations per model in the parity table (default 20); the latency cost of "
                              "the int8 model's float layers is timed over max(this, 1000) pairs")
     parser.add_argument("--no-parity", action="store_true", help="export only, without the parity report")
+    parser.add_argument("--gpu-placement", choices=("auto", "off"), default="auto",
+                        help="auto (default): measure where LiteRT.js's WebGPU runtime puts each file's ops, in "
+                             "headless Chromium (web/, needs Chromium, Node and `npm ci` in web/; where they are "
+                             "absent export.json says placement was not measured); off: do not measure")
     parser.add_argument("--int8-target", type=float, default=2.0,
                         help="the median relative difference (%%) of the int8 depth from the float32 depth, on "
                              "calibration images, below which the float-layer selection stops (default 2)")
@@ -260,6 +265,27 @@ def _factor(depth_scales: dict, fmt: str) -> float | None:
     return depth_scales[fmt]["factor"] if fmt in depth_scales else None
 
 
+def gpu_placement(mode: str, out: str, files: dict, infos: dict) -> dict:
+    """Measures where a GPU runtime (LiteRT.js on WebGPU) puts each file's ops, sets each `infos[fmt]["webgpu"]`
+    and prints it; returns the runtime's record (`browser.webgpu_placement` without the files), or why none ran."""
+    from banet_tf.runtime import browser
+
+    if mode == "off":
+        measured = {"measured": False, "reason": "--gpu-placement off"}
+    else:
+        print("  placement on a GPU: LiteRT.js on WebGPU, in headless Chromium", flush=True)
+        measured = browser.webgpu_placement(out, [os.path.basename(path) for path in files.values()])
+    if not measured["measured"]:
+        print(f"  placement on a GPU not measured: {measured['reason']}")
+        return measured
+    where = f"{measured['runtime']}, adapter {measured['adapter']['vendor']} {measured['adapter']['architecture']}"
+    for fmt, path in files.items():
+        infos[fmt]["webgpu"] = measured["files"][os.path.basename(path)]
+        print(f"  {os.path.basename(path)} on WebGPU: {browser.describe_placement(infos[fmt]['webgpu'])}")
+    print(f"  (measured with {where})")
+    return {key: value for key, value in measured.items() if key != "files"}
+
+
 def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
@@ -354,10 +380,10 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
         fileio.write_bytes(files[fmt], content)
         info = report["files"][fmt] = _file_info(content)
-        gpu = "GPU-delegate compatible" if info["gpu_delegate"]["compatible"] else \
+        analyzer = "no GPU-delegate warning" if info["gpu_delegate"]["compatible"] else \
             f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
         print(f"  {os.path.basename(files[fmt])}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
-              f"{sum(info['ops'].values())} builtin ops, {gpu}")
+              f"{sum(info['ops'].values())} builtin ops, {analyzer} from TF's Analyzer (not a GPU runtime)")
     if args.qat:
         path = os.path.join(out, "banet_qat_int8.tflite")
         kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
@@ -382,6 +408,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         report["files"]["int8"]["own_ranges"] = int8_report["own_ranges"]
     for fmt, scale in depth_scales.items():
         report["files"][fmt]["depth_scale"] = scale
+    report["webgpu"] = gpu_placement(args.gpu_placement, out, files, report["files"])
     fileio.write_json(os.path.join(out, "export.json"), report)
     return files, int8_report, all_int8, depth_scales
 

@@ -308,8 +308,8 @@ def describe(forms: dict) -> str:
             (key, timings), = ((k, v) for k, v in report.items() if k.endswith("_ms"))
             timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in timings.items())
             gpu = report.get("gpu")
-            cost = "" if not gpu else "; a GPU runs it whole" + (
-                f", at {gpu['cost']:.2f}x the CPU time of {gpu['fastest']}" if gpu["fastest"] != report["kept"] else "")
+            cost = f"; kept for a GPU at {gpu['cost']:.2f}x the CPU time of {gpu['fastest']}" \
+                if gpu and gpu["fastest"] != report["kept"] else ""
             parts.append(f"{what}: {report['kept']} ({key[:-3]} here: {timed}{cost})")
     return "; ".join(parts) or "no head forms to choose (vanilla)"
 

@@ -64,9 +64,10 @@ class BrowserPage:
     Args:
         export_dir: The export folder whose `.tflite` files the page offers.
         lifetime_s: The server's own bound: it stops serving after this long, whatever happens here.
+        webgpu: False starts Chromium without WebGPU, as on a machine that has none.
     """
 
-    def __init__(self, export_dir: str, lifetime_s: float = 1800.0):
+    def __init__(self, export_dir: str, lifetime_s: float = 1800.0, webgpu: bool = True):
         reason = missing()
         if reason is not None:
             raise BrowserError(reason)
@@ -74,7 +75,7 @@ class BrowserPage:
         self._profile = tempfile.mkdtemp(prefix="banet-chromium-")
         try:
             self.url = self._start_server(export_dir, lifetime_s)
-            self.browser_ws = self._start_chromium()
+            self.browser_ws = self._start_chromium(webgpu)
         except BaseException:
             self.close()
             raise
@@ -89,8 +90,11 @@ class BrowserPage:
             raise BrowserError(f"the page's server did not start: {line}{server.stderr.read()}")
         return line.rsplit(" at ", 1)[1].strip()
 
-    def _start_chromium(self) -> str:
-        browser = subprocess.Popen([chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={self._profile}", "about:blank"],
+    def _start_chromium(self, webgpu: bool) -> str:
+        flags = [flag for flag in CHROMIUM_FLAGS if webgpu or flag != "--enable-unsafe-webgpu"]
+        if not webgpu:
+            flags.append("--disable-gpu")
+        browser = subprocess.Popen([chromium(), *flags, f"--user-data-dir={self._profile}", "about:blank"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self._processes.append(browser)
         active = os.path.join(self._profile, "DevToolsActivePort")

@@ -11,15 +11,12 @@ build needs. It serves exactly three things:
 - the export folder's `.tflite` files, `/models/<name>.tflite`, and their list,
   `/models/index.json`.
 
-Plus `/colormap.json`, the colour map of the Python runtime's depth pictures
-(OpenCV's magma), so that the page colours depth as `deploy/infer_tflite.py`
-does. Any other path, one with `..` or a link in it among them, is a 404.
+Any other path, one with `..` or a link in it among them, is a 404.
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
 import http.server
 import json
 import mimetypes
@@ -68,16 +65,6 @@ def model_list(export_dir: str) -> list[dict]:
     return found
 
 
-@functools.cache
-def colormap() -> list[list[int]]:
-    """OpenCV's magma as 256 RGB triples, the colour map of `imaging.colorize_depth`."""
-    import cv2
-    import numpy as np
-
-    bgr = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_MAGMA)[:, 0]
-    return bgr[:, ::-1].astype(int).tolist()
-
-
 def _inside(root: str, parts: list[str]) -> str | None:
     """The file `root/parts...`, or None unless every part is a plain name and nothing on the way is a link."""
     path = root
@@ -99,8 +86,7 @@ def resolve(path: str, web_root: str, export_dir: str) -> str | dict | list | No
     if parts in ([""], ["index.html"]):
         return os.path.join(web_root, "index.html")
     if len(parts) == 1:
-        return _inside(web_root, parts) if parts[0].endswith(PAGE_FILES) else (
-            colormap() if parts[0] == "colormap.json" else None)
+        return _inside(web_root, parts) if parts[0].endswith(PAGE_FILES) else None
     if parts[0] == "models":
         if parts[1:] == ["index.json"]:
             return model_list(export_dir)
@@ -135,7 +121,8 @@ class Handler(http.server.BaseHTTPRequestHandler):
             except OSError:
                 self._send(404, b"not found\n", "text/plain; charset=utf-8", body)
                 return
-            kind = _TYPES.get(os.path.splitext(found)[1]) or mimetypes.guess_type(found)[0] or "application/octet-stream"
+            extension = os.path.splitext(found)[1]
+            kind = _TYPES.get(extension) or mimetypes.guess_type(found)[0] or "application/octet-stream"
             self._send(200, content, kind, body)
         else:
             self._send(200, json.dumps(found).encode(), "application/json", body)
@@ -196,9 +183,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         server = make_server(args.export_dir, args.host, args.port, quiet=args.quiet)
-    except OSError as error:
-        if isinstance(error, MissingFileError):
-            raise
+    except MissingFileError:
+        raise
+    except OSError as error:  # the address is taken, or not this machine's
         print(f"error: cannot serve on {args.host}:{args.port}: {error.strerror or error}", file=sys.stderr)
         return 2
     host, port = server.server_address[:2]

@@ -88,6 +88,6 @@ const results = [];
 for (const expression of expressions) results.push(await evaluate(expression));
 await send('Target.closeTarget', {targetId});
 clearTimeout(timer);
-process.stdout.write(JSON.stringify({results, exceptions, console: consoleLines}) + '\n');
 socket.close();
-process.exit(0);
+// Exit only once the pipe has taken the whole answer: an exit right after write() cuts a large one short.
+process.stdout.write(JSON.stringify({results, exceptions, console: consoleLines}) + '\n', () => process.exit(0));
