@@ -355,6 +355,10 @@ async function compiled(name, backend, threads) {
   const bytes = await modelBytes(name);
   const info = readModel(bytes, name);
   await ensureRuntime(backend);
+  // One compiled model at a time: each holds its own XNNPACK thread pool, and a runtime switch with several
+  // alive stalled the threaded build's unloading.
+  for (const entry of state.compiled.values()) entry.model.delete();
+  state.compiled.clear();
   const logStart = state.log.length;
   const started = performance.now();
   let model;

@@ -17,8 +17,9 @@ if (!browserUrl || !pageUrl) {
 }
 const timeoutMs = 1000 * Number(timeoutText || 120);
 const expressions = JSON.parse(readFileSync(0, 'utf8'));
+let doing = 'opening the page';
 const timer = setTimeout(() => {
-  console.error(`cdp: the page did not finish within ${timeoutMs / 1000} s`);
+  console.error(`cdp: the page did not finish within ${timeoutMs / 1000} s, ${doing}`);
   process.exit(1);
 }, timeoutMs);
 
@@ -83,9 +84,13 @@ for (;;) {
   if (found) break;
   await new Promise((resolve) => setTimeout(resolve, 100));
 }
+doing = 'waiting for window.banet.ready';
 await evaluate('window.banet.ready');
 const results = [];
-for (const expression of expressions) results.push(await evaluate(expression));
+for (const [i, expression] of expressions.entries()) {
+  doing = `evaluating expression ${i + 1} of ${expressions.length}: ${expression.slice(0, 160)}`;
+  results.push(await evaluate(expression));
+}
 await send('Target.closeTarget', {targetId});
 clearTimeout(timer);
 socket.close();
