@@ -91,7 +91,7 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     # each file computed in its precision's forms (the attention as one convolution per direction, or two).
     from ai_edge_litert.interpreter import Interpreter
 
-    from banet_tf.deploy.forms import ATTENTION_FORMS
+    from banet_tf.deploy.forms import ATTENTION_FORMS, FUSION_FORMS, gpu_runs
     from banet_tf.runtime.litert import op_details
 
     attention = {"2x4 blocks", "4x4 blocks", "2x4 blocks, one convolution", "4x4 blocks, one convolution"}
@@ -101,7 +101,12 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         for what, forms in (("fusion", {"1x4 blocks", "1x2 blocks", "plain"}), ("attention", attention)):
             timed = chosen[what][f"{fmt}_ms"]
             assert set(timed) == forms
-            assert chosen[what]["kept"] == min(timed, key=timed.get)
+            # float32's files are a GPU's: the fastest of the forms a GPU delegate runs whole, at a cost recorded.
+            options = FUSION_FORMS if what == "fusion" else ATTENTION_FORMS
+            allowed = [name for name in timed if fmt == "int8" or gpu_runs(options[name])]
+            assert chosen[what]["kept"] == min(allowed, key=timed.get)
+            if fmt == "float32":
+                assert chosen[what]["gpu"]["fastest"] == min(timed, key=timed.get)
         interpreter = Interpreter(model_path=str(folder / f"banet_{fmt}.tflite"))
         names = {t["index"]: t["name"] for t in interpreter.get_tensor_details()}
         convolutions = [op for op in op_details(interpreter) if op["op_name"] == "CONV_2D"

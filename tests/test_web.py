@@ -55,7 +55,7 @@ def test_the_page_its_libraries_and_the_models_are_served_cross_origin_isolated(
     # Without these two the page is not cross-origin isolated, and LiteRT.js's threaded WASM cannot start.
     assert headers["Cross-Origin-Opener-Policy"] == "same-origin"
     assert headers["Cross-Origin-Embedder-Policy"] == "require-corp"
-    status, headers, _ = _get(served, "/app.js")
+    status, headers, _ = _get(served, "/app.js?v=1")
     assert status == 200 and headers["Content-Type"] == "text/javascript"
     status, headers, body = _get(served, "/vendor/litertjs-core/runtime.wasm")
     assert (status, headers["Content-Type"], body) == (200, "application/wasm", b"\0asm")
@@ -71,7 +71,7 @@ def test_the_page_its_libraries_and_the_models_are_served_cross_origin_isolated(
     "/models/export.json", "/models/linked.tflite", "//etc/passwd", "/package.json", "/tools/cdp.mjs",
     "/vendor/litertjs-core/../../../../secret.tflite", "/vendor/litertjs-core/.hidden.js", "/vendor/other/x.js",
     "/up/secret.tflite", "/models/", "/vendor/opencv", "/nothing.js", "/models/banet_float32.tflite/x",
-    "/%00.js", "/models/..%5csecret.tflite",
+    "/%00.js", "/models/..%5csecret.tflite", "//host/app.js", "/app.js/", "/models//banet_float32.tflite",
 ])
 def test_anything_outside_what_it_serves_is_a_404(served, path):
     status, headers, _ = _get(served, path)

@@ -414,6 +414,10 @@ export async function predict({model, backend = 'wasm', threads = defaultThreads
   await opencv();
   const entry = await compiled(model, backend, threads);
   const {input, placement} = fitToInput(rgb, height, width, entry.info.inputSize);
+  if (!entry.warm) {  // a model's first run sets up its buffers and kernels: the latency shown is a steady run's
+    await runNetwork(entry, input);
+    entry.warm = true;
+  }
   const started = performance.now();
   const network = await runNetwork(entry, input);
   const ms = performance.now() - started;
@@ -608,6 +612,8 @@ function drawLegend(height, top) {
     ramp.delete();
     colour.delete();
   }
+  // The legend is drawn at the depth's own height; on screen it takes the depth's displayed height.
+  canvas.style.height = `${$('depth-canvas').getBoundingClientRect().height}px`;
   const digits = top >= 10 ? 0 : 1;
   context.fillStyle = '#000';
   context.font = `${Math.max(10, Math.min(16, height / 12))}px sans-serif`;

@@ -79,7 +79,8 @@ def _inside(root: str, parts: list[str]) -> str | None:
 
 def resolve(path: str, web_root: str, export_dir: str) -> str | dict | list | None:
     """What a URL path serves: a file's path, a JSON value, or None for a 404."""
-    parts = urllib.parse.unquote(urllib.parse.urlsplit(path).path).split("/")
+    # The path as sent, less its query: urlsplit would read a leading "//" as a host name.
+    parts = urllib.parse.unquote(path.split("?", 1)[0].split("#", 1)[0]).split("/")
     if not parts or parts[0] != "":
         return None
     parts = parts[1:]

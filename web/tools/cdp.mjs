@@ -6,9 +6,10 @@
 // list on stdin in turn (awaiting promises) and prints one JSON object on stdout:
 // `{results: [...], exceptions: [...], console: [...]}`, the page's uncaught exceptions and its console
 // errors and warnings included, so that the caller sees what a user's console would show. Exits 1 with a
-// message on stderr when the page does not answer within TIMEOUT_S.
+// message on stderr when the page does not answer within TIMEOUT_S. With CDP_SCREENSHOT=FILE.png set, the
+// page as it then looks is written there (1280x1000).
 
-import {readFileSync} from 'node:fs';
+import {readFileSync, writeFileSync} from 'node:fs';
 
 const [browserUrl, pageUrl, timeoutText] = process.argv.slice(2);
 if (!browserUrl || !pageUrl) {
@@ -69,6 +70,10 @@ listeners.push((message) => {
 await send('Runtime.enable', {}, sessionId);
 await send('Log.enable', {}, sessionId);
 await send('Page.enable', {}, sessionId);
+if (process.env.CDP_SCREENSHOT) {
+  await send('Emulation.setDeviceMetricsOverride', {width: 1280, height: 1000, deviceScaleFactor: 1, mobile: false},
+    sessionId);
+}
 await send('Page.navigate', {url: pageUrl}, sessionId);
 
 async function evaluate(expression) {
@@ -90,6 +95,10 @@ const results = [];
 for (const [i, expression] of expressions.entries()) {
   doing = `evaluating expression ${i + 1} of ${expressions.length}: ${expression.slice(0, 160)}`;
   results.push(await evaluate(expression));
+}
+if (process.env.CDP_SCREENSHOT) {
+  const {data} = await send('Page.captureScreenshot', {format: 'png'}, sessionId);
+  writeFileSync(process.env.CDP_SCREENSHOT, Buffer.from(data, 'base64'));
 }
 await send('Target.closeTarget', {targetId});
 clearTimeout(timer);
