@@ -160,6 +160,7 @@ def test_a_model_trained_on_one_camera_is_metric_on_another_with_its_focal_lengt
     Trainer(data, model, train, log=lambda *a: None).run()
     run = tmp_path / "runs" / "run"
     export = subprocess.run([sys.executable, "deploy/export_tflite.py", "--run", str(run), "--formats", "float32",
+                             "--gpu-placement", "off",
                              "--no-parity"], capture_output=True, text=True, cwd=root, timeout=600)
     assert export.returncode == 0, export.stderr[-3000:]
     tflite = run / "export" / "banet_float32.tflite"

@@ -246,19 +246,56 @@ def test_the_formats_of_each_precision_are_converted_from_a_savedmodel_of_its_fo
     chosen = {precision: {"formats": list(formats), "chosen": forms.choose_forms(model, threads=1, precision=precision)}
               for precision, formats in forms.PRECISIONS.items()}
     assert chosen["float32"]["chosen"]["attention"]["kept"] == "2x4 blocks, one convolution"
+    # The int8 GPU file's forms: int8's fastest that a GPU runs whole, here float32's, so from its SavedModel.
+    chosen["int8_gpu"] = {"formats": ["int8_gpu"], "chosen": forms.for_gpu(chosen["int8"]["chosen"])}
     folders = export_saved_models(model, str(tmp_path / "export"), chosen, str(tmp_path / "scratch"))
-    assert folders["float32"] == folders["float16"] == str(tmp_path / "export" / "saved_model")
+    assert folders["float32"] == folders["float16"] == folders["int8_gpu"] == str(tmp_path / "export" / "saved_model")
     assert folders["int8"] == folders["dynamic"] == str(tmp_path / "scratch" / "int8")
     float32 = convert(folders["float32"], "float32")
     assert attention_convolutions(float32) == 1  # one convolution
     # int8's float32 reference, whose op names its float-layer selection reads, has int8's forms: split.
-    assert attention_convolutions(int8_float_reference(folders, float32)) == 2
+    int8_reference = int8_float_reference(folders, float32)
+    assert attention_convolutions(int8_reference) == 2
+    assert int8_float_reference(folders, float32, "int8_gpu") is float32
+
+    def ranks(content):  # the input ranks of the RESHAPE and TRANSPOSE ops, which a GPU delegate takes up to 4-D
+        interpreter = Interpreter(model_content=content)
+        shapes = {t["index"]: t["shape"] for t in interpreter.get_tensor_details()}
+        return {len(shapes[op["inputs"][0]]) for op in op_details(interpreter)
+                if op["op_name"] in ("RESHAPE", "TRANSPOSE")}
+
+    rng = np.random.default_rng(0)
+    images = lambda: (rng.uniform(0, 255, (1, H, W, 3)).astype(np.float32) for _ in range(2))  # noqa: E731
+    gpu_file = convert(folders["int8_gpu"], "int8_gpu", images, float_content=float32, select=False)
+    assert max(ranks(gpu_file)) <= 4 < max(ranks(int8_reference)), (ranks(gpu_file), ranks(int8_reference))
+    chosen.pop("int8_gpu")
     # Where the two precisions agree, every format comes from saved_model/, and the float32 file is the reference.
     chosen["int8"]["chosen"] = chosen["float32"]["chosen"]
     folders = export_saved_models(model, str(tmp_path / "again"), chosen, str(tmp_path / "scratch2"))
     assert set(folders.values()) == {str(tmp_path / "again" / "saved_model")}
     assert not (tmp_path / "scratch2").exists()
     assert int8_float_reference(folders, float32) is float32
+
+
+def test_the_int8_gpu_forms_are_int8s_fastest_that_a_gpu_runs_whole(monkeypatch):
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+
+    model = build_banet("full", "mobilenet_v2", (H, W))
+    # As on this project's AVX2 EPYCs: int8 runs the attention split on 2x4 blocks fastest, float32 unsplit.
+    monkeypatch.setattr(forms, "_time_forms", lambda shapes, compute, options, threads, runs, precision: {
+        name: 1.0 + np.prod(form["block"]) / 100 + (form.get("split", True) == (precision == "float32"))
+        for name, form in options.items()})
+    int8 = forms.choose_forms(model, threads=1)
+    float32 = forms.choose_forms(model, threads=1, precision="float32", gpu=True)
+    gpu = forms.for_gpu(int8)
+    assert int8["attention"]["kept"] == "2x4 blocks" and not forms.runs_whole_on_gpu(int8)
+    assert gpu["attention"]["kept"] == "2x4 blocks, one convolution" and forms.runs_whole_on_gpu(gpu)
+    assert gpu["attention"]["gpu"] == {"fastest": "2x4 blocks", "cost": round(2.08 / 1.08, 4)}
+    assert gpu["fusion"]["kept"] == int8["fusion"]["kept"]
+    assert gpu["attention"]["int8_ms"] == int8["attention"]["int8_ms"]  # int8's own timings, none new
+    assert forms.runs_whole_on_gpu(float32) and not forms.differ(gpu, float32)
+    assert forms.for_gpu({"fusion": None, "attention": None}) == {"fusion": None, "attention": None}  # vanilla
 
 
 @pytest.mark.parametrize("precision,dtype", [("int8", np.int8), ("float32", np.float32)])

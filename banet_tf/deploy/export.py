@@ -36,7 +36,10 @@ from banet_tf.errors import BanetError, MissingFileError
 from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
-FORMATS = ("float32", "float16", "dynamic", "int8")
+FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu")
+# The integer formats, calibrated and converted by `int8.convert_int8`: `int8_gpu` is int8 with the head
+# forms a GPU delegate runs whole (`forms.for_gpu`), where int8's own leave some of its ops to the CPU.
+INTEGER = ("int8", "int8_gpu")
 
 
 class ExportError(BanetError, RuntimeError):
@@ -93,40 +96,45 @@ def export_saved_model(model, path: str) -> str:
 
 
 def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str, str]:
-    """The SavedModel to convert each format from, `{format: folder}`, each with its precision's head forms.
+    """The SavedModel to convert each format from, `{format: folder}`, each with its choice's head forms.
 
-    `forms` is `{precision: {"formats": [...], "chosen":
-    deploy.forms.choose_forms's report}}`, float32 always among them.
-    `<out>/saved_model/` is the model with float32's forms: the SavedModel a
-    TensorFlow user serves, and the float32 and float16 files' source. Where
-    int8's forms differ, a second SavedModel with those goes to `scratch`,
-    the int8 and dynamic-range files' source; where they agree, every format
-    comes from `saved_model/`. The model keeps the forms of the last one written.
+    `forms` is `{choice: {"formats": [...], "chosen": a deploy.forms.choose_forms
+    report}}` (choices: `float32`, `int8`, `int8_gpu`), float32 always among
+    them. `<out>/saved_model/` is the model with float32's forms: the
+    SavedModel a TensorFlow user serves, and the float32 and float16 files'
+    source. Each other choice whose forms differ from those of every
+    SavedModel written before gets its own in `scratch/<choice>`; where they
+    agree, its formats come from that one. The model keeps the forms of the
+    last one written.
     """
     from banet_tf.deploy.forms import apply_forms, differ
 
     apply_forms(model, forms["float32"]["chosen"])
     float_model = export_saved_model(model, os.path.join(out, "saved_model"))
     folders = dict.fromkeys(forms["float32"]["formats"], float_model)
-    int8 = forms.get("int8")
-    if int8 and int8["formats"] and differ(int8["chosen"], forms["float32"]["chosen"]):
-        apply_forms(model, int8["chosen"])
-        folders.update(dict.fromkeys(int8["formats"], export_saved_model(model, os.path.join(scratch, "int8"))))
-    elif int8:
-        folders.update(dict.fromkeys(int8["formats"], float_model))
+    written = [(forms["float32"]["chosen"], float_model)]
+    for choice, entry in forms.items():
+        if choice == "float32" or not entry["formats"]:
+            continue
+        folder = next((folder for chosen, folder in written if not differ(chosen, entry["chosen"])), None)
+        if folder is None:
+            apply_forms(model, entry["chosen"])
+            folder = export_saved_model(model, os.path.join(scratch, choice))
+            written.append((entry["chosen"], folder))
+        folders.update(dict.fromkeys(entry["formats"], folder))
     return folders
 
 
-def int8_float_reference(saved_models: dict[str, str], float_content: bytes) -> bytes:
-    """The float32 `.tflite` that int8's conversion takes as `float_content`, for `export_saved_models`' folders.
+def int8_float_reference(saved_models: dict[str, str], float_content: bytes, fmt: str = "int8") -> bytes:
+    """The float32 `.tflite` that an integer format's conversion takes as `float_content`.
 
     The float-layer selection names the tensors that stay float by the
-    float32 model's op names, so it needs a float32 file of int8's forms:
-    `float_content` (the float32 file) where int8 converts from the same
-    SavedModel, else one converted from int8's own.
+    float32 model's op names, so it needs a float32 file of `fmt`'s forms:
+    `float_content` (the float32 file) where `fmt` converts from the same
+    SavedModel, else one converted from `fmt`'s own.
     """
-    if saved_models["int8"] != saved_models["float32"]:
-        return convert(saved_models["int8"], "float32")
+    if saved_models[fmt] != saved_models["float32"]:
+        return convert(saved_models[fmt], "float32")
     return float_content
 
 
@@ -143,15 +151,15 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
     Args:
         saved_model_dir: From `export_saved_model`.
         fmt: One of `FORMATS`.
-        representative_images: For `int8`: a callable returning an iterable
+        representative_images: For `INTEGER` formats: a callable returning an iterable
             of (1, H, W, 3) float32 images in [0, 255].
-        float_content: For `int8`: the float32 `.tflite`, which names the
+        float_content: For `INTEGER` formats: the float32 `.tflite`, which names the
             tensors that stay float and is the reference of `select_float`.
-        select: For `int8`: keep float what `select_float` finds the model
+        select: For `INTEGER` formats: keep float what `select_float` finds the model
             needs (False: everything int8 but the float tail).
-        target: For `int8`: the median relative difference from the float32
+        target: For `INTEGER` formats: the median relative difference from the float32
             depth that `select_float` aims at.
-        report: For `int8`: a dict that receives `"selection"` (each step of
+        report: For `INTEGER` formats: a dict that receives `"selection"` (each step of
             `select_float`; the first keeps its `"content"`, the all-int8
             model), `"layer_errors"` (`layer_errors` of the result),
             `"input_grid"` (`int8.align_input_grid`'s report) and `"own_ranges"`
@@ -159,10 +167,10 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")
-    if fmt == "int8" and (representative_images is None or float_content is None):
-        raise ValueError("int8 needs representative_images for calibration and the float32 model")
+    if fmt in INTEGER and (representative_images is None or float_content is None):
+        raise ValueError(f"{fmt} needs representative_images for calibration and the float32 model")
     try:
-        if fmt == "int8":
+        if fmt in INTEGER:
             content = convert_int8(_converter(saved_model_dir), representative_images, float_content, select,
                                     report, target)
         else:
@@ -224,7 +232,7 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
     from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 
     info = inspect_tflite(content)
-    if fmt in ("int8", "qat_int8"):
+    if fmt in (*INTEGER, "qat_int8"):
         float_layers = {"always": list(INT8_FLOAT_LAYERS), "selected": list(float_groups)}
     elif fmt == "dynamic":
         float_layers = {"activations": "all (int8 weights, float activations)"}

@@ -33,7 +33,7 @@ from banet_tf.errors import run
 
 # `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
 # to load (a test checks that the two agree).
-FORMATS = ("float32", "float16", "dynamic", "int8")
+FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu")
 
 
 def parse_args(argv=None):
@@ -47,7 +47,8 @@ def parse_args(argv=None):
     parser.add_argument("--split", help="split for the parity report (default: the run's validation split)")
     parser.add_argument("--out", help="export folder (default: <run>/export, or <model folder>/export)")
     parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=FORMATS,
-                        help="post-training formats to write (default: all four)")
+                        help="post-training formats to write (default: all five; int8_gpu is int8 with the head "
+                             "forms a GPU runs whole, written only where int8's own leave ops to the CPU)")
     parser.add_argument("--calibration-samples", type=int, default=64,
                         help="int8 calibration images from the run's training split (default 64)")
     parser.add_argument("--qat", action="store_true",
@@ -86,8 +87,8 @@ def parse_args(argv=None):
                              "the metres (by default, groups of layers stay float while the int8 depth differs from "
                              "the float32 depth by more than --int8-target on calibration images)")
     args = parser.parse_args(argv)
-    if "float32" not in args.formats:
-        args.formats = ["float32", *args.formats]  # int8 needs it, and parity compares against it
+    # float32 first: int8 needs it, and parity compares against it; int8_gpu's forms come from int8's timings.
+    args.formats = ["float32", *(fmt for fmt in FORMATS[1:] if fmt in args.formats)]
     for name in ("calibration_samples", "threads", "latency_runs"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
@@ -199,12 +200,12 @@ def ground_truth_pixels(index, data, count: int):
     return images, masks
 
 
-def print_selection(report: dict) -> None:
-    """One line per step of the int8 float-layer selection."""
+def print_selection(report: dict, fmt: str = "int8") -> None:
+    """One line per step of an integer format's float-layer selection."""
     for step in report["selection"]:
         tried = "all int8 but the float tail" if step["tried"] is None else \
             f"{step['tried']} float{'' if step['kept'] else ' (not kept: it does not help)'}"
-        print(f"  int8, {tried}: median |int8 - float32| / float32 "
+        print(f"  {fmt}, {tried}: median |int8 - float32| / float32 "
               f"{100 * step['median_relative_difference']:.2f} % on calibration images", flush=True)
 
 
@@ -313,6 +314,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     """`export_all`, with `scratch` a temporary folder."""
     from banet_tf.deploy import fold
     from banet_tf.deploy.export import (
+        INTEGER,
         ExportError,
         convert,
         export_saved_models,
@@ -320,7 +322,15 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         int8_float_reference,
         model_description,
     )
-    from banet_tf.deploy.forms import GPU_PRECISIONS, PRECISIONS, choose_forms, describe, qat_forms
+    from banet_tf.deploy.forms import (
+        GPU_PRECISIONS,
+        PRECISIONS,
+        choose_forms,
+        describe,
+        for_gpu,
+        qat_forms,
+        runs_whole_on_gpu,
+    )
     from banet_tf.deploy.int8 import selected
     from banet_tf.runtime import metadata
 
@@ -329,21 +339,32 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     print(f"  output BNs, {fold.describe(folded)}")
     forms = {}
     for precision, formats in PRECISIONS.items():
-        taking = [fmt for fmt in args.formats if fmt in formats] + (["qat_int8"] if precision == "int8" and args.qat
-                                                                    else [])  # its head forms: forms.qat_forms
+        # int8's head forms are also QAT's (forms.qat_forms) and int8_gpu's source (forms.for_gpu).
+        taking = [fmt for fmt in args.formats if fmt in formats] + (
+            [fmt for fmt in ("int8_gpu",) if fmt in args.formats] + ["qat_int8"] * args.qat
+            if precision == "int8" else [])
         if taking:
-            forms[precision] = {"formats": [fmt for fmt in taking if fmt != "qat_int8"],
+            forms[precision] = {"formats": [fmt for fmt in taking if fmt in formats],
                                 "chosen": choose_forms(model, args.threads, precision=precision,
                                                        gpu=precision in GPU_PRECISIONS)}
             print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
+    if "int8_gpu" in args.formats:
+        if runs_whole_on_gpu(forms["int8"]["chosen"]):
+            args.formats.remove("int8_gpu")
+            print("  int8_gpu: not written, int8's own head forms run whole on a GPU")
+        else:
+            forms["int8_gpu"] = {"formats": ["int8_gpu"], "chosen": for_gpu(forms["int8"]["chosen"])}
+            print(f"  head forms for int8_gpu, {describe(forms['int8_gpu']['chosen'])}")
     saved_models = export_saved_models(model, out, forms, scratch)
     second = sorted(fmt for fmt, folder in saved_models.items() if folder != saved_models["float32"])
     print("  saved_model/ written" + (f"; {', '.join(second)} from a second SavedModel with int8's forms"
                                       if second else ""))
-    calibration = calibration_images(train_index, data, args.calibration_samples) if "int8" in args.formats else None
+    calibration = calibration_images(train_index, data, args.calibration_samples) \
+        if set(INTEGER) & set(args.formats) else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "output_batchnorms": folded, "forms": forms, "files": {}}
-    int8_report: dict = {}
+    integer_reports: dict = {fmt: {} for fmt in INTEGER if fmt in args.formats}  # convert's report of each
+    int8_report = integer_reports.get("int8", {})
     depth_scales: dict = {}
     reference: list = []  # training images, their float32 depth and ground-truth pixels: once for int8 and QAT
     float_content = None
@@ -363,18 +384,18 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         return content
 
     for fmt in args.formats:
-        float_reference = int8_float_reference(saved_models, float_content) if fmt == "int8" else None
+        integer = integer_reports.get(fmt)
+        float_reference = int8_float_reference(saved_models, float_content, fmt) if integer is not None else None
         content = convert(saved_models[fmt], fmt, calibration, float_content=float_reference,
-                          select=not args.all_int8, report=int8_report if fmt == "int8" else None,
-                          target=args.int8_target / 100.0)
+                          select=not args.all_int8, report=integer, target=args.int8_target / 100.0)
         if fmt == "float32":
             float_content = content
-        if fmt == "int8":
-            print_selection(int8_report)
-            print(f"  int8: {input_grid.describe(int8_report['input_grid'])}", flush=True)
-            print(f"  int8: {output_ranges.describe(int8_report['own_ranges'])}", flush=True)
+        if integer is not None:
+            print_selection(integer, fmt)
+            print(f"  {fmt}: {input_grid.describe(integer['input_grid'])}", flush=True)
+            print(f"  {fmt}: {output_ranges.describe(integer['own_ranges'])}", flush=True)
             content = corrected(fmt, content)
-        float_groups = selected(int8_report["selection"])["float_groups"] if fmt == "int8" else ()
+        float_groups = selected(integer["selection"])["float_groups"] if integer is not None else ()
         content = metadata.embed(content, model_description(model, fmt, content, training, float_groups,
                                                             _factor(depth_scales, fmt)))
         files[fmt] = os.path.join(out, f"banet_{fmt}.tflite")
@@ -399,13 +420,14 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         report["files"]["qat_int8"] = _file_info(content)
         files["qat_int8"] = path
     all_int8 = None
-    if int8_report:
-        # The all-int8 model, timed beside the result when the selection kept something float.
-        first = int8_report["selection"][0].pop("content")
-        all_int8 = None if selected(int8_report["selection"]) is int8_report["selection"][0] else first
-        report["files"]["int8"]["float_selection"] = int8_report["selection"]
-        report["files"]["int8"]["input_grid"] = int8_report["input_grid"]
-        report["files"]["int8"]["own_ranges"] = int8_report["own_ranges"]
+    for fmt, integer in integer_reports.items():
+        # int8's all-int8 model, timed beside the result when the selection kept something float.
+        first = integer["selection"][0].pop("content")
+        if fmt == "int8":
+            all_int8 = None if selected(integer["selection"]) is integer["selection"][0] else first
+        report["files"][fmt]["float_selection"] = integer["selection"]
+        report["files"][fmt]["input_grid"] = integer["input_grid"]
+        report["files"][fmt]["own_ranges"] = integer["own_ranges"]
     for fmt, scale in depth_scales.items():
         report["files"][fmt]["depth_scale"] = scale
     report["webgpu"] = gpu_placement(args.gpu_placement, out, files, report["files"])

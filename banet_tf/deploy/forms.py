@@ -176,15 +176,19 @@ def _choose(layers, forms, timing, threads, runs, precision, gpu: bool) -> dict 
     shapes, compute = timing(layers)
     medians = {name: round(ms, 3)
                for name, ms in _time_forms(shapes, compute, forms, threads, runs, precision).items()}
-    fastest = min(medians, key=medians.get)
-    kept = min((name for name in medians if gpu_runs(forms[name])), key=medians.get) if gpu else fastest
-    _set(layers, forms[kept])
-    report = {"kept": kept, f"{precision}_ms": medians, "layers": [layer.name for layer in layers],
-              "threads": threads}
+    report = {"kept": min(medians, key=medians.get), f"{precision}_ms": medians,
+              "layers": [layer.name for layer in layers], "threads": threads}
     if gpu:
-        # What running whole on a GPU costs on this CPU: the kept form's time against the fastest form's.
-        report["gpu"] = {"fastest": fastest, "cost": round(medians[kept] / medians[fastest], 4)}
+        report["kept"], report["gpu"] = _gpu_choice(medians, forms)
+    _set(layers, forms[report["kept"]])
     return report
+
+
+def _gpu_choice(timings: dict[str, float], forms: dict) -> tuple[str, dict]:
+    """The fastest of `timings`' forms that a GPU runs whole, and what it costs on this CPU against the fastest."""
+    fastest = min(timings, key=timings.get)
+    kept = min((name for name in timings if gpu_runs(forms[name])), key=timings.get)
+    return kept, {"fastest": fastest, "cost": round(timings[kept] / timings[fastest], 4)}
 
 
 def _groups(model) -> dict:
@@ -234,6 +238,29 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "
         raise ValueError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(PRECISIONS)}.")
     return {what: _choose(layers, forms, timing, threads, runs, precision, gpu)
             for what, (layers, forms, timing) in _groups(model).items()}
+
+
+def runs_whole_on_gpu(chosen: dict) -> bool:
+    """Whether every form a `choose_forms` report kept is one a GPU delegate runs whole (`gpu_runs`)."""
+    return all(gpu_runs(_forms_of(what)[report["kept"]]) for what, report in chosen.items() if report)
+
+
+def for_gpu(chosen: dict) -> dict:
+    """`chosen` (a `choose_forms` report) with each group's fastest `gpu_runs` form kept instead, from its timings.
+
+    What the int8 GPU file takes: int8's timings, no new ones; each group
+    also says what the change costs on this CPU (`"gpu"`, as `choose_forms`
+    with `gpu` does).
+    """
+    result = {}
+    for what, report in chosen.items():
+        if not report:
+            result[what] = report
+            continue
+        (timings,) = (value for key, value in report.items() if key.endswith("_ms"))
+        kept, gpu = _gpu_choice(timings, _forms_of(what))
+        result[what] = {**report, "kept": kept, "gpu": gpu}
+    return result
 
 
 def apply_forms(model, chosen: dict) -> None:

@@ -15,7 +15,7 @@ from banet_tf import fileio
 from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
-QUANTIZED = ("float16", "dynamic", "int8", "qat_int8")
+QUANTIZED = ("float16", "dynamic", "int8", "int8_gpu", "qat_int8")
 # Pairs of invocations (or `--latency-runs`, if more) that time the int8 model beside the all-int8 one,
 # in turn (`litert.paired_times_ms`); the cost is the median of each pair's own ratio (`paired_cost`).
 # Pairs let host contention fall on both models alike; the README's int8 section has the figures.
