@@ -290,8 +290,9 @@ def gpu_placement(mode: str, out: str, files: dict, infos: dict) -> dict:
 def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
-    What needs no keeping (a second SavedModel, where int8's head forms
-    differ from float32's) goes to a temporary folder, removed at the end.
+    What needs no keeping (the SavedModels of int8's or int8_gpu's head
+    forms, where they differ from float32's) goes to a temporary folder,
+    removed at the end.
 
     Returns:
         `(files, int8_report, all_int8, depth_scales)`: the `.tflite` path of
@@ -356,9 +357,12 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
             forms["int8_gpu"] = {"formats": ["int8_gpu"], "chosen": for_gpu(forms["int8"]["chosen"])}
             print(f"  head forms for int8_gpu, {describe(forms['int8_gpu']['chosen'])}")
     saved_models = export_saved_models(model, out, forms, scratch)
-    second = sorted(fmt for fmt, folder in saved_models.items() if folder != saved_models["float32"])
-    print("  saved_model/ written" + (f"; {', '.join(second)} from a second SavedModel with int8's forms"
-                                      if second else ""))
+    others: dict[str, list[str]] = {}  # the SavedModels in scratch, and the formats converted from each
+    for fmt, folder in saved_models.items():
+        if folder != saved_models["float32"]:
+            others.setdefault(os.path.basename(folder), []).append(fmt)
+    print("  saved_model/ written" + "".join(f"; {', '.join(formats)} from a SavedModel with {choice}'s forms"
+                                             for choice, formats in others.items()))
     calibration = calibration_images(train_index, data, args.calibration_samples) \
         if set(INTEGER) & set(args.formats) else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
