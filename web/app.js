@@ -269,7 +269,14 @@ export function colourScale(depth) {
 // LiteRT.js: one runtime build at a time (threaded for WASM where the page is cross-origin isolated, JSPI for
 // WebGPU, so that the ops WebGPU cannot run fall back to WASM one by one), and the models compiled on it.
 
-const state = {runtime: null, compiled: new Map(), files: new Map(), models: [], log: [], busy: Promise.resolve()};
+// One compiled model at a time (`current`: its key and entry): each holds its own XNNPACK thread pool, and a
+// switch of runtime builds with several alive stalled the threaded build's unloading.
+const state = {runtime: null, current: null, files: new Map(), models: [], log: [], busy: Promise.resolve()};
+
+function releaseCompiled() {
+  state.current?.entry.model.delete();
+  state.current = null;
+}
 
 function runtimeFor(backend) {
   if (backend === 'webgpu') return 'jspi';
@@ -280,8 +287,7 @@ async function ensureRuntime(backend) {
   const want = runtimeFor(backend);
   if (state.runtime === want) return;
   if (state.runtime !== null) {
-    for (const entry of state.compiled.values()) entry.model.delete();
-    state.compiled.clear();
+    releaseCompiled();
     unloadLiteRt();
   }
   state.runtime = null;
@@ -351,14 +357,11 @@ async function modelBytes(name) {
 /** A model compiled for `backend`: `{model, info, placement, compileMs}`, cached. */
 async function compiled(name, backend, threads) {
   const key = `${name}|${backend}|${threads}`;
-  if (state.compiled.has(key)) return state.compiled.get(key);
+  if (state.current?.key === key) return state.current.entry;
   const bytes = await modelBytes(name);
   const info = readModel(bytes, name);
   await ensureRuntime(backend);
-  // One compiled model at a time: each holds its own XNNPACK thread pool, and a runtime switch with several
-  // alive stalled the threaded build's unloading.
-  for (const entry of state.compiled.values()) entry.model.delete();
-  state.compiled.clear();
+  releaseCompiled();
   const logStart = state.log.length;
   const started = performance.now();
   let model;
@@ -369,7 +372,7 @@ async function compiled(name, backend, threads) {
   }
   const entry = {model, info, compileMs: performance.now() - started,
     placement: placementOf(backend, model, info.ops, state.log.slice(logStart))};
-  state.compiled.set(key, entry);
+  state.current = {key, entry};
   return entry;
 }
 
@@ -459,8 +462,8 @@ export async function time({model, backend = 'wasm', threads = defaultThreads(),
     times.push(performance.now() - started);
   }
   times.sort((a, b) => a - b);
-  return {model, backend, threads, runtime: state.runtime, runs, times,
-    medianMs: times[Math.floor((times.length - 1) / 2)] / 2 + times[Math.ceil((times.length - 1) / 2)] / 2,
+  const [low, high] = [Math.floor((runs - 1) / 2), Math.ceil((runs - 1) / 2)];
+  return {model, backend, threads, runtime: state.runtime, runs, times, medianMs: (times[low] + times[high]) / 2,
     compileMs: entry.compileMs, placement: entry.placement};
 }
 
@@ -697,10 +700,7 @@ async function openTflite(file) {
   readModel(bytes, file.name);  // refused here, with the reason, unless it is a BANet .tflite
   const name = `local: ${file.name}`;
   state.files.set(name, bytes);
-  for (const key of [...state.compiled.keys()].filter((k) => k.startsWith(`${name}|`))) {
-    state.compiled.get(key).model.delete();
-    state.compiled.delete(key);
-  }
+  if (state.current?.key.startsWith(`${name}|`)) releaseCompiled();  // a new file under the same name
   if (![...$('model').options].some((o) => o.value === name)) $('model').add(new Option(name, name));
   $('model').value = name;
   await selectModel(name);

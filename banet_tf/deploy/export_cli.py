@@ -266,27 +266,6 @@ def _factor(depth_scales: dict, fmt: str) -> float | None:
     return depth_scales[fmt]["factor"] if fmt in depth_scales else None
 
 
-def gpu_placement(mode: str, out: str, files: dict, infos: dict) -> dict:
-    """Measures where a GPU runtime (LiteRT.js on WebGPU) puts each file's ops, sets each `infos[fmt]["webgpu"]`
-    and prints it; returns the runtime's record (`browser.webgpu_placement` without the files), or why none ran."""
-    from banet_tf.runtime import browser
-
-    if mode == "off":
-        measured = {"measured": False, "reason": "--gpu-placement off"}
-    else:
-        print("  placement on a GPU: LiteRT.js on WebGPU, in headless Chromium", flush=True)
-        measured = browser.webgpu_placement(out, [os.path.basename(path) for path in files.values()])
-    if not measured["measured"]:
-        print(f"  placement on a GPU not measured: {measured['reason']}")
-        return measured
-    where = f"{measured['runtime']}, adapter {measured['adapter']['vendor']} {measured['adapter']['architecture']}"
-    for fmt, path in files.items():
-        infos[fmt]["webgpu"] = measured["files"][os.path.basename(path)]
-        print(f"  {os.path.basename(path)} on WebGPU: {browser.describe_placement(infos[fmt]['webgpu'])}")
-    print(f"  (measured with {where})")
-    return {key: value for key, value in measured.items() if key != "files"}
-
-
 def export_all(args, model, model_path, data, train_split, train_index, loss, out):
     """Writes the SavedModel, each `--formats` `.tflite` (and QAT's) and `export.json` to `out`.
 
@@ -323,39 +302,15 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         int8_float_reference,
         model_description,
     )
-    from banet_tf.deploy.forms import (
-        GPU_PRECISIONS,
-        PRECISIONS,
-        choose_forms,
-        describe,
-        for_gpu,
-        qat_forms,
-        runs_whole_on_gpu,
-    )
+    from banet_tf.deploy.forms import choose_export_forms, qat_forms
     from banet_tf.deploy.int8 import selected
+    from banet_tf.deploy.placement import gpu_placement
     from banet_tf.runtime import metadata
 
     training = training_description(data, train_split, model_path)
     folded = fold.fold_output_batchnorms(model)
     print(f"  output BNs, {fold.describe(folded)}")
-    forms = {}
-    for precision, formats in PRECISIONS.items():
-        # int8's head forms are also QAT's (forms.qat_forms) and int8_gpu's source (forms.for_gpu).
-        taking = [fmt for fmt in args.formats if fmt in formats] + (
-            [fmt for fmt in ("int8_gpu",) if fmt in args.formats] + ["qat_int8"] * args.qat
-            if precision == "int8" else [])
-        if taking:
-            forms[precision] = {"formats": [fmt for fmt in taking if fmt in formats],
-                                "chosen": choose_forms(model, args.threads, precision=precision,
-                                                       gpu=precision in GPU_PRECISIONS)}
-            print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
-    if "int8_gpu" in args.formats:
-        if runs_whole_on_gpu(forms["int8"]["chosen"]):
-            args.formats.remove("int8_gpu")
-            print("  int8_gpu: not written, int8's own head forms run whole on a GPU")
-        else:
-            forms["int8_gpu"] = {"formats": ["int8_gpu"], "chosen": for_gpu(forms["int8"]["chosen"])}
-            print(f"  head forms for int8_gpu, {describe(forms['int8_gpu']['chosen'])}")
+    forms, formats = choose_export_forms(model, args.formats, args.threads, args.qat)
     saved_models = export_saved_models(model, out, forms, scratch)
     others: dict[str, list[str]] = {}  # the SavedModels in scratch, and the formats converted from each
     for fmt, folder in saved_models.items():
@@ -364,10 +319,10 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     print("  saved_model/ written" + "".join(f"; {', '.join(formats)} from a SavedModel with {choice}'s forms"
                                              for choice, formats in others.items()))
     calibration = calibration_images(train_index, data, args.calibration_samples) \
-        if set(INTEGER) & set(args.formats) else None
+        if set(INTEGER) & set(formats) else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "output_batchnorms": folded, "forms": forms, "files": {}}
-    integer_reports: dict = {fmt: {} for fmt in INTEGER if fmt in args.formats}  # convert's report of each
+    integer_reports: dict = {fmt: {} for fmt in INTEGER if fmt in formats}  # convert's report of each
     int8_report = integer_reports.get("int8", {})
     depth_scales: dict = {}
     reference: list = []  # training images, their float32 depth and ground-truth pixels: once for int8 and QAT
@@ -387,7 +342,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         print(f"  {fmt}: {depth_scale.describe(depth_scales[fmt])}", flush=True)
         return content
 
-    for fmt in args.formats:
+    for fmt in formats:
         integer = integer_reports.get(fmt)
         float_reference = int8_float_reference(saved_models, float_content, fmt) if integer is not None else None
         content = convert(saved_models[fmt], fmt, calibration, float_content=float_reference,

@@ -344,3 +344,31 @@ def describe(forms: dict) -> str:
 def differ(a: dict, b: dict) -> bool:
     """Whether two `choose_forms` reports of one model kept a different form anywhere."""
     return any((a[what] or {}).get("kept") != (b[what] or {}).get("kept") for what in a)
+
+
+def choose_export_forms(model, formats: list[str], threads: int, qat: bool) -> tuple[dict, list[str]]:
+    """Each form choice the export's `formats` need, timed here: `({choice: {"formats", "chosen"}}, formats)`.
+
+    float32's choice (the float32 and float16 files) is among the forms a
+    GPU runs whole; int8's (int8, dynamic) among all, and QAT takes it too
+    (`qat_forms`); int8_gpu's is int8's fastest GPU forms (`for_gpu`), and
+    where int8's own already run whole on a GPU, int8_gpu is left out of the
+    formats returned.
+    """
+    forms = {}
+    for precision, members in PRECISIONS.items():
+        taking = [fmt for fmt in formats if fmt in members]
+        if precision == "int8":
+            taking += [fmt for fmt in ("int8_gpu",) if fmt in formats] + ["qat_int8"] * qat
+        if taking:
+            forms[precision] = {"formats": [fmt for fmt in taking if fmt in members],
+                                "chosen": choose_forms(model, threads, precision=precision,
+                                                       gpu=precision in GPU_PRECISIONS)}
+            print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
+    if "int8_gpu" in formats:
+        if runs_whole_on_gpu(forms["int8"]["chosen"]):
+            print("  int8_gpu: not written, int8's own head forms run whole on a GPU")
+            return forms, [fmt for fmt in formats if fmt != "int8_gpu"]
+        forms["int8_gpu"] = {"formats": ["int8_gpu"], "chosen": for_gpu(forms["int8"]["chosen"])}
+        print(f"  head forms for int8_gpu, {describe(forms['int8_gpu']['chosen'])}")
+    return forms, list(formats)

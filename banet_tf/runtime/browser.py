@@ -72,6 +72,7 @@ class BrowserPage:
         if reason is not None:
             raise BrowserError(reason)
         self._processes: list[subprocess.Popen] = []
+        self._browser: subprocess.Popen | None = None
         self._profile = tempfile.mkdtemp(prefix="banet-chromium-")
         try:
             self.url = self._start_server(export_dir, lifetime_s)
@@ -97,6 +98,7 @@ class BrowserPage:
         browser = subprocess.Popen([chromium(), *flags, f"--user-data-dir={self._profile}", "about:blank"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         self._processes.append(browser)
+        self._browser = browser
         active = os.path.join(self._profile, "DevToolsActivePort")
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
@@ -133,7 +135,7 @@ class BrowserPage:
         for process in reversed(self._processes):
             if process.poll() is None:
                 try:
-                    if process.args[0] == chromium():
+                    if process is self._browser:  # Chromium's renderers and GPU process are in its group
                         os.killpg(process.pid, signal.SIGTERM)
                     else:
                         process.terminate()
