@@ -124,3 +124,22 @@ def require_browser():
     if os.environ.get("BANET_REQUIRE_WEB") == "1":
         pytest.fail(f"the browser tests must run here (BANET_REQUIRE_WEB=1): {reason}")
     pytest.skip(f"the browser page's tests need Chromium, Node.js and `npm ci` in web/: {reason}")
+
+
+def require_arm64():
+    """The arm64 sysroot of tools/arm64_sysroot.sh, with qemu; skips, saying why, where either is absent, and CI
+    (BANET_REQUIRE_ARM64=1) fails."""
+    import shutil
+
+    sysroot = os.environ.get("BANET_ARM64_SYSROOT") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "banet-tf", "arm64-sysroot")
+    reason = None
+    if shutil.which("qemu-aarch64-static") is None:
+        reason = "qemu-aarch64-static is not installed (Debian's qemu-user-static)"
+    elif not os.path.isfile(os.path.join(sysroot, ".built-sha256")):
+        reason = f"no arm64 sysroot at {sysroot}"
+    if reason is None:
+        return sysroot
+    if os.environ.get("BANET_REQUIRE_ARM64") == "1":
+        pytest.fail(f"the emulated Arm tests must run here (BANET_REQUIRE_ARM64=1): {reason}")
+    pytest.skip(f"the emulated Arm tests need tools/arm64_sysroot.sh: {reason}")
