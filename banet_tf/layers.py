@@ -11,6 +11,7 @@ from __future__ import annotations
 import keras
 import tensorflow as tf
 
+from banet_tf.fast import integer
 from banet_tf.fast.blocks import (
     ATTENTION_BLOCK,
     assemble_attention_kernel,
@@ -104,7 +105,7 @@ class DepthToSpace(keras.layers.Layer):
         """The D2S step of Section III-A: `stride^2` channels to one map at full resolution."""
         if self.block_size == 1:
             return inputs
-        return tf.nn.depth_to_space(inputs, self.block_size)
+        return integer.depth_to_space(inputs, self.block_size)
 
     def compute_output_shape(self, input_shape):
         b = self.block_size
@@ -129,8 +130,9 @@ class MapSoftmax(keras.layers.Layer):
     """Eq. 2's softmax over the N maps of (B, H, W, N) logits (`softmax_over_maps`)."""
 
     def call(self, logits):
-        """Eq. 2: `A_i = exp(l_i) / sum_j exp(l_j)` per pixel; on planes (tests/test_planes.py)."""
-        return softmax_over_maps(logits)
+        """Eq. 2: `A_i = exp(l_i) / sum_j exp(l_j)` per pixel; on planes (tests/test_planes.py), or as one
+        softmax over the last axis for the integer-only file (`banet_tf.fast.integer`)."""
+        return tf.nn.softmax(logits, axis=-1) if integer.active() else softmax_over_maps(logits)
 
     def compute_output_shape(self, input_shape):
         return input_shape

@@ -14,8 +14,9 @@ relative difference of the int8 (and QAT int8) depth from the float32
 depth, pixel by pixel, on the val split and on the Middlebury photo, the
 latency cost of what stays float against the all-int8
 model of the same network, what stays float, the depth scale factor of each
-int8 file (`banet_tf.deploy.depth_scale`), and the pipeline's exit
-status. It is printed with the goal line, and written to
+int8 file (`banet_tf.deploy.depth_scale`), the same deltas for the
+integer-only file and for the int8 and integer-only files under LiteRT's
+builtin kernels (no XNNPACK), and the pipeline's exit status. It is printed with the goal line, and written to
 `<runs>/int8_parity.json` and `.md`. A benchmark, not a test: CI does not
 run it.
 """
@@ -32,6 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 from banet_tf import fileio  # noqa: E402
+from banet_tf.deploy.parity import BUILTIN  # noqa: E402
 from banet_tf.errors import run  # noqa: E402
 
 GOALS = {"ptq_absrel": 0.5, "ptq_d25": 1.0, "ptq_silog": 0.5, "qat_absrel": 0.3, "middlebury_pct": 2.0,
@@ -63,7 +65,7 @@ def seed_row(seed: int, runs: str, qat: bool) -> dict:
     rows = parity["rows"]
     split = next(name for name in rows["keras"]["metrics"] if name != "middlebury")
     row = {"seed": seed, "pipeline_exit": code, "keras_absrel": rows["keras"]["metrics"][split]["absrel"]}
-    for label in ("int8", "qat_int8"):
+    for label in ("int8", "qat_int8", "integer", *(f"{fmt}{BUILTIN}" for fmt in ("int8", "integer", "qat_int8"))):
         if label in rows:
             delta = rows[label]["delta"][split]
             row[label] = {"absrel": delta["absrel"], "d25": delta["d25"], "silog": delta["silog"],
@@ -78,13 +80,23 @@ def seed_row(seed: int, runs: str, qat: bool) -> dict:
     return row
 
 
+def _within_ptq(deltas: dict) -> bool:
+    return abs(deltas["absrel"]) <= GOALS["ptq_absrel"] and abs(deltas["d25"]) <= GOALS["ptq_d25"] \
+        and deltas["silog"] <= GOALS["ptq_silog"]
+
+
 def meets(row: dict) -> dict:
     """Which goals one seed's row meets."""
     int8 = row["int8"]
-    result = {"ptq": abs(int8["absrel"]) <= GOALS["ptq_absrel"] and abs(int8["d25"]) <= GOALS["ptq_d25"]
-              and int8["silog"] <= GOALS["ptq_silog"],
+    result = {"ptq": _within_ptq(int8),
               "middlebury": int8["middlebury_vs_float32_pct"] <= GOALS["middlebury_pct"],
               "latency": row["latency_cost"] <= GOALS["latency_cost"], "pipeline": row["pipeline_exit"] == 0}
+    if "integer" in row:  # the integer-only file: the same goals as int8
+        result["integer"] = _within_ptq(row["integer"]) and \
+            row["integer"]["middlebury_vs_float32_pct"] <= GOALS["middlebury_pct"]
+    builtin = [label for label in row if isinstance(label, str) and label.endswith(BUILTIN)]
+    if builtin:  # each quantized file under LiteRT's builtin kernels, against the same goals
+        result["builtin_kernels"] = all(_within_ptq(row[label]) for label in builtin)
     if "qat_int8" in row:
         qat = row["qat_int8"]
         # "At least as close to float as PTQ": pixel by pixel on the val split, where a mean scale that happens
@@ -106,6 +118,9 @@ def markdown(rows: list[dict]) -> str:
               "Middlebury vs float32", "float beyond the tail", "latency vs all-int8", "depth scale"]
     if qat:
         header += ["QAT delta AbsRel", "QAT delta d25", "QAT delta SILog", "QAT val vs float32", "QAT depth scale"]
+    others = [label for label in ("integer", f"int8{BUILTIN}", f"integer{BUILTIN}") if any(label in r for r in rows)]
+    for label in others:
+        header += [f"{label} delta AbsRel", "delta d25", "delta SILog", "Middlebury vs float32"]
     header += ["pipeline exit"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in rows:
@@ -118,6 +133,10 @@ def markdown(rows: list[dict]) -> str:
             q = row.get("qat_int8")
             cells += [f"{q['absrel']:+.2f}", f"{q['d25']:+.2f}", f"{q['silog']:+.2f}",
                       f"{q['split_vs_float32_pct']:.2f} %", _factor(q)] if q else ["-"] * 5
+        for label in others:
+            o = row.get(label)
+            cells += [f"{o['absrel']:+.2f}", f"{o['d25']:+.2f}", f"{o['silog']:+.2f}",
+                      f"{o['middlebury_vs_float32_pct']:.2f} %"] if o else ["-"] * 4
         cells.append(str(row["pipeline_exit"]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -145,7 +164,8 @@ def main(argv=None) -> int:
     print(f"goals (PTQ |dAbsRel| <= {GOALS['ptq_absrel']}, |d d25| <= {GOALS['ptq_d25']}, "
           f"dSILog <= +{GOALS['ptq_silog']}; QAT |dAbsRel| <= {GOALS['qat_absrel']} and no farther "
           f"from float32 on val than PTQ; "
-          f"Middlebury <= {GOALS['middlebury_pct']} %; float layers <= {100 * GOALS['latency_cost']:.0f} % latency; "
+          f"Middlebury <= {GOALS['middlebury_pct']} %; the integer-only file and the builtin kernels' rows "
+          f"within PTQ's; float layers <= {100 * GOALS['latency_cost']:.0f} % latency; "
           f"pipeline exit 0): {line}")
     fileio.write_json(os.path.join(args.runs, "int8_parity.json"), {"goals": GOALS, "rows": rows, "verdict": verdict})
     fileio.write_text(os.path.join(args.runs, "int8_parity.md"), table)

@@ -171,3 +171,28 @@ def test_a_block_convolution_it_cannot_compute_is_refused(kwargs):
     arguments = {"filters": 5, "kernel_size": 3, "padding": "same", **kwargs}
     with pytest.raises(ValueError, match="BlockConvolution needs"):
         BlockConvolution(**arguments)
+
+
+@pytest.mark.parametrize("block", [2, 4, 8])
+def test_the_integer_only_forms_are_the_plain_moves_and_softmax(block, rng):
+    """Under `integer_forms()` D2S and S2D are a reshape, a 4-D transpose and a reshape, and Eq. 2's softmax is
+    one softmax over the maps: the same values, and none of the ops an integer quantizer leaves float."""
+    import tensorflow as tf
+
+    from banet_tf.fast import integer
+    from banet_tf.layers import MapSoftmax
+
+    x = rng.normal(size=(2, 3, 5, block * block * 3)).astype("float32")
+    image = rng.normal(size=(2, 3 * block, 5 * block, 3)).astype("float32")
+    logits = rng.normal(size=(2, 6, 10, 5)).astype("float32") * 4
+    with integer.integer_forms():
+        assert integer.active()
+        moved = integer.depth_to_space(x, block), integer.space_to_depth(image, block)
+        softmax = MapSoftmax()(logits)
+        graph = tf.function(lambda t: integer.depth_to_space(t, block)).get_concrete_function(
+            tf.TensorSpec((1, 3, 5, block * block * 3))).graph
+    assert not integer.active()
+    np.testing.assert_array_equal(moved[0], tf.nn.depth_to_space(x, block))
+    np.testing.assert_array_equal(moved[1], tf.nn.space_to_depth(image, block))
+    np.testing.assert_allclose(softmax, MapSoftmax()(logits), rtol=1e-6, atol=1e-7)
+    assert "DepthToSpace" not in {op.type for op in graph.get_operations()}

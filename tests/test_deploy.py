@@ -37,7 +37,7 @@ def trained_run(tmp_path_factory):
 @pytest.fixture(scope="module")
 def exported(trained_run):
     result = subprocess.run(
-        [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8",
+        [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8", "integer",
          "--calibration-samples", "8", "--depth-scale-samples", "6", "--qat", "--qat-steps", "4",
          "--qat-batch-size", "2"],
         capture_output=True, text=True, timeout=1200, cwd=ROOT)
@@ -163,7 +163,8 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
         best = step if step["kept"] else best
     assert (folder / "saved_model" / "saved_model.pb").is_file()
     parity = json.loads((folder / "parity.json").read_text())
-    assert set(parity["rows"]) == {"keras", "float32", "int8", "qat_int8"}
+    builtin = {f"{fmt} (builtin kernels)" for fmt in ("int8", "integer", "qat_int8")}
+    assert set(parity["rows"]) == {"keras", "float32", "int8", "integer", "qat_int8", *builtin}
     assert parity["rows"]["int8"]["latency_ms"] > 0 and "| int8 |" in (folder / "parity.md").read_text()
     # Measured against the float32 depth: zero for float32 itself, and not for int8.
     assert parity["rows"]["float32"]["middlebury_vs_float32"] == 0
@@ -178,6 +179,63 @@ def test_export_writes_builtin_static_models_and_a_parity_report(exported):
     assert "Largest per-layer errors" in (folder / "parity.md").read_text()
     # The exit status is the threshold check.
     assert (result.returncode == 1) == bool(parity["breaches"])
+
+
+@pytest.mark.slow
+def test_the_integer_only_file_has_no_float_op_and_scores_like_float(exported):
+    """banet_integer.tflite: uint8 in, int8 and int16 ops only, an int16 output over [0, max depth]; the
+    selection's steps are in export.json, and the parity report scores it under both kernels."""
+    from ai_edge_litert.interpreter import Interpreter
+
+    from banet_tf.deploy.integer import INT16_MAX, TARGET, census, exceptions
+    from banet_tf.runtime import metadata
+    from banet_tf.runtime.litert import op_details
+
+    folder, result = exported
+    content = (folder / "banet_integer.tflite").read_bytes()
+    report = json.loads((folder / "export.json").read_text())["files"]["integer"]
+    assert report["census"] == census(content) and exceptions(content) == report["exceptions"] == []
+    assert {key.split()[1] for key in report["census"]} <= {"int8", "int16"}, report["census"]
+    assert not {"DEPTH_TO_SPACE", "SPACE_TO_DEPTH", "EXP", "REDUCE_MAX", "DEQUANTIZE"} & \
+        {key.split()[0] for key in report["census"]}
+    assert report["census"]["LOGISTIC int16"] == 1 and report["census"]["CAST int16"] == 1
+    interpreter = Interpreter(model_content=content)
+    tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
+    for op in op_details(interpreter):  # every tensor between the input and the output is an integer
+        for index in (*op["inputs"], *op["outputs"]):
+            if index >= 0:
+                assert np.dtype(tensors[index]["dtype"]).kind in "iu", (op["op_name"], tensors[index]["name"])
+    (model_input,), (output,) = interpreter.get_input_details(), interpreter.get_output_details()
+    assert model_input["dtype"] == np.uint8 and model_input["quantization"] == (1.0, 0)
+    assert output["dtype"] == np.int16 and output["quantization"][0] == pytest.approx(80.0 / INT16_MAX)
+    # w8a16 first, then each group tried in int8, kept within the target (or no worse than before) under
+    # both kernels; Eq. 2's fusion and softmax stay int16.
+    assert "SOFTMAX int16" in report["census"]
+    steps = report["selection"]
+    assert steps[0]["tried"] is None and len(steps) > 5
+    error = steps[0]["median_relative_difference"]
+    for step in steps[1:]:
+        assert step["kept"] == (step["median_relative_difference"] <= max(TARGET, error))
+        error = step["median_relative_difference"] if step["kept"] else error
+    assert report["int8_groups"] == [step["tried"] for step in steps[1:] if step["kept"]]
+    assert "backbone" in report["int8_groups"]
+    description = metadata.read_file(str(folder / "banet_integer.tflite"))
+    assert description["format"] == "integer"
+    assert description["float_layers"]["int8_activations"] == report["int8_groups"]
+    # Scored like the others: close to float32, under XNNPACK and under the builtin kernels.
+    parity = json.loads((folder / "parity.json").read_text())
+    for label in ("integer", "integer (builtin kernels)"):
+        assert 0 < parity["rows"][label]["middlebury_vs_float32"] < 2, label
+        assert parity["rows"][label]["kernels"] == ("builtin" if "builtin" in label else "xnnpack")
+    # The gate holds on XNNPACK's rows; the builtin kernels' breaches are their own list, from their rows.
+    from banet_tf.deploy.parity import BUILTIN, breaches
+
+    builtin_rows = {label: row for label, row in parity["rows"].items() if row.get("kernels") == "builtin"}
+    assert set(builtin_rows) == {label for label in parity["rows"] if label.endswith(BUILTIN)}
+    assert parity["builtin_breaches"] == breaches(builtin_rows, parity["limits"], parity["gated"])
+    assert not any(BUILTIN in line for line in parity["breaches"])
+    assert "With LiteRT's builtin kernels (no XNNPACK)" in (folder / "parity.md").read_text()
+    assert "banet_integer.tflite" in result.stdout and "no float op" in result.stdout
 
 
 @pytest.mark.slow
@@ -472,6 +530,84 @@ def test_infer_on_the_real_photo_without_tensorflow(exported, tmp_path):
     np.testing.assert_allclose(np.load(tmp_path / "focal" / "motorcycle_depth.npy"), depth * factor, rtol=1e-5)
 
 
+# Emulated Arm CPUs (qemu): each model's features, from the kernel's hwcaps (AT_HWCAP 16, AT_HWCAP2 26).
+ARM_CPUS = {"cortex-a72": "NEON", "neoverse-n1": "dotprod", "max,sme=off": "i8mm"}
+ARM_FEATURES = ("import ctypes; getauxval = ctypes.CDLL(None).getauxval; getauxval.restype = ctypes.c_ulong; "
+                "hw, hw2 = getauxval(16), getauxval(26); "
+                "print(' '.join(name for name, bit in (('NEON', hw & 2), ('dotprod', hw & 1 << 20), "
+                "('i8mm', hw2 & 1 << 13)) if bit))")
+
+
+def _ulps(a, b):
+    """The largest distance between `a` and `b` (positive float32) in units in the last place."""
+    return int(np.abs(a.view(np.int32).astype(np.int64) - b.view(np.int32)).max())
+
+
+@pytest.mark.slow
+def test_infer_on_emulated_arm_cpus_gives_the_x86_depth(exported, tmp_path):
+    """deploy/infer_tflite.py as it is, on LiteRT's aarch64 wheel under qemu, with XNNPACK's NEON, dotprod
+    and i8mm kernels: the float32, int8 and integer-only files give x86's depth, to the float kernels' last
+    bits.
+
+    The three Arm models agree bit for bit: the integer kernels are exact whatever their instructions.
+    Against x86 (AVX2 or AVX-512) the float ops' kernels differ in their order of fused multiply-adds and
+    their polynomial for the sigmoid, which leaves a few units in the last place (6 measured, 16 allowed) at
+    the model's output, for the float32 file and the int8 file's float tail alike. Mapped back to a photo's
+    own size, OpenCV's float bilinear resize, whose SIMD paths differ the same way, adds its own (32 ulps
+    measured, 2e-5 relative allowed). The integer-only file's int16 ops run LiteRT's builtin kernels, whose
+    NEON and x86 paths round a few ties apart: 0.17 % of the pixels measured one int8 step of a layer off,
+    which is 30 output steps (0.27 % of their depth; 1 % of the pixels and 1 % of the depth allowed).
+    """
+    from conftest import require_arm64
+
+    from banet_tf.data.middlebury import load_motorcycle
+
+    sysroot = require_arm64()
+    folder, _ = exported
+    rgb = cv2.cvtColor(load_motorcycle()[0], cv2.COLOR_RGB2BGR)
+    images = {"photo": rgb, "fitted": cv2.resize(rgb, (320, 96), interpolation=cv2.INTER_AREA)}
+    for name, image in images.items():
+        cv2.imwrite(str(tmp_path / f"{name}.png"), image)
+    inputs = [str(tmp_path / f"{name}.png") for name in images]
+    env = {**os.environ, "PYTHONPATH": f"{ROOT}:{sysroot}/site"}
+
+    def qemu(cpu, *argv):
+        root = os.path.join(sysroot, "cpus", cpu.split(",")[0])
+        return subprocess.Popen(["qemu-aarch64-static", "-cpu", cpu, "-L", root, f"{sysroot}/usr/bin/python3.11",
+                                 *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                                cwd=ROOT)
+
+    features = {cpu: qemu(cpu, "-c", ARM_FEATURES) for cpu in ARM_CPUS}
+    for cpu, feature in ARM_CPUS.items():
+        assert feature in features[cpu].communicate(timeout=120)[0].split(), cpu
+    for fmt in ("float32", "int8", "integer"):
+        model = str(folder / f"banet_{fmt}.tflite")
+        host = subprocess.run([sys.executable, INFER, model, *inputs, "--out", str(tmp_path / "x86")],
+                              capture_output=True, text=True, timeout=300, cwd=ROOT)
+        assert host.returncode == 0, host.stdout + host.stderr
+        runs = {cpu: qemu(cpu, INFER, model, *inputs, "--out", str(tmp_path / cpu)) for cpu in ARM_CPUS}
+        for cpu, process in runs.items():
+            output = process.communicate(timeout=300)[0]
+            assert process.returncode == 0, f"{cpu}: {output}"
+            assert "runs on the LiteRT interpreter on the CPU (XNNPACK)" in output, output
+        for name in images:
+            x86 = np.load(tmp_path / "x86" / f"{name}_depth.npy")
+            arm = [np.load(tmp_path / cpu / f"{name}_depth.npy") for cpu in ARM_CPUS]
+            for cpu, depth in zip(ARM_CPUS, arm, strict=True):
+                np.testing.assert_array_equal(depth, arm[0], err_msg=f"{fmt} {name}: {cpu} against cortex-a72")
+            if fmt == "integer":  # a few pixels a whole int8 step of some layer apart (see above)
+                relative = np.abs(arm[0] - x86) / x86
+                assert relative.max() <= 0.01, (name, relative.max())
+                if name == "fitted":
+                    assert np.mean(relative > 0) <= 0.01, np.mean(relative > 0)
+                else:  # OpenCV's resize back spreads them, and adds its last bits everywhere
+                    assert np.median(relative) <= 1e-5, np.median(relative)
+            elif name == "fitted":
+                assert _ulps(arm[0], x86) <= 16, (fmt, _ulps(arm[0], x86))
+            else:
+                np.testing.assert_allclose(arm[0], x86, rtol=2e-5, atol=0, err_msg=f"{fmt} {name}")
+
+
 @pytest.mark.slow
 def test_infer_folders_and_videos(exported, tmp_path):
     folder, _ = exported
@@ -750,6 +886,24 @@ def test_the_float_tail_and_the_candidates_are_found_by_layer_name():
     assert _of_layers(outputs, candidates["feature 1x1 conv, stage 4"]) == []
 
 
+def test_the_integer_only_files_layer_groups_are_found_by_layer_name():
+    """Ops group by their Keras layer (the D2S branches and the attention's inputs as one each); the
+    preprocessing and the tail are never tried in int8; the census line counts by type."""
+    from banet_tf.deploy.integer import INT16_LAYERS, _group, _layer, census_line
+
+    scopes = ["m/backbone_1/conv;m/backbone_1/bn", "m/d2s_feature_5_conv_1/convolution",
+              "m/d2s_feature_context_pool_1/MatMul", "m/attention_inputs_planes_2_pixels_1/Reshape",
+              "m/preprocessing_1/sub", "m/depth_normalized_1/Sigmoid", "m/depth_1/mul", "StatefulPartitionedCall:0"]
+    layers = [_layer(scope) for scope in scopes]
+    assert layers == ["backbone", "d2s_feature_5_conv", "d2s_feature_context_pool", "attention_inputs_planes_2_pixels",
+                      "preprocessing", "depth_normalized", "depth", None]
+    assert [_group(layer) for layer in layers[:4]] == ["backbone", "d2s_feature", "d2s_feature", "attention_inputs"]
+    assert set(layers[4:7]) < set(INT16_LAYERS) and {"attention", "attention_logits"} < set(INT16_LAYERS)
+    counts = {"CONV_2D int8": 3, "CAST int16": 1, "LOGISTIC int16": 1}
+    assert census_line(counts) == "2 int16 ops, 3 int8 ops, no float op"
+    assert census_line({"CONV_2D int8": 3, "EXP float32": 1}) == "3 int8 ops, 1 float ops"
+
+
 @pytest.mark.filterwarnings("ignore:Statistics for quantized inputs were expected")  # the calibration sets them
 @pytest.mark.parametrize("dtype", ["int8", "uint8"])
 def test_the_runtime_quantizes_integer_inputs_by_their_scale_and_zero_point(dtype, tmp_path):
@@ -931,6 +1085,11 @@ def test_the_pages_default_is_the_fastest_file_on_the_backend_it_finds(exported)
     with BrowserPage(str(folder)) as page:
         out = page.evaluate(["window.banet.choice()", "window.banet.timings()"], query="backend=wasm")
     choice, rows = out["results"]
-    assert {row[0] for row in rows} == {"banet_float32.tflite", "banet_int8.tflite", "banet_qat_int8.tflite"}
-    fastest = min(rows, key=lambda row: float(row[2]))
+    assert {row[0] for row in rows} == {"banet_float32.tflite", "banet_int8.tflite", "banet_integer.tflite",
+                                        "banet_qat_int8.tflite"}
+    # LiteRT.js's WASM build has no int16 kernels: the integer-only file (an NPU's) is listed with the reason,
+    # and the choice is among the files that run.
+    errors = {row[0]: row[2] for row in rows if not re.fullmatch(r"[0-9.]+", str(row[2]))}
+    assert list(errors) == ["banet_integer.tflite"] and "INT16 is not supported" in errors["banet_integer.tflite"]
+    fastest = min((row for row in rows if row[0] not in errors), key=lambda row: float(row[2]))
     assert choice == {"model": fastest[0], "backend": "wasm"} and out["exceptions"] == []

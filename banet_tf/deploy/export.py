@@ -36,9 +36,10 @@ from banet_tf.errors import BanetError, MissingFileError
 from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
-FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu")
+FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu", "integer")
 # The integer formats, calibrated and converted by `int8.convert_int8`: `int8_gpu` is int8 with the head
 # forms a GPU delegate runs whole (`forms.for_gpu`), where int8's own leave some of its ops to the CPU.
+# `integer` (no float op at all, for an NPU) is converted by `banet_tf.deploy.integer` instead.
 INTEGER = ("int8", "int8_gpu")
 
 
@@ -224,7 +225,8 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
         fmt: Its format (`FORMATS`, or `"qat_int8"`).
         content: The `.tflite` itself (its input's dtype, scale and zero point are read from it).
         training: `{"dataset", "split", "focal_px", ...}` of the data the model was trained on.
-        float_groups: For int8: the layer groups the float-layer selection kept float.
+        float_groups: For int8: the layer groups the float-layer selection kept float; for integer: the
+            groups whose activations are int8 (the others are int16).
         depth_scale: For int8: the factor its depth was multiplied by to match the float32 depth
             (`banet_tf.deploy.depth_scale`), so that its largest depth is `max_depth` times it.
     """
@@ -234,6 +236,9 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
     info = inspect_tflite(content)
     if fmt in (*INTEGER, "qat_int8"):
         float_layers = {"always": list(INT8_FLOAT_LAYERS), "selected": list(float_groups)}
+    elif fmt == "integer":
+        float_layers = {"float": [], "int8_activations": list(float_groups),
+                        "int16_activations": "the other layers: the preprocessing and the tail at least"}
     elif fmt == "dynamic":
         float_layers = {"activations": "all (int8 weights, float activations)"}
     else:

@@ -33,7 +33,7 @@ from banet_tf.errors import run
 
 # `export.FORMATS`, repeated so that `--help` and argument errors do not wait for TensorFlow
 # to load (a test checks that the two agree).
-FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu")
+FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu", "integer")
 
 
 def parse_args(argv=None):
@@ -47,8 +47,9 @@ def parse_args(argv=None):
     parser.add_argument("--split", help="split for the parity report (default: the run's validation split)")
     parser.add_argument("--out", help="export folder (default: <run>/export, or <model folder>/export)")
     parser.add_argument("--formats", nargs="+", default=list(FORMATS), choices=FORMATS,
-                        help="post-training formats to write (default: all five; int8_gpu is int8 with the head "
-                             "forms a GPU runs whole, written only where int8's own leave ops to the CPU)")
+                        help="post-training formats to write (default: all six; int8_gpu is int8 with the head "
+                             "forms a GPU runs whole, written only where int8's own leave ops to the CPU; integer "
+                             "has no float op, int8 weights and int8 or int16 activations, for an NPU)")
     parser.add_argument("--calibration-samples", type=int, default=64,
                         help="int8 calibration images from the run's training split (default 64)")
     parser.add_argument("--qat", action="store_true",
@@ -290,6 +291,21 @@ def export_all(args, model, model_path, data, train_split, train_index, loss, ou
         return _export_all(args, model, model_path, data, train_split, train_index, loss, out, scratch)
 
 
+def _write_integer(model, forms, scratch, calibration, training, out) -> tuple[str, dict]:
+    """Writes `banet_integer.tflite` (`banet_tf.deploy.integer`); returns its path and its `export.json` entry."""
+    from banet_tf.deploy.export import model_description
+    from banet_tf.deploy.integer import census_line, export_integer
+    from banet_tf.runtime import metadata
+
+    result = export_integer(model, forms["integer"]["chosen"], scratch, calibration)
+    content = metadata.embed(result.content, model_description(model, "integer", result.content, training,
+                                                               result.int8_groups))
+    path = os.path.join(out, "banet_integer.tflite")
+    fileio.write_bytes(path, content)
+    print(f"  {os.path.basename(path)}: {len(content) / 1e6:.2f} MB, {census_line(result.census)}", flush=True)
+    return path, {**_file_info(content), **result.report()}
+
+
 def _export_all(args, model, model_path, data, train_split, train_index, loss, out, scratch):
     """`export_all`, with `scratch` a temporary folder."""
     from banet_tf.deploy import fold
@@ -319,7 +335,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     print("  saved_model/ written" + "".join(f"; {', '.join(formats)} from a SavedModel with {choice}'s forms"
                                              for choice, formats in others.items()))
     calibration = calibration_images(train_index, data, args.calibration_samples) \
-        if set(INTEGER) & set(formats) else None
+        if {*INTEGER, "integer"} & set(formats) else None
     files, report = {}, {"model": os.path.abspath(model_path), "input_size": list(input_size_of(model)),
                          "output_batchnorms": folded, "forms": forms, "files": {}}
     integer_reports: dict = {fmt: {} for fmt in INTEGER if fmt in formats}  # convert's report of each
@@ -342,7 +358,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
         print(f"  {fmt}: {depth_scale.describe(depth_scales[fmt])}", flush=True)
         return content
 
-    for fmt in formats:
+    for fmt in (fmt for fmt in formats if fmt != "integer"):
         integer = integer_reports.get(fmt)
         float_reference = int8_float_reference(saved_models, float_content, fmt) if integer is not None else None
         content = convert(saved_models[fmt], fmt, calibration, float_content=float_reference,
@@ -364,6 +380,9 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
             f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
         print(f"  {os.path.basename(files[fmt])}: {len(content) / 1e6:.2f} MB, {info['input']['dtype']} in, "
               f"{sum(info['ops'].values())} builtin ops, {analyzer} from TF's Analyzer (not a GPU runtime)")
+    if "integer" in formats:
+        files["integer"], report["files"]["integer"] = _write_integer(model, forms, scratch, calibration, training,
+                                                                      out)
     if args.qat:
         path = os.path.join(out, "banet_qat_int8.tflite")
         kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()

@@ -353,18 +353,22 @@ def choose_export_forms(model, formats: list[str], threads: int, qat: bool) -> t
     GPU runs whole; int8's (int8, dynamic) among all, and QAT takes it too
     (`qat_forms`); int8_gpu's is int8's fastest GPU forms (`for_gpu`), and
     where int8's own already run whole on a GPU, int8_gpu is left out of the
-    formats returned.
+    formats returned. The integer-only file takes int8's fastest forms that
+    stay within 4-D tensors, as a GPU's (its SavedModel is its own:
+    `deploy.integer.export_integer`).
     """
     forms = {}
     for precision, members in PRECISIONS.items():
         taking = [fmt for fmt in formats if fmt in members]
         if precision == "int8":
-            taking += [fmt for fmt in ("int8_gpu",) if fmt in formats] + ["qat_int8"] * qat
+            taking += [fmt for fmt in ("int8_gpu", "integer") if fmt in formats] + ["qat_int8"] * qat
         if taking:
             forms[precision] = {"formats": [fmt for fmt in taking if fmt in members],
                                 "chosen": choose_forms(model, threads, precision=precision,
                                                        gpu=precision in GPU_PRECISIONS)}
             print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
+    if "integer" in formats:  # an accelerator's file: int8's fastest forms within 4-D, as a GPU's
+        forms["integer"] = {"formats": [], "chosen": for_gpu(forms["int8"]["chosen"])}
     if "int8_gpu" in formats:
         if runs_whole_on_gpu(forms["int8"]["chosen"]):
             print("  int8_gpu: not written, int8's own head forms run whole on a GPU")

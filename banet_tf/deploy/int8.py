@@ -293,15 +293,16 @@ def dynamic_range_convolutions(content: bytes) -> bytes:
     return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
 
 
-def predictions(content: bytes, images) -> list[np.ndarray]:
-    """The depth of a `.tflite` under LiteRT for each of `images` ((1, H, W, 3) float32 in [0, 255])."""
+def predictions(content: bytes, images, kernels: str = "xnnpack") -> list[np.ndarray]:
+    """The depth of a `.tflite` under LiteRT for each of `images` ((1, H, W, 3) float32 in [0, 255]), on
+    `kernels` (`litert.KERNELS`)."""
     from banet_tf.runtime.litert import DepthModel
 
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "model.tflite")
         with open(path, "wb") as f:
             f.write(content)
-        model = DepthModel(path)
+        model = DepthModel(path, kernels=kernels)
         return [model.predict(image[0]) for image in images]
 
 

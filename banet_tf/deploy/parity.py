@@ -1,6 +1,7 @@
 """The parity report: every exported model scored like the Keras model, on the split and the Middlebury photo.
 
-`parity.json` and `parity.md` in the export folder: per model its size,
+`parity.json` and `parity.md` in the export folder: per model, under
+XNNPACK and (each quantized file) under LiteRT's builtin kernels, its size,
 LiteRT latency, the nine metrics and their deltas against the Keras model,
 its pixel-wise difference from the float32 depth, and for int8 the
 float-layer selection step by step with its latency cost and the layers with
@@ -15,7 +16,12 @@ from banet_tf import fileio
 from banet_tf.deploy.depth_scale import describe as describe_scale
 from banet_tf.metrics import METRIC_NAMES
 
-QUANTIZED = ("float16", "dynamic", "int8", "int8_gpu", "qat_int8")
+QUANTIZED = ("float16", "dynamic", "int8", "int8_gpu", "integer", "qat_int8")
+# The suffix of a quantized file's row under LiteRT's builtin kernels, without XNNPACK: what a runtime built
+# without it, other delegates and an NPU's CPU fallback run. Their int8 kernels requantize in fixed point
+# where XNNPACK's do in float, and round differently; the gate holds on XNNPACK's rows, and the report says
+# how the builtin rows fare against the same limits (`builtin_breaches`).
+BUILTIN = " (builtin kernels)"
 # Pairs of invocations (or `--latency-runs`, if more) that time the int8 model beside the all-int8 one,
 # in turn (`litert.paired_times_ms`); the cost is the median of each pair's own ratio (`paired_cost`).
 # Pairs let host contention fall on both models alike; the README's int8 section has the figures.
@@ -120,7 +126,7 @@ def breaches(rows: dict, limits: dict, gated=None) -> list[str]:
 
     found = []
     for label, row in rows.items():
-        if label not in QUANTIZED:
+        if label.removesuffix(BUILTIN) not in QUANTIZED:
             continue
         for data_name, delta in row["delta"].items():
             if gated is not None and data_name not in gated:
@@ -170,28 +176,37 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
                       "latency_ms": None,
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
                                   "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
+    # Each file under XNNPACK, then each quantized one under LiteRT's builtin kernels (`BUILTIN`).
     runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
-    middlebury_depth = {fmt: middlebury_depth_of(runtime.predict, input_size) for fmt, runtime in runtimes.items()}
-    split_depth = {fmt: [] for fmt in runtimes}
+    runtimes.update({builtin_label(fmt): DepthModel(path, threads=args.threads, kernels="builtin")
+                     for fmt, path in files.items() if fmt in QUANTIZED})
+    middlebury_depth = {label: middlebury_depth_of(runtime.predict, input_size) for label, runtime in runtimes.items()}
+    split_depth = {label: [] for label in runtimes}
 
-    def recorded(fmt):  # each model's depths of the split, to compare pixel by pixel with float32's
+    def recorded(label):  # each model's depths of the split, to compare pixel by pixel with float32's
         def predict(image):
-            split_depth[fmt].append(runtimes[fmt].predict(image))
-            return split_depth[fmt][-1]
+            split_depth[label].append(runtimes[label].predict(image))
+            return split_depth[label][-1]
         return predict
 
-    for fmt, runtime in runtimes.items():
-        rows[fmt] = {"file": os.path.abspath(files[fmt]), "size_mb": os.path.getsize(files[fmt]) / 1e6,
-                     "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
-                     "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[fmt]],
-                                                                          [middlebury_depth["float32"]]),
-                     "metrics": {data_name: evaluate_predictions(recorded(fmt), dataset)["metrics"],
-                                 "middlebury": middlebury_metrics(middlebury_depth[fmt])}}
-        print(f"  {fmt}: AbsRel {rows[fmt]['metrics'][data_name]['absrel']:.2f}, "
-              f"{rows[fmt]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
-    for fmt in runtimes:
-        rows[fmt]["split_vs_float32"] = 100.0 * relative_difference(split_depth[fmt], split_depth["float32"])
+    for label, runtime in runtimes.items():
+        rows[label] = {"file": os.path.abspath(runtime.path), "size_mb": os.path.getsize(runtime.path) / 1e6,
+                       "kernels": "builtin" if label.endswith(BUILTIN) else "xnnpack",
+                       "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
+                       "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[label]],
+                                                                            [middlebury_depth["float32"]]),
+                       "metrics": {data_name: evaluate_predictions(recorded(label), dataset)["metrics"],
+                                   "middlebury": middlebury_metrics(middlebury_depth[label])}}
+        print(f"  {label}: AbsRel {rows[label]['metrics'][data_name]['absrel']:.2f}, "
+              f"{rows[label]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
+    for label in runtimes:
+        rows[label]["split_vs_float32"] = 100.0 * relative_difference(split_depth[label], split_depth["float32"])
     return parity_rows(rows)
+
+
+def builtin_label(fmt: str) -> str:
+    """The parity row of `fmt` under LiteRT's builtin kernels."""
+    return fmt + BUILTIN
 
 
 def write_parity(args, model, model_path, data, index, files, input_size, int8_report, all_int8, out,
@@ -208,22 +223,28 @@ def write_parity(args, model, model_path, data, index, files, input_size, int8_r
     rows = _score(args, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)
     limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
     gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
-    failed = breaches(rows, limits, gated)
+    # The gate holds on XNNPACK's rows; the builtin kernels' rows are measured against the same limits.
+    failed = breaches({k: r for k, r in rows.items() if r.get("kernels") != "builtin"}, limits, gated)
+    builtin_failed = breaches({k: r for k, r in rows.items() if r.get("kernels") == "builtin"}, limits, gated)
     int8_float = None
     if int8_report:
         int8_float = {"selection": int8_report["selection"], "layer_errors": int8_report["layer_errors"],
                       **float_cost(files["int8"], all_int8, args.threads, args.latency_runs)}
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
-                                                          "breaches": failed, "int8_float_layers": int8_float,
+                                                          "breaches": failed, "builtin_breaches": builtin_failed,
+                                                          "int8_float_layers": int8_float,
                                                           "depth_scale": depth_scales or {},
                                                           "threads": args.threads, "latency_runs": args.latency_runs})
 
     def versus_float32(key):
-        return ", ".join(f"{fmt} {row[key]:.2f} %" for fmt, row in rows.items() if fmt in QUANTIZED)
+        return ", ".join(f"{label} {row[key]:.2f} %" for label, row in rows.items()
+                         if label.removesuffix(BUILTIN) in QUANTIZED)
 
     markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth, pixel by pixel: " \
         f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
         f"{versus_float32('middlebury_vs_float32')}.\n\n"
+    markdown += "With LiteRT's builtin kernels (no XNNPACK), against the same limits: " + (
+        "; ".join(builtin_failed) if builtin_failed else "every quantized file within them") + ".\n\n"
     for fmt, scale in (depth_scales or {}).items():
         markdown += f"{fmt}: {describe_scale(scale)}.\n\n"
     markdown += "" if int8_float is None else int8_markdown(int8_float)

@@ -1,7 +1,8 @@
 """`deploy/pipeline.py`: the whole pipeline on the embedded default, each stage in its own process.
 
 1. `training/fit.py`: train BANet-Full (mobilenet_v2) on the KITTI-layout sample;
-2. `deploy/export_tflite.py`: SavedModel, float32/float16/dynamic/int8 `.tflite`, parity report;
+2. `deploy/export_tflite.py`: SavedModel, float32/float16/dynamic/int8/int8_gpu/integer-only `.tflite`,
+   parity report;
 3. `deploy/infer_tflite.py`: the int8 model under LiteRT, without TensorFlow, on the real
    Middlebury photo, with a latency benchmark.
 

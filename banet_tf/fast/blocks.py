@@ -19,6 +19,7 @@ import functools
 import numpy as np
 import tensorflow as tf
 
+from banet_tf.fast.integer import depth_to_space, space_to_depth
 from banet_tf.fast.planes import from_planes, to_planes
 
 
@@ -109,7 +110,7 @@ def to_blocks(x, block):
     rows, columns = block_shape(block)
     _, h, w, c = x.shape
     if rows > 1:
-        x = tf.nn.space_to_depth(x, rows)
+        x = space_to_depth(x, rows)
     if columns > rows:
         x = tf.reshape(x, [-1, h // rows, w // columns, rows * columns * c])
     return x
@@ -121,7 +122,7 @@ def from_blocks(x, block):
     _, h, w, c = x.shape
     if columns > rows:
         x = tf.reshape(x, [-1, h, w * (columns // rows), c // (columns // rows)])
-    return tf.nn.depth_to_space(x, rows) if rows > 1 else x
+    return depth_to_space(x, rows) if rows > 1 else x
 
 
 def conv_same_on_blocks(x, kernel, bias=None, block=ATTENTION_BLOCK):

@@ -32,7 +32,7 @@ import time
 import numpy as np
 
 from banet_tf.errors import InputError, run
-from banet_tf.runtime.litert import ACCELERATORS
+from banet_tf.runtime.litert import ACCELERATORS, KERNELS
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -135,7 +135,7 @@ def parse_args(argv=None):
         prog="python deploy/infer_tflite.py",
         description="Predict depth with a BANet .tflite model under LiteRT (no TensorFlow needed): images, "
         "folders of images, and videos.")
-    parser.add_argument("model", help="the .tflite model (float32, float16, dynamic-range or int8)")
+    parser.add_argument("model", help="the .tflite model (float32, float16, dynamic-range, int8 or integer-only)")
     parser.add_argument("inputs", nargs="*", help="image files, folders of images, or video files")
     parser.add_argument("--out", default=os.path.join("runs", "infer"), help="output folder (default runs/infer)")
     parser.add_argument("--threads", type=int, default=2, help="interpreter CPU threads (default 2)")
@@ -144,6 +144,10 @@ def parse_args(argv=None):
                              "it cannot; without a GPU or NPU everything runs on the CPU and the run says why "
                              "(default: the LiteRT interpreter on the CPU; on the CPU both give the same depth in "
                              "the same time)")
+    parser.add_argument("--kernels", choices=KERNELS, default="xnnpack",
+                        help="the interpreter's CPU kernels: xnnpack (default, LiteRT's CPU delegate) or builtin "
+                             "(LiteRT's own kernels without it, as a runtime built without XNNPACK or an NPU's CPU "
+                             "fallback runs them; their int8 arithmetic rounds differently)")
     parser.add_argument("--benchmark", type=int, default=0, metavar="N",
                         help="also time N invocations and print the median and p90 latency")
     parser.add_argument("--max-depth", type=float, default=None,
@@ -183,7 +187,9 @@ def main(argv=None) -> int:
     from banet_tf.runtime.litert import DepthModel
 
     inputs = collect_inputs(args.inputs)
-    model = DepthModel(args.model, threads=args.threads, accelerator=args.accelerator)
+    if args.kernels != "xnnpack" and args.accelerator is not None:
+        raise InputError(f"--kernels {args.kernels} is for the interpreter; leave out --accelerator")
+    model = DepthModel(args.model, threads=args.threads, accelerator=args.accelerator, kernels=args.kernels)
     with model:  # a CompiledModel is released before the process ends, quietly
         return _predict_all(args, model, inputs)
 

@@ -53,12 +53,20 @@ def tensor_summary(details: dict) -> dict:
             "scale": float(scale), "zero_point": int(zero_point)}
 
 
-def interpreter_of(threads: int | None = None, **model) -> object:
-    """A LiteRT interpreter of `model_path=` or `model_content=`, its XNNPACK start-up notice kept quiet."""
-    from ai_edge_litert.interpreter import Interpreter
+def interpreter_of(threads: int | None = None, kernels: str = "xnnpack", **model) -> object:
+    """A LiteRT interpreter of `model_path=` or `model_content=`, its XNNPACK start-up notice kept quiet.
 
+    `kernels` (`KERNELS`): "xnnpack", LiteRT's default CPU delegate; "builtin", LiteRT's own kernels
+    without it (`BUILTIN_WITHOUT_DEFAULT_DELEGATES`), what a device runtime built without XNNPACK, other
+    delegates and an NPU's CPU fallback run.
+    """
+    from ai_edge_litert.interpreter import Interpreter, OpResolverType
+
+    if kernels not in KERNELS:
+        raise ValueError(f"Unknown kernels {kernels!r}. Valid kernels: {', '.join(KERNELS)}.")
+    resolver = OpResolverType.AUTO if kernels == "xnnpack" else OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
     with native_output():
-        return Interpreter(**model, num_threads=threads)
+        return Interpreter(**model, num_threads=threads, experimental_op_resolver_type=resolver)
 
 
 def invoke_times_ms(interpreter, runs: int, warmup: int = 2) -> list[float]:
@@ -136,6 +144,7 @@ def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> dict:
 
 _INTEGER_INPUTS = (np.uint8, np.int8)
 ACCELERATORS = ("cpu", "gpu", "npu")
+KERNELS = ("xnnpack", "builtin")
 # What LiteRT logs when an accelerator is missing: the reason a run gives for running on the CPU instead.
 _ABSENT = {
     "gpu": re.compile(r"(Failed to initialize WebGPU environment: .*|Couldn't load Vulkan: .*)$"),
@@ -269,13 +278,16 @@ class DepthModel:
             input is not one RGB image tensor of static size.
     """
 
-    def __init__(self, path: str, threads: int = 2, accelerator: str | None = None):
+    def __init__(self, path: str, threads: int = 2, accelerator: str | None = None, kernels: str = "xnnpack"):
         if not os.path.isfile(path):
             raise ModelFileError(f"model file not found: {path}")
         if not isinstance(threads, int) or threads < 1:
             raise ValueError(f"threads must be an int >= 1. Received: threads={threads!r}")
+        if kernels != "xnnpack" and accelerator is not None:
+            raise ValueError(f"kernels={kernels!r} is for the interpreter; a CompiledModel ({accelerator}) picks "
+                             "its own")
         try:
-            self.interpreter = interpreter_of(threads, model_path=path)
+            self.interpreter = interpreter_of(threads, kernels, model_path=path)
             with native_output():
                 self.interpreter.allocate_tensors()
         except (ValueError, RuntimeError) as error:
@@ -303,7 +315,8 @@ class DepthModel:
         self.input_scale, self.input_zero_point = self._input["quantization"]
         self.output_scale, self.output_zero_point = self._output["quantization"]
         self._compiled = None
-        self.engine = "the LiteRT interpreter on the CPU (XNNPACK)"
+        self.engine = "the LiteRT interpreter on the CPU (" + \
+            ("XNNPACK" if kernels == "xnnpack" else "LiteRT's builtin kernels, without XNNPACK") + ")"
         if accelerator is not None:
             try:
                 self._compiled = CompiledRunner(path, accelerator, threads)
