@@ -15,6 +15,8 @@ import tempfile
 
 import numpy as np
 
+from banet_tf.errors import MissingFileError
+
 
 @contextlib.contextmanager
 def atomic_path(path: str):
@@ -58,3 +60,16 @@ def write_npy(path: str, array: np.ndarray) -> None:
     buffer = io.BytesIO()
     np.save(buffer, np.asarray(array), allow_pickle=False)
     write_bytes(path, buffer.getvalue())
+
+
+def latest_run(runs_dir: str) -> str:
+    """The run folder under `runs_dir` whose `best.keras` is newest."""
+    if not os.path.isdir(runs_dir):
+        raise MissingFileError(f"no runs folder {runs_dir}: train first (banet-fit, or python training/fit.py) "
+                               "or pass --model")
+    candidates = [os.path.join(runs_dir, name) for name in os.listdir(runs_dir)
+                  if os.path.isfile(os.path.join(runs_dir, name, "best.keras"))]
+    if not candidates:
+        raise MissingFileError(f"no run under {runs_dir} has a best.keras: train first (banet-fit, or python "
+                               "training/fit.py)")
+    return max(candidates, key=lambda run: os.path.getmtime(os.path.join(run, "best.keras")))

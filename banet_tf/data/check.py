@@ -16,6 +16,7 @@ import json
 import os
 import sys
 
+from banet_tf.commands import prog
 from banet_tf.config import DATASETS, DataConfig
 from banet_tf.data import diode, kitti
 from banet_tf.data.index import DatasetError, DatasetIndex
@@ -100,7 +101,7 @@ def format_report(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m banet_tf.data.check", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog("python -m banet_tf.data.check"), description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", required=True, choices=DATASETS, help="dataset layout")
     parser.add_argument("--data-root", required=True,
                         help="dataset folder (kitti: the downloads side by side; diode: holds train/ and val/; "

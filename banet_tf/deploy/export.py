@@ -32,7 +32,7 @@ import tempfile
 import tensorflow as tf
 
 from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
-from banet_tf.errors import BanetError, MissingFileError
+from banet_tf.errors import BanetError
 from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
@@ -45,17 +45,6 @@ INTEGER = ("int8", "int8_gpu")
 
 class ExportError(BanetError, RuntimeError):
     """A model that cannot be exported for a device as asked (Flex ops, dynamic shapes, ...)."""
-
-
-def latest_run(runs_dir: str) -> str:
-    """The run folder under `runs_dir` whose `best.keras` is newest."""
-    if not os.path.isdir(runs_dir):
-        raise MissingFileError(f"no runs folder {runs_dir}: train first (python training/fit.py) or pass --model")
-    candidates = [os.path.join(runs_dir, name) for name in os.listdir(runs_dir)
-                  if os.path.isfile(os.path.join(runs_dir, name, "best.keras"))]
-    if not candidates:
-        raise MissingFileError(f"no run under {runs_dir} has a best.keras: train first (python training/fit.py)")
-    return max(candidates, key=lambda run: os.path.getmtime(os.path.join(run, "best.keras")))
 
 
 def input_size_of(model) -> tuple[int, int]:

@@ -28,6 +28,7 @@ import os
 import sys
 
 from banet_tf import fileio
+from banet_tf.commands import child_environment, module_command, prog
 from banet_tf.deploy import input_grid, output_ranges, qat_options
 from banet_tf.errors import run
 
@@ -37,7 +38,7 @@ FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu", "integer")
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python deploy/export_tflite.py", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog("python deploy/export_tflite.py"), description=__doc__.split("\n\n")[0])
     source = parser.add_mutually_exclusive_group()
     source.add_argument("--run", help="a run folder of training/fit.py (default: the newest under --runs)")
     source.add_argument("--model", help="a .keras model; its data comes from --dataset/--data-root")
@@ -111,7 +112,6 @@ def _sources(parser, args):
     `loss` is `{"loss": name, "variance_focus": lambda}`, the run's training loss (for QAT).
     """
     from banet_tf.config import DataConfig, from_dict
-    from banet_tf.deploy.export import latest_run
 
     if args.model:
         if not (args.dataset and args.data_root):
@@ -128,7 +128,7 @@ def _sources(parser, args):
         loss = {"loss": "silog" if args.dataset == "kitti" else "l1", "variance_focus": 0.85}
         return args.model, model, data, "train", val, out, loss
     try:
-        run = args.run or latest_run(args.runs)
+        run = args.run or fileio.latest_run(args.runs)
     except FileNotFoundError as error:
         parser.error(str(error))
     config_path, model_path = os.path.join(run, "config.json"), os.path.join(run, "best.keras")
@@ -156,7 +156,7 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
 
     from banet_tf.deploy.int8 import FLOAT_CANDIDATES
 
-    command = [sys.executable, "-m", "banet_tf.deploy.qat", "--model", model_path,
+    command = [*module_command("banet_tf.deploy.qat"), "--model", model_path,
                "--data", json.dumps(dataclasses.asdict(data)), "--split", train_split, "--out", out_path,
                "--report", report_path, "--loss", loss["loss"], "--variance-focus", str(loss["variance_focus"]),
                *qat_options.forwarded(args, prefix="qat-"),
@@ -167,9 +167,7 @@ def run_qat(args, model_path: str, data, train_split: str, loss: dict, out_path:
     if layer_forms:
         command += ["--forms", json.dumps(layer_forms)]
     print(f"  QAT: {args.qat_steps} steps of fake-quantized fine-tuning in its own process", flush=True)
-    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [root, os.environ.get("PYTHONPATH")]))}
-    return subprocess.call(command, env=env)
+    return subprocess.call(command, env=child_environment())
 
 
 def calibration_images(index, data, count: int):

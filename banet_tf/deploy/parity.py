@@ -240,11 +240,13 @@ def write_parity(args, model, model_path, data, index, files, input_size, int8_r
         return ", ".join(f"{label} {row[key]:.2f} %" for label, row in rows.items()
                          if label.removesuffix(BUILTIN) in QUANTIZED)
 
-    markdown = parity_markdown(rows) + "\nMedian relative difference from the float32 depth, pixel by pixel: " \
-        f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
-        f"{versus_float32('middlebury_vs_float32')}.\n\n"
-    markdown += "With LiteRT's builtin kernels (no XNNPACK), against the same limits: " + (
-        "; ".join(builtin_failed) if builtin_failed else "every quantized file within them") + ".\n\n"
+    markdown = parity_markdown(rows) + "\n"
+    if any(label.removesuffix(BUILTIN) in QUANTIZED for label in rows):
+        markdown += "Median relative difference from the float32 depth, pixel by pixel: " \
+            f"on {data_name} {versus_float32('split_vs_float32')}; on the Middlebury photo " \
+            f"{versus_float32('middlebury_vs_float32')}.\n\n"
+        markdown += "With LiteRT's builtin kernels (no XNNPACK), against the same limits: " + (
+            "; ".join(builtin_failed) if builtin_failed else "every quantized file within them") + ".\n\n"
     for fmt, scale in (depth_scales or {}).items():
         markdown += f"{fmt}: {describe_scale(scale)}.\n\n"
     markdown += "" if int8_float is None else int8_markdown(int8_float)

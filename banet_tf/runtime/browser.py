@@ -1,13 +1,13 @@
-"""The browser page (`web/`) under headless Chromium, driven from Python: for tests, benchmarks and the export.
+"""The browser page (`banet_tf/web/`) under headless Chromium, driven from Python: for tests, benchmarks and the export.
 
 `BrowserPage(export_dir)` starts the page's server (`deploy/serve_web.py`,
 on a free port of 127.0.0.1, with a bounded lifetime) and a headless
 Chromium with its own empty profile, WebGPU enabled (SwiftShader where the
 machine has no GPU). `evaluate` opens the page and runs JavaScript
-expressions on it through the DevTools protocol (`web/tools/cdp.mjs`, on
+expressions on it through the DevTools protocol (`banet_tf/web/tools/cdp.mjs`, on
 Node's own WebSocket). `close` stops both processes by their ids.
 
-`missing()` says what of that is absent (Chromium, Node, `npm ci` in web/),
+`missing()` says what of that is absent (Chromium, Node, `npm ci` in banet_tf/web),
 so that a caller can skip or say why instead of failing.
 """
 
@@ -18,14 +18,12 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 
+from banet_tf.commands import child_environment, module_command
 from banet_tf.runtime.web_server import VENDOR, WEB_ROOT
 
-ROOT = os.path.dirname(WEB_ROOT)
-SERVE = os.path.join(ROOT, "deploy", "serve_web.py")
 DRIVER = os.path.join(WEB_ROOT, "tools", "cdp.mjs")
 CHROMIUM_FLAGS = (
     "--headless=new", "--no-sandbox", "--no-first-run", "--disable-background-networking",
@@ -50,7 +48,7 @@ def missing() -> str | None:
         return "no Node.js (node) for the DevTools driver"
     for folder in VENDOR.values():
         if not os.path.isdir(os.path.join(WEB_ROOT, "node_modules", folder)):
-            return f"web/node_modules lacks {folder}: run `npm ci` in {WEB_ROOT}"
+            return f"{WEB_ROOT}/node_modules lacks {folder}: run `npm ci` in {WEB_ROOT}"
     return None
 
 
@@ -83,8 +81,9 @@ class BrowserPage:
 
     def _start_server(self, export_dir: str, lifetime_s: float) -> str:
         server = subprocess.Popen(
-            [sys.executable, SERVE, export_dir, "--port", "0", "--lifetime", str(lifetime_s), "--quiet"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+            module_command("banet_tf.runtime.web_server", os.path.abspath(export_dir), "--port", "0",
+                           "--lifetime", str(lifetime_s), "--quiet"),
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_environment())
         self._processes.append(server)
         line = server.stdout.readline()
         if " at http://" not in line:
@@ -157,7 +156,7 @@ class BrowserPage:
 
 
 def litertjs_version() -> str:
-    """The LiteRT.js version that `npm ci` installed in web/."""
+    """The LiteRT.js version that `npm ci` installed in banet_tf/web."""
     with open(os.path.join(WEB_ROOT, "node_modules", VENDOR["litertjs-core"], "package.json")) as f:
         return json.load(f)["version"]
 

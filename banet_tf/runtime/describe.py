@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from banet_tf.commands import prog
 from banet_tf.errors import ModelFileError, run
 
 
@@ -58,7 +59,8 @@ def format_description(info: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m banet_tf.runtime.describe", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog("python -m banet_tf.runtime.describe"),
+                                     description=__doc__.split("\n\n")[0])
     parser.add_argument("models", nargs="+", metavar="MODEL.tflite", help="one or more .tflite files")
     parser.add_argument("--json", action="store_true", help="print one JSON object per model instead of text")
     args = parser.parse_args(argv)

@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from banet_tf.commands import prog
 from banet_tf.errors import InputError, run
 from banet_tf.runtime.litert import ACCELERATORS, KERNELS
 
@@ -132,7 +133,7 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(
-        prog="python deploy/infer_tflite.py",
+        prog=prog("python deploy/infer_tflite.py"),
         description="Predict depth with a BANet .tflite model under LiteRT (no TensorFlow needed): images, "
         "folders of images, and videos.")
     parser.add_argument("model", help="the .tflite model (float32, float16, dynamic-range, int8 or integer-only)")

@@ -17,6 +17,7 @@ import sys
 import time
 import zipfile
 
+from banet_tf.commands import prog
 from banet_tf.errors import run
 
 BENCHMARK_IMAGES = 500
@@ -45,7 +46,8 @@ def write_submission(model, samples, out_path: str, log=print) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python deploy/kitti_submission.py", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog("python deploy/kitti_submission.py"),
+                                     description=__doc__.split("\n\n")[0])
     parser.add_argument("model", help="the .tflite model")
     parser.add_argument("--data-root", required=True,
                         help="KITTI folder holding depth_selection/ (or the depth_selection folder's parent)")

@@ -25,9 +25,11 @@ import sys
 import threading
 import urllib.parse
 
+from banet_tf.commands import prog
 from banet_tf.errors import MissingFileError, run
 
-WEB_ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "web")
+# The page ships inside the package (package data), beside its npm lock: `npm ci` there installs what it imports.
+WEB_ROOT = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "web")
 # The npm packages whose files the page loads, by the name they have under /vendor/.
 VENDOR = {
     "litertjs-core": os.path.join("@litertjs", "core"),
@@ -48,7 +50,7 @@ _TYPES = {".js": "text/javascript", ".mjs": "text/javascript", ".wasm": "applica
 def check_web_root(web_root: str) -> None:
     """Raises a MissingFileError, saying what to run, when the page or its npm packages are not installed."""
     if not os.path.isfile(os.path.join(web_root, "index.html")):
-        raise MissingFileError(f"{web_root}: no index.html: not the project's web/ folder")
+        raise MissingFileError(f"{web_root}: no index.html: not the project's page folder (banet_tf/web)")
     for name, folder in VENDOR.items():
         if not os.path.isdir(os.path.join(web_root, "node_modules", folder)):
             raise MissingFileError(f"{os.path.join(web_root, 'node_modules', folder)} is missing (for /vendor/{name}): "
@@ -162,9 +164,9 @@ def make_server(export_dir: str, host: str = "127.0.0.1", port: int = 8000, web_
 
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(
-        prog="python deploy/serve_web.py",
-        description="Serve the browser depth page (web/) for an export folder: LiteRT.js runs its .tflite files on "
-                    "WebAssembly or WebGPU in the browser. Needs `npm ci` in web/ once.")
+        prog=prog("python deploy/serve_web.py"),
+        description="Serve the browser depth page (banet_tf/web) for an export folder: LiteRT.js runs its .tflite "
+                    f"files on WebAssembly or WebGPU in the browser. Needs `npm ci` in {WEB_ROOT} once.")
     parser.add_argument("export_dir", help="an export folder of deploy/export_tflite.py (runs/<run>/export)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to bind (default 127.0.0.1: this machine only; 0.0.0.0 opens it to the network)")

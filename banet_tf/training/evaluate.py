@@ -16,6 +16,7 @@ import os
 import sys
 
 from banet_tf import fileio
+from banet_tf.commands import prog
 from banet_tf.errors import run
 from banet_tf.metrics import METRIC_NAMES
 
@@ -41,7 +42,7 @@ def table_markdown(rows: dict[str, dict]) -> str:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python training/evaluate.py", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog=prog("python training/evaluate.py"), description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="a run folder of training/fit.py: its best.keras on its validation split")
     parser.add_argument("--model", help="a .keras model (with --dataset and --data-root)")
     parser.add_argument("--dataset", choices=("kitti", "diode", "csv"), help="dataset layout (with --model)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 
+from banet_tf.errors import run
 from banet_tf.training.options import SAMPLE_COUNT, resolve
 
 # Exit codes besides 0, 1 (a bug) and 2 (bad input, `banet_tf.errors.run`).
@@ -40,3 +41,7 @@ def main(argv=None) -> int:
         print(f"\n{error}", file=sys.stderr)
         return EXIT_INTERRUPTED if isinstance(error, TrainingInterrupted) else EXIT_DIVERGED
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(run(main))

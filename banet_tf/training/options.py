@@ -11,6 +11,7 @@ import argparse
 import json
 import os
 
+from banet_tf.commands import prog
 from banet_tf.config import (
     BACKBONES,
     DATASETS,
@@ -118,7 +119,7 @@ def defaults(dataset: str, sample: bool, scene_type: str = "all") -> dict[str, d
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python training/fit.py",
+        prog=prog("python training/fit.py"),
         description="Train a BANet depth estimator. With no arguments: a short CPU run of BANet-Full "
         "(mobilenet_v2, random init) on the embedded KITTI-layout sample. With --data-root: the paper's "
         "recipe (Adam 1e-4, 50 epochs, batch 32, plateau x0.1 after 10 epochs down to 1e-5; SILog on KITTI, "

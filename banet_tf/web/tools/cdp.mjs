@@ -1,6 +1,6 @@
 // Drives one page of a running Chromium through the DevTools protocol, with Node's own WebSocket:
 //
-//   node --experimental-websocket web/tools/cdp.mjs BROWSER_WS_URL PAGE_URL TIMEOUT_S < expressions.json
+//   node --experimental-websocket banet_tf/web/tools/cdp.mjs BROWSER_WS_URL PAGE_URL TIMEOUT_S < expressions.json
 //
 // Opens PAGE_URL in a new tab, waits for `window.banet.ready`, then evaluates each expression of the JSON
 // list on stdin in turn (awaiting promises) and prints one JSON object on stdout:
