@@ -24,7 +24,7 @@ QUANTIZED = ("float16", "dynamic", "int8", "int8_gpu", "integer", "qat_int8")
 BUILTIN = " (builtin kernels)"
 # Pairs of invocations (or `--latency-runs`, if more) that time the int8 model beside the all-int8 one,
 # in turn (`litert.paired_times_ms`); the cost is the median of each pair's own ratio (`paired_cost`).
-# Pairs let host contention fall on both models alike; the README's int8 section has the figures.
+# Pairs let host contention fall on both models alike; docs/int8.md has the figures.
 # 1000 pairs take about 10 s.
 COST_PAIRS = 1000
 

@@ -10,7 +10,7 @@ With an `accelerator` (`ACCELERATORS`), LiteRT's `CompiledModel` runs it on
 that accelerator, with the CPU taking whatever the accelerator cannot: no
 GPU or NPU present means everything on the CPU, which the model says
 (`DepthModel.engine`). On the CPU both engines give the same outputs, bit
-for bit, in the same time (the README's "Accelerators" has the figures).
+for bit, in the same time (docs/deployment.md, "Accelerators", has the figures).
 """
 
 from __future__ import annotations
