@@ -14,7 +14,6 @@ import tensorflow as tf
 from banet_tf.fast import integer
 from banet_tf.fast.blocks import (
     ATTENTION_BLOCK,
-    assemble_attention_kernel,
     block_convolution,
     block_shape,
     directional_attention,
@@ -158,15 +157,6 @@ class AttentionFusion(keras.layers.Layer):
                 f"Received: {attention_shape} and {features_shape}"
             )
         return (*attention_shape[:-1], 1)
-
-
-def batchnorm_affine(gamma, beta, mean, variance, epsilon):
-    """`(scale, offset)` of inference-mode BatchNormalization: `x * scale + offset`.
-
-    Works on numpy arrays and TensorFlow tensors alike.
-    """
-    scale = gamma * (variance + epsilon) ** -0.5
-    return scale, beta - mean * scale
 
 
 class OutputBatchNormFold:
@@ -485,10 +475,6 @@ class DirectionalAttention(keras.layers.Layer):
             for i, (lo, hi) in enumerate(self.ranges)
         ]
         self.biases = [self.add_weight(name=f"bias_{i + 1}", shape=(1,), initializer="zeros") for i in range(n)]
-
-    def assembled_kernel(self):
-        """The (k, k, n, n) kernel of the single convolution: column i is `a_i`'s kernel, zero-padded."""
-        return assemble_attention_kernel(self.kernels, self.ranges, self.compute_dtype)
 
     def convolve(self, inputs, kernels, biases):
         """The n convolutions with these kernels and biases (the tf_keras twin passes its own)."""

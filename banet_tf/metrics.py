@@ -32,8 +32,6 @@ import numpy as np
 
 METRIC_NAMES = ("silog", "sqrel", "absrel", "mae", "rmse", "irmse", "d25", "d56", "d95")
 MIN_PREDICTION_M = 1e-3
-# Lower is better for all but the three delta accuracies.
-HIGHER_IS_BETTER = ("d25", "d56", "d95")
 
 
 def compute_depth_metrics(pred, gt, mask=None) -> dict[str, float]:

@@ -44,8 +44,6 @@ from banet_tf.errors import BanetError
 
 VALIDATION_LEVELS = ("full", "headers")
 
-# How a depth or mask file is decoded in the graph (`banet_tf.data.pipeline`).
-PNG, NPY = "png", "npy"
 _DEPTH_DTYPES = ("float32", "float64")
 _MASK_DTYPES = ("float32", "float64", "uint8", "bool")
 

@@ -38,7 +38,6 @@ from banet_tf.errors import run
 KITTI_SIZE = (375, 1242)
 KITTI_FX, KITTI_CX, KITTI_CY = 721.5377, 609.5593, 172.854
 KITTI_BASELINE_M = 0.5372  # camera 02 to camera 03
-KITTI_CAMERA_HEIGHT_M = 1.65
 KITTI_MAX_DEPTH_M = 80.0
 KITTI_CROP = (352, 1216)  # depth_selection images
 KITTI_NO_GT_FRAMES = 5  # at each end of a drive

@@ -26,6 +26,7 @@ import warnings
 import numpy as np
 import tensorflow as tf
 
+from banet_tf import internals
 from banet_tf.deploy import output_ranges
 from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 from banet_tf.models.head import INT8_FLOAT_CANDIDATES
@@ -414,10 +415,8 @@ def layer_errors(debugger, ranges: dict, top: int = 10) -> list[dict]:
             layer_direct_compare_metrics={"rmse": rmse, "std": spread, "scale": lambda f, q, s, z: float(s)})
         # The debugger's own quantization, with the same outputs on their own range as the exported file
         # (the debugger has no public way to take a model other than its own).
-        debugger.quant_model, _ = output_ranges.own_output_ranges(debugger.quant_model, ranges)
-        debugger._quant_interpreter = tf.lite.Interpreter(model_content=debugger.quant_model)
-        debugger._initialize_stats()
-        debugger.run()
+        content, _ = output_ranges.own_output_ranges(debugger.quant_model, ranges)
+        internals.rerun_quantization_debugger(debugger, tf.lite.Interpreter, content)
     rows = []
     for name, metrics in debugger.layer_statistics.items():
         rmse, std, scale = (float(metrics[key]) for key in ("rmse", "std", "scale"))

@@ -20,6 +20,7 @@ import numpy as np
 import tensorflow as tf
 import tf_keras
 
+from banet_tf import internals
 from banet_tf import layers as banet_layers
 from banet_tf.errors import BanetError
 from banet_tf.fast import blocks, planes
@@ -173,10 +174,6 @@ class DirectionalAttention(tf_keras.layers.Layer):
         for i in range(1, n + 1):
             setattr(self, f"bias_{i}", self.add_weight(f"bias_{i}", (1,), initializer="zeros"))
         super().build(input_shape)
-
-    @property
-    def kernel_names(self):
-        return [f"kernel_{i}" for i in range(1, len(self.ranges) + 1)]
 
     def call(self, inputs):
         n = len(self.ranges)
@@ -340,10 +337,9 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
     translated: dict[int, tuple] = {}  # id(Keras 3 layer) -> (Keras 3 layer, [(tf_keras layer, weights), ...])
 
     def operation_fn(layer):
-        # Keras 3 has no public graph walk; `_run_through_graph` is how Functional calls itself.
-        if isinstance(layer, keras.Model):
-            return lambda *args, **kwargs: layer._run_through_graph(args[0] if len(args) == 1 else list(args),
-                                                                     operation_fn)
+        if isinstance(layer, keras.Model):  # the backbone, walked through in turn
+            return lambda *args, **kwargs: internals.keras_run_through_graph(
+                layer, args[0] if len(args) == 1 else list(args), operation_fn)
         if id(layer) not in translated:
             translated[id(layer)] = (layer, _translate(layer, affine))
         steps = [target for target, _ in translated[id(layer)][1]]
@@ -361,7 +357,7 @@ def to_tf_keras(model, affine: bool = False) -> tf_keras.Model:
 
     shape = tuple(model.input.shape[1:])
     images = tf_keras.Input(shape, name=model.input.name)
-    outputs = model._run_through_graph(images, operation_fn)
+    outputs = internals.keras_run_through_graph(model, images, operation_fn)
     result = tf_keras.Model(images, outputs, name=model.name)
     names = [layer.name for layer in result.layers]
     duplicates = sorted({n for n in names if names.count(n) > 1})
@@ -382,9 +378,8 @@ def _after_convolution(layer) -> bool:
     """Whether a convolution computes `layer`'s input (Keras 3 keeps the graph's nodes private)."""
     import keras
 
-    node = layer._inbound_nodes[0]
     convolutions = (keras.layers.Conv2D, keras.layers.DepthwiseConv2D)
-    return any(isinstance(t._keras_history[0], convolutions) for t in node.input_tensors)
+    return any(isinstance(internals.keras_producer(t), convolutions) for t in internals.keras_input_tensors(layer))
 
 
 def _translate(layer, affine: bool) -> list[tuple]:

@@ -25,6 +25,7 @@ import weakref
 import numpy as np
 
 from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
+from banet_tf.internals import litert_ops
 from banet_tf.quiet import captured_native_output, flush_all, native_output, verbose
 from banet_tf.runtime import metadata
 
@@ -32,10 +33,9 @@ from banet_tf.runtime import metadata
 def op_details(interpreter) -> list[dict]:
     """Every node of a LiteRT interpreter's graph, in order: `op_name`, `inputs`, `outputs` (tensor indices).
 
-    LiteRT has no public op list; `_get_ops_details` is the interpreter's own,
-    and every caller in the project goes through here.
+    LiteRT has no public op list (`banet_tf.internals.litert_ops`); every caller in the project goes through here.
     """
-    return interpreter._get_ops_details()
+    return litert_ops(interpreter)
 
 
 def op_counts(interpreter) -> dict[str, int]:

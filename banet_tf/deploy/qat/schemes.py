@@ -15,6 +15,7 @@ import tensorflow as tf
 import tensorflow_model_optimization as tfmot
 import tf_keras
 
+from banet_tf import internals
 from banet_tf.deploy import legacy
 from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 
@@ -150,7 +151,7 @@ def _config_for(layer, float_layers=None):
     def is_float(name):
         return bool(float_layers and re.fullmatch(float_layers, name)) or name in FLOAT_LAYERS
 
-    consumers = [node.outbound_layer for node in layer._outbound_nodes]
+    consumers = internals.tf_keras_consumers(layer)
     feeds_int8 = any(not is_float(c.name) for c in consumers)
     if float_layers and re.fullmatch(float_layers, layer.name):
         return OutputQuantizeConfig() if feeds_int8 else NoQuantizeConfig()

@@ -8,6 +8,7 @@ import numpy as np
 import tensorflow as tf
 import tf_keras
 
+from banet_tf import internals
 from banet_tf.deploy import input_grid
 
 
@@ -153,11 +154,11 @@ def align_input_grid(tk_model, qat_model) -> dict | None:
     variables = _activation_range_variables(qat_model).get(PREPROCESSING)
     if not variables:
         return None
-    consumers = [node.outbound_layer for node in tk_model.get_layer(PREPROCESSING)._outbound_nodes]
+    consumers = internals.tf_keras_consumers(tk_model.get_layer(PREPROCESSING))
     if len(consumers) != 1 or type(consumers[0]) is not tf_keras.layers.Conv2D:
         return None
     convolution = consumers[0]
-    after = [node.outbound_layer for node in convolution._outbound_nodes]
+    after = internals.tf_keras_consumers(convolution)
     batchnorm = after[0] if len(after) == 1 and isinstance(after[0], tf_keras.layers.BatchNormalization) else None
     if not convolution.use_bias and batchnorm is None:
         return None

@@ -1,0 +1,51 @@
+"""The libraries' private APIs the project needs, each where no public one does the job, in one place.
+
+`tests/test_internals.py` exercises every function here against the installed libraries, so that a release
+that renames or changes one fails there, by name, rather than somewhere in an export. Nothing here imports a
+library: each function takes the library's object, so the TensorFlow-free runtime can use `litert_ops`.
+
+- `litert_ops`: LiteRT's `Interpreter._get_ops_details`. LiteRT lists tensors publicly, not the graph's ops.
+- `keras_run_through_graph`: Keras 3's `Functional._run_through_graph`. Keras 3 has no public graph walk with
+  a per-layer hook.
+- `keras_producer`, `keras_input_tensors`: Keras 3's `KerasTensor._keras_history` and `Layer._inbound_nodes`:
+  which layer made a symbolic tensor, and what a layer was called on.
+- `tf_keras_consumers`: tf_keras's `Layer._outbound_nodes`: which layers read a layer's output.
+- `rerun_quantization_debugger`: TF's `QuantizationDebugger._quant_interpreter` and `_initialize_stats`. The
+  debugger takes no quantized model but its own.
+"""
+
+from __future__ import annotations
+
+
+def litert_ops(interpreter) -> list[dict]:
+    """Every node of a LiteRT interpreter's graph, in order: `op_name`, `inputs`, `outputs` (tensor indices)."""
+    return interpreter._get_ops_details()
+
+
+def keras_run_through_graph(model, inputs, operation_fn):
+    """Calls a Keras 3 functional `model` on `inputs`, each of its layers replaced by `operation_fn(layer)`."""
+    return model._run_through_graph(inputs, operation_fn)
+
+
+def keras_producer(tensor):
+    """The Keras 3 layer whose output a symbolic tensor of a functional graph is."""
+    return tensor._keras_history[0]
+
+
+def keras_input_tensors(layer) -> list:
+    """The symbolic tensors a Keras 3 layer of a functional graph was first called on."""
+    return list(layer._inbound_nodes[0].input_tensors)
+
+
+def tf_keras_consumers(layer) -> list:
+    """The tf_keras layers that take `layer`'s output, in the order they were connected."""
+    return [node.outbound_layer for node in layer._outbound_nodes]
+
+
+def rerun_quantization_debugger(debugger, interpreter_class, quantized_model: bytes) -> None:
+    """Makes a `tf.lite.experimental.QuantizationDebugger` compare against `quantized_model` instead of the
+    model it quantized itself, and runs it (`interpreter_class`: `tf.lite.Interpreter`)."""
+    debugger.quant_model = quantized_model
+    debugger._quant_interpreter = interpreter_class(model_content=quantized_model)
+    debugger._initialize_stats()
+    debugger.run()
