@@ -863,7 +863,7 @@ def test_a_group_that_helps_too_little_alone_is_tried_again_with_the_next(monkey
 
 
 def test_the_relative_difference_is_the_median_over_every_pixel_of_every_image():
-    from banet_tf.deploy.int8 import relative_difference
+    from banet_tf.deploy.scoring import relative_difference
 
     reference = [np.full((2, 2), 10.0), np.full((1, 3), 4.0)]
     # 4 pixels 10 % off, 3 pixels 50 % off: the median of the seven is 10 %, the mean would be 27 %.

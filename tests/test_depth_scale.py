@@ -32,7 +32,7 @@ def model_and_images():
 
 
 def test_scaling_multiplies_the_depth_and_changes_no_op(model_and_images):
-    from banet_tf.deploy.int8 import predictions
+    from banet_tf.deploy.scoring import predictions
 
     content, images = model_and_images
     assert depth_scale.scale_of(content) == pytest.approx(80.0)
@@ -48,7 +48,7 @@ def test_scaling_multiplies_the_depth_and_changes_no_op(model_and_images):
 def test_the_correction_removes_a_scale_error_measured_against_the_reference(model_and_images):
     # The "quantized" model reads 2 % nearer than its reference everywhere: the correction finds the
     # factor that undoes it, and the corrected model's mean log error on those images is zero.
-    from banet_tf.deploy.int8 import predictions
+    from banet_tf.deploy.scoring import predictions
 
     content, images = model_and_images
     references = [1.02 * depth for depth in predictions(content, images)]
@@ -63,7 +63,7 @@ def test_the_correction_removes_a_scale_error_measured_against_the_reference(mod
 
 def test_the_scale_error_is_measured_on_the_pixels_with_ground_truth_only(model_and_images):
     # 2 % on the lower half (where a LiDAR has points), 10 % on the sky above: the mask decides.
-    from banet_tf.deploy.int8 import predictions
+    from banet_tf.deploy.scoring import predictions
 
     content, images = model_and_images
     depths = predictions(content, images)

@@ -23,6 +23,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from banet_tf.deploy import flatbuffer
+from banet_tf.deploy.flatbuffer import BuiltinOperator, TensorType
+from banet_tf.deploy.scoring import predictions
+
 # Depths below this (metres) are treated as this in the log error: the sigmoid is never exactly 0,
 # but its float32 log may be far below the depth range of any camera.
 FLOOR_M = 1e-3
@@ -43,18 +47,15 @@ def mean_log_error(depths, references, masks=None) -> float:
 
 def _output_scaling(model):
     """`(graph, op)`: the MUL by one float32 constant that makes the model's output, through reshapes only."""
-    from tensorflow.lite.python import schema_py_generated as schema
-
     graph = model.subgraphs[0]
-    codes = [max(code.builtinCode, code.deprecatedBuiltinCode) for code in model.operatorCodes]
-    producers = {int(out): op for op in graph.operators for out in op.outputs}
+    codes, producers = flatbuffer.op_codes(model), flatbuffer.producers(graph)
     tensor = int(graph.outputs[0])
     while tensor in producers:
         op = producers[tensor]
         code = codes[op.opcodeIndex]
-        if code == schema.BuiltinOperator.MUL:
+        if code == BuiltinOperator.MUL:
             return graph, op
-        if code != schema.BuiltinOperator.RESHAPE:
+        if code != BuiltinOperator.RESHAPE:
             break
         tensor = int(op.inputs[0])
     raise ValueError("the model's output is not a multiplication by a constant (the scaling to metres), "
@@ -63,23 +64,19 @@ def _output_scaling(model):
 
 def _scale_constant(model):
     """The index of the scalar float32 constant tensor that the output's MUL multiplies by."""
-    from tensorflow.lite.python import schema_py_generated as schema
-
     graph, op = _output_scaling(model)
     for index in map(int, op.inputs):
         tensor = graph.tensors[index]
         data = model.buffers[tensor.buffer].data
-        if tensor.type == schema.TensorType.FLOAT32 and data is not None and len(data) == 4:
+        if tensor.type == TensorType.FLOAT32 and data is not None and len(data) == 4:
             return index
     raise ValueError("the model's final multiplication has no scalar float32 constant to correct")
 
 
 def scale_of(content: bytes) -> float:
     """The constant that the model's float32 output is multiplied by last (`max_depth` times any correction)."""
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
-    return float(constant(model, model.subgraphs[0].tensors[_scale_constant(model)]).ravel()[0])
+    model = flatbuffer.read(content)
+    return float(flatbuffer.constant(model, model.subgraphs[0].tensors[_scale_constant(model)]).ravel()[0])
 
 
 def scaled(content: bytes, factor: float) -> bytes:
@@ -88,31 +85,13 @@ def scaled(content: bytes, factor: float) -> bytes:
     A constant shared with another tensor gets a buffer of its own first, so
     that nothing else changes.
     """
-    from tensorflow.lite.tools import flatbuffer_utils
-
     if not (np.isfinite(factor) and factor > 0):
         raise ValueError(f"a depth scale factor must be finite and > 0, got {factor}")
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
+    model = flatbuffer.read(content)
     index = _scale_constant(model)
     tensor = model.subgraphs[0].tensors[index]
-    set_constant(model, tensor, constant(model, tensor) * factor)
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
-
-
-def constant(model, tensor) -> np.ndarray:
-    """The float32 values of a constant tensor of a flatbuffer model object, in its shape."""
-    values = np.frombuffer(bytes(bytearray(model.buffers[tensor.buffer].data)), np.float32)
-    return values.reshape([int(n) for n in tensor.shape]) if tensor.shape is not None else values
-
-
-def set_constant(model, tensor, values) -> None:
-    """Replaces a float32 constant's values; one shared with another tensor gets a buffer of its own first."""
-    from tensorflow.lite.python import schema_py_generated as schema
-
-    if sum(t.buffer == tensor.buffer for g in model.subgraphs for t in g.tensors) > 1:
-        model.buffers.append(schema.BufferT())
-        tensor.buffer = len(model.buffers) - 1
-    model.buffers[tensor.buffer].data = np.frombuffer(np.asarray(values, np.float32).tobytes(), np.uint8)
+    flatbuffer.set_constant(model, tensor, flatbuffer.constant(model, tensor) * factor)
+    return flatbuffer.write(model)
 
 
 def correct_depth_scale(content: bytes, images, references, masks=None) -> tuple[bytes, dict]:
@@ -130,8 +109,6 @@ def correct_depth_scale(content: bytes, images, references, masks=None) -> tuple
         `mean_log_error` before and after (its exponent minus one is the
         relative scale error), the number of `images` and of `pixels` measured.
     """
-    from banet_tf.deploy.int8 import predictions
-
     before = mean_log_error(predictions(content, images), references, masks)
     corrected = scaled(content, float(np.exp(-before)))
     after = mean_log_error(predictions(corrected, images), references, masks)

@@ -345,7 +345,7 @@ def _export_all(args, model, model_path, data, train_split, train_index, loss, o
     def corrected(fmt, content):
         """`content` with its depth scale corrected against float32 on training images."""
         from banet_tf.deploy import depth_scale
-        from banet_tf.deploy.int8 import predictions
+        from banet_tf.deploy.scoring import predictions
 
         if not args.depth_scale_samples:
             return content

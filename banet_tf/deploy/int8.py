@@ -18,16 +18,16 @@ from __future__ import annotations
 import contextlib
 import io
 import itertools
-import os
 import re
-import tempfile
 import warnings
 
 import numpy as np
 import tensorflow as tf
 
 from banet_tf import internals
-from banet_tf.deploy import output_ranges
+from banet_tf.deploy import flatbuffer, input_grid, output_ranges
+from banet_tf.deploy.flatbuffer import BuiltinOperator, TensorType
+from banet_tf.deploy.scoring import predictions, relative_difference
 from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 from banet_tf.models.head import INT8_FLOAT_CANDIDATES
 from banet_tf.quiet import deprecated_interpreter_warning, native_output
@@ -152,16 +152,14 @@ def full_input_range(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> by
     levels, where [0, 2] holds each level exactly. On seed 3 of the sample
     recipe that grid alone moved the float model's depth by 1.0 % (median).
     """
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
+    model = flatbuffer.read(calibrated_model)
     for tensor in model.subgraphs[0].tensors:
-        name = tensor.name.decode() if isinstance(tensor.name, bytes) else tensor.name
+        name = flatbuffer.tensor_name(tensor)
         quantization = tensor.quantization
         if name in maps and quantization is not None and quantization.min is not None and len(quantization.min):
             quantization.min = [float(maps[name].min())]
             quantization.max = [float(maps[name].max())]
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
+    return flatbuffer.write(model)
 
 
 def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tuple[bytes, dict | None]:
@@ -179,21 +177,10 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
         `compensated_in`) is None, and the model unchanged, where the model has
         no such normalisation or no shift makes it exact.
     """
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    from banet_tf.deploy import input_grid
-    from banet_tf.deploy.depth_scale import constant, set_constant
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model))
+    model = flatbuffer.read(calibrated_model)
     graph = model.subgraphs[0]
-    codes = [max(code.builtinCode, code.deprecatedBuiltinCode) for code in model.operatorCodes]
-    names = [t.name.decode() if isinstance(t.name, bytes) else t.name for t in graph.tensors]
-    readers: dict[int, list] = {}
-    for op in graph.operators:
-        for index in op.inputs:
-            readers.setdefault(int(index), []).append(op)
-    producers = {int(out): op for op in graph.operators for out in op.outputs}
+    codes, names = flatbuffer.op_codes(model), flatbuffer.tensor_names(graph)
+    readers, producers = flatbuffer.readers(graph), flatbuffer.producers(graph)
     # The normalised image: the one map of the preprocessing that an op outside it reads.
     last = [i for i, name in enumerate(names) if name in maps and "/preprocessing" in name
             and any("/preprocessing" not in names[int(op.outputs[0])] for op in readers.get(i, []))]
@@ -201,8 +188,8 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
         return calibrated_model, None
     normalised, op = last[0], producers[last[0]]
     conv = readers[normalised]
-    if codes[op.opcodeIndex] not in (schema.BuiltinOperator.ADD, schema.BuiltinOperator.SUB) or len(conv) != 1 \
-            or codes[conv[0].opcodeIndex] != schema.BuiltinOperator.CONV_2D or int(conv[0].inputs[0]) != normalised \
+    if codes[op.opcodeIndex] not in (BuiltinOperator.ADD, BuiltinOperator.SUB) or len(conv) != 1 \
+            or codes[conv[0].opcodeIndex] != BuiltinOperator.CONV_2D or int(conv[0].inputs[0]) != normalised \
             or len(conv[0].inputs) < 3 or int(conv[0].inputs[2]) < 0:
         return calibrated_model, None
     offset_index = int(op.inputs[1])
@@ -217,23 +204,23 @@ def align_input_grid(calibrated_model: bytes, maps: dict[str, np.ndarray]) -> tu
     at_0, at_255 = maps[names[normalised]]
     step = (high - low) / 255.0
     shift = input_grid.grid_shift((at_255 - at_0) / 255.0, at_0, step)
-    values = constant(model, offset)
+    values = flatbuffer.constant(model, offset)
     if shift is None or (values.size == 1 and not np.allclose(shift, shift[0], rtol=0.0, atol=1e-7 * step)):
         return calibrated_model, None
     moved = shift[0] if values.size == 1 else shift.reshape(values.shape)
-    set_constant(model, offset, values + moved if codes[op.opcodeIndex] == schema.BuiltinOperator.ADD
-                 else values - moved)
+    flatbuffer.set_constant(model, offset, values + moved if codes[op.opcodeIndex] == BuiltinOperator.ADD
+                            else values - moved)
     quantization.min, quantization.max = [low + float(shift.min())], [high + float(shift.max())]
     kernel, bias = (graph.tensors[int(conv[0].inputs[k])] for k in (1, 2))
     # A TFLite CONV_2D kernel is OHWI.
-    set_constant(model, bias, constant(model, bias) - input_grid.shift_offset(
-        np.transpose(constant(model, kernel), (1, 2, 3, 0)), shift))
+    flatbuffer.set_constant(model, bias, flatbuffer.constant(model, bias) - input_grid.shift_offset(
+        np.transpose(flatbuffer.constant(model, kernel), (1, 2, 3, 0)), shift))
     # The layer of the kernel, `<model>/backbone_1/Conv1_1/convolution`: Conv1 (its BN folded in).
     scopes = names[int(conv[0].inputs[1])].split(";")[0].split("/")
     report = {"shift": [float(v) for v in shift], "step": step, "range": [low + float(shift.min()),
                                                                           high + float(shift.max())],
               "compensated_in": re.sub(r"_\d+$", "", scopes[-2] if len(scopes) > 1 else scopes[0])}
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), report
+    return flatbuffer.write(model), report
 
 
 def _quantize(debugger, denylisted_nodes: list[str], ranges: dict) -> tuple[bytes, list[dict]]:
@@ -267,50 +254,28 @@ def dynamic_range_convolutions(content: bytes) -> bytes:
     the sample recipe's seed 1, with the feature modules' stage-5 1x1 conv:
     the same deltas to 0.02 point, 7.4 MB against 11.3 MB, and faster.
     """
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
-    codes = [max(code.builtinCode, code.deprecatedBuiltinCode) for code in model.operatorCodes]
+    model = flatbuffer.read(content)
+    codes = flatbuffer.op_codes(model)
     for graph in model.subgraphs:
         for op in graph.operators:
-            if codes[op.opcodeIndex] != schema.BuiltinOperator.CONV_2D:
+            if codes[op.opcodeIndex] != BuiltinOperator.CONV_2D:
                 continue
             inputs, kernel = graph.tensors[op.inputs[0]], graph.tensors[op.inputs[1]]
             buffer = model.buffers[kernel.buffer]
-            if inputs.type != schema.TensorType.FLOAT32 or kernel.type != schema.TensorType.FLOAT32 \
+            if inputs.type != TensorType.FLOAT32 or kernel.type != TensorType.FLOAT32 \
                     or buffer.data is None:
                 continue
             weights = np.frombuffer(bytes(bytearray(buffer.data)), np.float32).reshape(kernel.shape)  # OHWI
             scale = np.maximum(np.abs(weights).reshape(weights.shape[0], -1).max(axis=1), 1e-30) / 127.0
             values = np.clip(np.round(weights / scale[:, None, None, None]), -127, 127).astype(np.int8)
             buffer.data = np.frombuffer(values.tobytes(), np.uint8)
-            kernel.type = schema.TensorType.INT8
-            quantization = schema.QuantizationParametersT()
+            kernel.type = TensorType.INT8
+            quantization = flatbuffer.schema.QuantizationParametersT()
             quantization.scale = scale.astype(np.float32).tolist()
             quantization.zeroPoint = [0] * weights.shape[0]
             quantization.quantizedDimension = 0
             kernel.quantization = quantization
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
-
-
-def predictions(content: bytes, images, kernels: str = "xnnpack") -> list[np.ndarray]:
-    """The depth of a `.tflite` under LiteRT for each of `images` ((1, H, W, 3) float32 in [0, 255]), on
-    `kernels` (`litert.KERNELS`)."""
-    from banet_tf.runtime.litert import DepthModel
-
-    with tempfile.TemporaryDirectory() as folder:
-        path = os.path.join(folder, "model.tflite")
-        with open(path, "wb") as f:
-            f.write(content)
-        model = DepthModel(path, kernels=kernels)
-        return [model.predict(image[0]) for image in images]
-
-
-def relative_difference(depths, references) -> float:
-    """The median over all pixels of |depth - reference| / reference."""
-    ratios = [np.abs(d - r) / np.maximum(r, 1e-6) for d, r in zip(depths, references, strict=True)]
-    return float(np.median(np.concatenate([ratio.ravel() for ratio in ratios])))
+    return flatbuffer.write(model)
 
 
 def select_float(debugger, float_content: bytes, images, ranges: dict, candidates=FLOAT_CANDIDATES,

@@ -47,9 +47,11 @@ import warnings
 
 import numpy as np
 
+from banet_tf.deploy import flatbuffer
 from banet_tf.deploy.export import convert, export_saved_model
+from banet_tf.deploy.flatbuffer import TENSOR_TYPE_NAMES, BuiltinOperator, TensorType, schema
 from banet_tf.deploy.forms import apply_forms
-from banet_tf.deploy.int8 import predictions, relative_difference
+from banet_tf.deploy.scoring import predictions, relative_difference
 from banet_tf.fast.integer import integer_forms
 from banet_tf.quiet import captured_native_output
 from banet_tf.runtime.litert import KERNELS
@@ -96,23 +98,10 @@ def _group(layer: str) -> str:
 
 def _scopes(content: bytes) -> list[tuple[str, str]]:
     """`(op name, output tensor name)` of each op of the main subgraph, in order."""
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
+    model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    names = _op_names(model)
-    return [(names[op.opcodeIndex], _name(graph.tensors[op.outputs[0]])) for op in graph.operators]
-
-
-def _op_names(model) -> list[str]:
-    from tensorflow.lite.tools import visualize
-
-    return [visualize.BuiltinCodeToName(max(code.builtinCode, code.deprecatedBuiltinCode))
-            for code in model.operatorCodes]
-
-
-def _name(tensor) -> str:
-    return tensor.name.decode() if isinstance(tensor.name, bytes) else tensor.name
+    names = flatbuffer.op_kinds(model)
+    return [(names[op.opcodeIndex], flatbuffer.tensor_name(graph.tensors[op.outputs[0]])) for op in graph.operators]
 
 
 def layer_groups(float_content: bytes) -> dict[str, list[str]]:
@@ -159,26 +148,17 @@ def _quantize(float_content: bytes, calibration, recipe) -> bytes:
 def integer_input_and_output(content: bytes, max_depth_m: float) -> bytes:
     """The quantizer's int16 input behind a CAST from uint8 (scale 1, zero point 0), and the int16 output's
     scale spanning [0, `max_depth_m`]."""
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    # The quantizer writes large buffers after the flatbuffer, by offset: read them in, to write them inline,
-    # as numpy arrays (which the flatbuffer builder copies whole, where it packs other sequences byte by byte).
-    model = flatbuffer_utils.read_model_from_bytearray(bytearray(content))
-    for buffer in model.buffers:
-        if buffer.data is not None and not isinstance(buffer.data, np.ndarray):
-            buffer.data = np.frombuffer(bytes(buffer.data), np.uint8)
+    model = flatbuffer.read(content)  # the quantizer's buffers after the flatbuffer, read in
     graph = model.subgraphs[0]
     (input_index,), (output_index,) = graph.inputs, graph.outputs
     int16_input, output = graph.tensors[input_index], graph.tensors[output_index]
-    if int16_input.type != schema.TensorType.INT16 or output.type != schema.TensorType.INT16:
+    if int16_input.type != TensorType.INT16 or output.type != TensorType.INT16:
         raise ValueError(f"the quantized model's input and output are not int16 "
                          f"(types {int16_input.type} and {output.type})")
     int16_input.quantization.scale, int16_input.quantization.zeroPoint = [1.0], [0]
     # The output's scale, and that of the tensors before it that a reshape only renames (a reshape keeps
     # its input's quantization), back to the op that computes it.
-    producers = {out: op for op in graph.operators for out in op.outputs}
-    names = _op_names(model)
+    producers, names = flatbuffer.producers(graph), flatbuffer.op_kinds(model)
     tensor = output_index
     while True:
         graph.tensors[tensor].quantization.scale = [max_depth_m / INT16_MAX]
@@ -188,54 +168,36 @@ def integer_input_and_output(content: bytes, max_depth_m: float) -> bytes:
             break
         tensor = producer.inputs[0]
     uint8_input = schema.TensorT()
-    uint8_input.shape, uint8_input.type, uint8_input.name = list(int16_input.shape), schema.TensorType.UINT8, \
-        _name(int16_input)
+    uint8_input.shape, uint8_input.type, uint8_input.name = list(int16_input.shape), TensorType.UINT8, \
+        flatbuffer.tensor_name(int16_input)
     uint8_input.quantization = schema.QuantizationParametersT()
     uint8_input.quantization.scale, uint8_input.quantization.zeroPoint = [1.0], [0]
     buffer = schema.BufferT()
     model.buffers.append(buffer)
     uint8_input.buffer = len(model.buffers) - 1
-    int16_input.name = _name(int16_input) + "/int16"
+    int16_input.name = flatbuffer.tensor_name(int16_input) + "/int16"
     graph.tensors.append(uint8_input)
     cast = schema.OperatorT()
-    cast.opcodeIndex = _opcode(model, schema.BuiltinOperator.CAST)
+    cast.opcodeIndex = flatbuffer.opcode_index(model, BuiltinOperator.CAST)
     cast.inputs, cast.outputs = [len(graph.tensors) - 1], [input_index]
     cast.builtinOptionsType = schema.BuiltinOptions.CastOptions
     cast.builtinOptions = schema.CastOptionsT()
-    cast.builtinOptions.inDataType, cast.builtinOptions.outDataType = schema.TensorType.UINT8, \
-        schema.TensorType.INT16
+    cast.builtinOptions.inDataType, cast.builtinOptions.outDataType = TensorType.UINT8, TensorType.INT16
     graph.operators.insert(0, cast)
     graph.inputs = [len(graph.tensors) - 1]
     for signature in model.signatureDefs or []:
         for entry in signature.inputs:
             if entry.tensorIndex == input_index:
                 entry.tensorIndex = len(graph.tensors) - 1
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model))
-
-
-def _opcode(model, builtin: int) -> int:
-    """The index of `builtin`'s operator code in `model`, added if absent."""
-    from tensorflow.lite.python import schema_py_generated as schema
-
-    for index, code in enumerate(model.operatorCodes):
-        if max(code.builtinCode, code.deprecatedBuiltinCode) == builtin:
-            return index
-    code = schema.OperatorCodeT()
-    code.builtinCode, code.deprecatedBuiltinCode, code.version = builtin, min(builtin, 127), 1
-    model.operatorCodes.append(code)
-    return len(model.operatorCodes) - 1
+    return flatbuffer.write(model)
 
 
 def census(content: bytes) -> dict[str, int]:
     """`{"OP type": count}` of a `.tflite`'s ops, each by the type of its first output."""
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
+    model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    types = {value: name.lower() for name, value in vars(schema.TensorType).items() if not name.startswith("_")}
-    names = _op_names(model)
-    counts = collections.Counter(f"{names[op.opcodeIndex]} {types[graph.tensors[op.outputs[0]].type]}"
+    names = flatbuffer.op_kinds(model)
+    counts = collections.Counter(f"{names[op.opcodeIndex]} {TENSOR_TYPE_NAMES[graph.tensors[op.outputs[0]].type]}"
                                  for op in graph.operators)
     return dict(sorted(counts.items()))
 
@@ -252,18 +214,15 @@ def census_line(counts: dict[str, int]) -> str:
 
 def exceptions(content: bytes) -> list[dict]:
     """The ops with a float output, each with its reason: none, or a DEQUANTIZE at the very end."""
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
+    model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    names = _op_names(model)
-    floats = (schema.TensorType.FLOAT32, schema.TensorType.FLOAT16)
+    names = flatbuffer.op_kinds(model)
+    floats = (TensorType.FLOAT32, TensorType.FLOAT16)
     found = []
     for position, op in enumerate(graph.operators):
         if graph.tensors[op.outputs[0]].type in floats:
             last = position == len(graph.operators) - 1 and names[op.opcodeIndex] == "DEQUANTIZE"
-            found.append({"op": names[op.opcodeIndex], "output": _name(graph.tensors[op.outputs[0]]),
+            found.append({"op": names[op.opcodeIndex], "output": flatbuffer.tensor_name(graph.tensors[op.outputs[0]]),
                           "reason": "the output in metres, for a runtime without integer outputs" if last else
                           "the quantizer does not cover this op"})
     return found

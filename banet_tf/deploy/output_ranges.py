@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from banet_tf.deploy import flatbuffer
+from banet_tf.deploy.flatbuffer import TensorType
+
 # Ops that move int8 values without requantizing them (their input and output share one scale), and
 # the ops whose int8 output scale is free: LiteRT computes their requantization from it when it
 # prepares the model.
@@ -35,33 +38,11 @@ DEQUANTIZING = ("DEQUANTIZE", "NumericVerify")
 SHAPE_READERS = ("SHAPE",)
 
 
-def _names(graph) -> list[str]:
-    return [t.name.decode() if isinstance(t.name, bytes) else t.name for t in graph.tensors]
-
-
-def _op_kinds(model) -> list[str]:
-    """Each operator code's name: the builtin's (`CONV_2D`), or a custom op's own code."""
-    from tensorflow.lite.python import schema_py_generated as schema
-
-    builtins = {value: name for name, value in vars(schema.BuiltinOperator).items() if name.isupper()}
-    kinds = []
-    for code in model.operatorCodes:
-        builtin = max(code.builtinCode, code.deprecatedBuiltinCode)
-        if builtin == schema.BuiltinOperator.CUSTOM and code.customCode is not None:
-            custom = code.customCode
-            kinds.append(custom.decode() if isinstance(custom, bytes) else str(custom))
-        else:
-            kinds.append(builtins.get(builtin, str(builtin)))
-    return kinds
-
-
 def calibrated_ranges(calibrated_model: bytes) -> dict[str, tuple[float, float]]:
     """`{tensor name: (min, max)}` that calibration recorded in a calibrated float model."""
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    graph = flatbuffer_utils.convert_bytearray_to_object(bytearray(calibrated_model)).subgraphs[0]
+    graph = flatbuffer.read(calibrated_model).subgraphs[0]
     ranges = {}
-    for name, tensor in zip(_names(graph), graph.tensors, strict=True):
+    for name, tensor in zip(flatbuffer.tensor_names(graph), graph.tensors, strict=True):
         quantization = tensor.quantization
         if quantization is not None and quantization.min is not None and len(quantization.min) == 1:
             ranges[name] = (float(quantization.min[0]), float(quantization.max[0]))
@@ -84,16 +65,9 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
         `(model, changed)`: one dict per output moved, with `tensor` (its
         name), `scale` (before) and `own_scale` (after), in graph order.
     """
-    from tensorflow.lite.python import schema_py_generated as schema
-    from tensorflow.lite.tools import flatbuffer_utils
-
-    model = flatbuffer_utils.convert_bytearray_to_object(bytearray(content))
+    model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    kinds, names = _op_kinds(model), _names(graph)
-    readers: dict[int, list] = {}
-    for op in graph.operators:
-        for index in op.inputs:
-            readers.setdefault(int(index), []).append(op)
+    kinds, names, readers = flatbuffer.op_kinds(model), flatbuffer.tensor_names(graph), flatbuffer.readers(graph)
     outputs = {int(index) for index in graph.outputs}
     # In the QuantizationDebugger's model an int8 tensor's name has a suffix, and the float tensor that
     # its NumericVerify compares it with has the calibrated one.
@@ -123,7 +97,7 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
         index = int(op.outputs[0])
         tensor, name = graph.tensors[index], calibrated_name.get(index, names[index])
         quantization = tensor.quantization
-        if tensor.type != schema.TensorType.INT8 or name not in ranges or quantization is None \
+        if tensor.type != TensorType.INT8 or name not in ranges or quantization is None \
                 or quantization.scale is None or len(quantization.scale) != 1:
             continue
         scale, zero_point = float(quantization.scale[0]), int(quantization.zeroPoint[0])
@@ -139,7 +113,7 @@ def own_output_ranges(content: bytes, ranges: dict[str, tuple[float, float]]) ->
             graph.tensors[member].quantization.scale = [own_scale]
             graph.tensors[member].quantization.zeroPoint = [own_zero_point]
         changed.append({"tensor": name, "scale": scale, "own_scale": own_scale})
-    return bytes(flatbuffer_utils.convert_object_to_bytearray(model)), changed
+    return flatbuffer.write(model), changed
 
 
 def describe(changed: list[dict]) -> str:

@@ -165,7 +165,7 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
     median relative difference from the float32 `.tflite`'s depth on both."""
     import keras
 
-    from banet_tf.deploy.int8 import relative_difference
+    from banet_tf.deploy.scoring import relative_difference
     from banet_tf.runtime.litert import DepthModel
     from banet_tf.training.evaluation import evaluate, evaluate_predictions
 

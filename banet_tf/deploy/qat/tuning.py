@@ -205,7 +205,7 @@ def distillation_loss(depth, teacher_depth):
 
 def difference_from_float(qat_model, teacher, images) -> float:
     """Median relative difference of the fake-quantized model's depth from the float model's on `images`."""
-    from banet_tf.deploy.int8 import relative_difference
+    from banet_tf.deploy.scoring import relative_difference
 
     return relative_difference([qat_model(tf.constant(x), training=False).numpy() for x in images],
                                [teacher(tf.constant(x), training=False).numpy() for x in images])
