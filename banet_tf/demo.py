@@ -7,6 +7,9 @@ at 192x608 and runs it on the real Middlebury 2014 "Motorcycle" photo that
 scikit-image ships. It writes the input, the depth map (uint16 PNG x256 and
 .npy in metres), a colour-mapped depth PNG with a legend in metres, and
 `summary.json` (configuration, parameters, MACs, latency).
+
+TensorFlow and the model load inside `main`, once the arguments are checked, so that `--help` and argument
+errors are immediate.
 """
 
 from __future__ import annotations

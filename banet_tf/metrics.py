@@ -24,6 +24,8 @@ version computes the same per image, for whole batches in the graph.
 
 Reference: Uhrig et al., "Sparsity Invariant CNNs", 3DV 2017 (the devkit);
 the BANet paper's Table IV reports these nine.
+
+Only `depth_metrics_tf` imports TensorFlow, inside it: the numpy metrics serve the TensorFlow-free runtime.
 """
 
 from __future__ import annotations

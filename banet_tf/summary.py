@@ -21,6 +21,7 @@ from banet_tf.config import BACKBONES, VARIANTS, ModelConfig, parse_input_size
 from banet_tf.errors import run
 from banet_tf.layers import DirectionalAttention
 from banet_tf.models.backbones import BACKBONE_NAME
+from banet_tf.models.estimator import build_banet_from_config
 
 PARTS = ("backbone", "d2s_modules", "attention", "fusion")
 
@@ -138,7 +139,6 @@ def main(argv=None) -> int:
     except ValueError as error:
         parser.error(str(error))
 
-    from banet_tf.models.estimator import build_banet_from_config
 
     summary = summarize(build_banet_from_config(config))
     if args.json:

@@ -18,6 +18,9 @@ Writes into `--out`:
 
 A variant without a direction (forward, backward) writes only the maps it
 has; BANet-Vanilla has no attention and writes the input and depth only.
+
+TensorFlow and the model load inside the functions that need them, once the arguments are checked, so that
+`--help` and argument errors are immediate.
 """
 
 from __future__ import annotations

@@ -208,7 +208,7 @@ def test_the_export_describes_the_training_camera_from_the_run_or_the_dataset(ki
     from banet_tf.config import DataConfig
     from banet_tf.data.camera import CAMERA_FILE
     from banet_tf.data.sample import KITTI_FX
-    from banet_tf.deploy.export_cli import training_description
+    from banet_tf.deploy.export_run import training_description
 
     data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), downsample=4)
     model_path = str(tmp_path / "best.keras")

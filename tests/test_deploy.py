@@ -775,7 +775,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     from banet_tf.config import from_dict
     from banet_tf.data.registry import index_dataset
     from banet_tf.deploy.export import convert, export_saved_model
-    from banet_tf.deploy.export_cli import calibration_images
+    from banet_tf.deploy.export_run import calibration_images
     from banet_tf.models.estimator import load_model
 
     model = load_model(str(trained_run / "best.keras"))

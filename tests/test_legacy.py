@@ -31,7 +31,7 @@ def _with_statistics(model, seed=0):
     ("vanilla", "mobilenet_v2", False), ("full", "mobilenet_v2", True), ("markov", "densenet121", True),
     ("forward", "mobilenet_v2", True)])
 def test_tf_keras_rebuild_matches_keras3(variant, backbone, affine):
-    from banet_tf.deploy.legacy import to_tf_keras
+    from banet_tf.deploy.qat.rewrite import to_tf_keras
 
     model = _with_statistics(build_banet(variant, backbone, (64, 96), max_depth=80.0))
     tk_model = to_tf_keras(model, affine=affine)
@@ -51,7 +51,7 @@ def test_tf_keras_rebuild_matches_keras3(variant, backbone, affine):
 def test_affine_rewrite_leaves_only_the_foldable_batchnorms():
     import tf_keras
 
-    from banet_tf.deploy.legacy import to_tf_keras
+    from banet_tf.deploy.qat.rewrite import to_tf_keras
 
     tk_model = to_tf_keras(build_banet("full", "mobilenet_v2", (64, 96)), affine=True)
     by_name = {layer.name: layer for layer in tk_model.layers}
@@ -66,6 +66,7 @@ def test_affine_rewrite_leaves_only_the_foldable_batchnorms():
 
 def test_the_rebuild_does_not_pull_tfmot_into_a_keras3_process():
     import banet_tf.deploy.legacy  # noqa: F401
+    import banet_tf.deploy.qat.rewrite  # noqa: F401
 
     assert "tensorflow_model_optimization" not in sys.modules
     assert os.environ.get("TF_USE_LEGACY_KERAS") in (None, "", "0")

@@ -20,14 +20,15 @@ import json, os, re, sys
 os.environ["TF_USE_LEGACY_KERAS"] = "1"
 import numpy as np, tensorflow as tf, tf_keras
 from ai_edge_litert.interpreter import Interpreter, OpResolverType
-from banet_tf.deploy import legacy, qat
+from banet_tf.deploy import qat
+from banet_tf.deploy.qat import rewrite
 from banet_tf.deploy.int8 import FLOAT_CANDIDATES
 from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
 
 stacks = dict(FLOAT_CANDIDATES)["D2S map stacks"]
 model = build_banet("full", "mobilenet_v2", (64, 96), max_depth=80.0)
-tk_model = legacy.to_tf_keras(model, affine=True)
+tk_model = rewrite.to_tf_keras(model, affine=True)
 rng = np.random.default_rng(0)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(4)]
 qat_model = qat.quantize_model(tk_model, stacks)
@@ -75,7 +76,7 @@ kept_range = sorted(float(v.numpy().max()) for v, _ in pins)
 calibrated_range_change = range_change(qat.range_pins(narrow))
 # The shift taken back by the first convolution's BN: the float model computes the same function
 # (away from the zero padding of the last row and column).
-shifted = legacy.to_tf_keras(model, affine=True)
+shifted = rewrite.to_tf_keras(model, affine=True)
 qat.shift_input_normalisation(shifted.get_layer("preprocessing"), shifted.get_layer("Conv1"),
                               shifted.get_layer("bn_Conv1"), np.asarray(grid["shift"], np.float32))
 first = [tf_keras.Model(m.input, m.get_layer("bn_Conv1").output)(images[0]).numpy()[0, :-1, :-1]
@@ -216,7 +217,8 @@ import json, os, re
 os.environ["TF_USE_LEGACY_KERAS"] = "1"
 import numpy as np
 from ai_edge_litert.interpreter import Interpreter
-from banet_tf.deploy import legacy, qat
+from banet_tf.deploy import qat
+from banet_tf.deploy.qat import rewrite
 from banet_tf.deploy.qat.cli import rebuild
 from banet_tf.runtime.litert import op_details
 from banet_tf.models.estimator import build_banet
@@ -238,16 +240,16 @@ local = trained_like(build_banet("local", "mobilenet_v2", (64, 96), max_depth=80
 x = rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32)
 unfolded = np.asarray(local(x, training=False))
 local_folded = fold_output_batchnorms(local)["folded"]
-local_gap = legacy.max_difference(local, legacy.to_tf_keras(local, affine=True), x)
+local_gap = rewrite.max_difference(local, rewrite.to_tf_keras(local, affine=True), x)
 local_fold_gap = float(np.max(np.abs(np.asarray(local(x, training=False)) - unfolded)))
 try:
-    legacy.to_tf_keras(local, affine=False)
+    rewrite.to_tf_keras(local, affine=False)
     refused = ""
-except legacy.TranslationError as error:
+except rewrite.TranslationError as error:
     refused = str(error)
 
 # With a float-layer selection, the fusion before the float tail is still int8 (a plain one: local's).
-local_rebuild = legacy.to_tf_keras(local, affine=True)
+local_rebuild = rewrite.to_tf_keras(local, affine=True)
 selected = qat.quantize_model(local_rebuild, "d2s_feature_5_conv")
 qat.initialise_ranges(local_rebuild, selected, [x])
 selected_interpreter = Interpreter(model_content=qat.convert_qat(selected, (64, 96)))
@@ -265,7 +267,7 @@ tk_model, folded = rebuild(model, {"forward_attention": dense, "backward_attenti
                                    **{f"d2s_{role}_1_conv": {"block": [1, 4]}
                                       for role in ("forward", "backward", "feature")}})
 folded = folded["folded"]
-rebuild_gap = legacy.max_difference(model, tk_model, x)
+rebuild_gap = rewrite.max_difference(model, tk_model, x)
 images = [rng.uniform(0, 255, (1, 64, 96, 3)).astype(np.float32) for _ in range(2)]
 qat_model = qat.quantize_model(tk_model)
 qat.initialise_ranges(tk_model, qat_model, images)

@@ -24,11 +24,13 @@ Sources, as each dataset ships them:
 from __future__ import annotations
 
 import functools
+import json
 import os
 
 import numpy as np
 
 from banet_tf.data.index import DatasetError
+from banet_tf.runtime.imaging import camera_matrix_fx, projection_fx
 
 DIODE_FX = 886.81
 # Beside a run's best.keras: the camera its training images had (`training_camera`).
@@ -47,7 +49,6 @@ def kitti_calibration_fx(path: str) -> dict[str, float]:
     """
     if not os.path.isfile(path):
         raise DatasetError(f"kitti: calibration file not found: {path} (KITTI raw ships one per date)")
-    from banet_tf.runtime.imaging import projection_fx
 
     with open(path) as f:
         entries = dict(line.split(":", 1) for line in f if ":" in line)
@@ -66,8 +67,6 @@ def intrinsics_fx(path: str, source: str = "kitti") -> float:
     Raises:
         DatasetError: naming the file (after `source`), when it is missing or not nine numbers with fx > 0.
     """
-    from banet_tf.runtime.imaging import camera_matrix_fx
-
     if not os.path.isfile(path):
         raise DatasetError(f"{source}: intrinsics file not found: {path}")
     try:
@@ -118,8 +117,6 @@ def describe_camera(camera: dict) -> str:
 
 def read_camera(folder: str) -> dict | None:
     """The `CAMERA_FILE` of a run folder (or a model's folder), or None where there is none."""
-    import json
-
     path = os.path.join(folder, CAMERA_FILE)
     if not os.path.isfile(path):
         return None

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -127,8 +128,6 @@ class DatasetIndex:
 
     def write_bad_list(self, path: str) -> None:
         """Writes the skipped samples as JSON lines of `{"file", "reason"}`, atomically."""
-        import json
-
         fileio.write_text(path, "".join(json.dumps(dataclasses.asdict(b)) + "\n" for b in self.bad))
 
 
@@ -361,6 +360,13 @@ def validate(dataset: str, split: str, root: str, candidates: list[Sample], miss
             index_cache.save(cache_file, key, entries)
         except OSError as error:
             print(f"warning: cannot write the index cache {cache_file}: {error}", file=sys.stderr, flush=True)
+    return _index_of(dataset, split, root, results, missing, skip_bad)
+
+
+def _index_of(dataset: str, split: str, root: str, results: list, missing: list[BadSample],
+              skip_bad: bool) -> DatasetIndex:
+    """The index of the checked samples' `(sample, stats, problem)`; a DatasetError for a bad one (unless
+    `skip_bad`) or for no usable sample."""
     samples, stats, bad = [], [], list(missing)
     for sample, sample_stats, problem in results:
         if problem is None:

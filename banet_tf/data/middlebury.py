@@ -12,6 +12,7 @@ Subpixel-Accurate Ground Truth", GCPR 2014.
 from __future__ import annotations
 
 import numpy as np
+from skimage import data
 
 FOCAL_PX = 994.978
 BASELINE_M = 0.193001
@@ -34,9 +35,5 @@ def load_motorcycle() -> tuple[np.ndarray, np.ndarray]:
         `(rgb, depth_m)`: (500, 741, 3) uint8 and (500, 741) float32 metres,
         0 where the disparity is NaN or inf (no ground truth).
     """
-    try:
-        from skimage import data
-    except ImportError as error:  # pragma: no cover - it is a dependency
-        raise ImportError("The Middlebury scene needs scikit-image: pip install scikit-image") from error
     left, _, disparity = data.stereo_motorcycle()
     return np.ascontiguousarray(left), disparity_to_depth(disparity)

@@ -32,6 +32,7 @@ import numpy as np
 
 from banet_tf import fileio
 from banet_tf.data import render
+from banet_tf.data.middlebury import load_motorcycle
 from banet_tf.errors import run
 
 # KITTI raw, 2011_09_26: the rectified left colour camera (P_rect_02).
@@ -304,8 +305,6 @@ def write_diode_sample(out: str, count: int = 40, seed: int = 0, workers: int | 
 
 def write_middlebury_sample(out: str) -> dict:
     """The real Middlebury 2014 Motorcycle scene as one DIODE-layout indoor val scan."""
-    from banet_tf.data.middlebury import load_motorcycle
-
     rgb, depth = load_motorcycle()
     folder = os.path.join(out, "val", "indoors", "scene_00000", "scan_00000")
     write_diode_scan(folder, _diode_name(0, 0, "indoors", 0), rgb, depth, depth > 0)

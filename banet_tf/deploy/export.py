@@ -29,10 +29,14 @@ import os
 import shutil
 import tempfile
 
+import keras
 import tensorflow as tf
 
+import banet_tf
+from banet_tf.deploy.forms import apply_forms, differ
 from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
 from banet_tf.errors import BanetError
+from banet_tf.models.estimator import INT8_FLOAT_LAYERS
 from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
@@ -60,8 +64,6 @@ def export_saved_model(model, path: str) -> str:
     Written to a temporary folder and renamed into place, so `path` is either
     the complete export or absent.
     """
-    import keras
-
     h, w = input_size_of(model)
     archive = keras.export.ExportArchive()
     archive.track(model)
@@ -97,8 +99,6 @@ def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str,
     agree, its formats come from that one. The model keeps the forms of the
     last one written.
     """
-    from banet_tf.deploy.forms import apply_forms, differ
-
     apply_forms(model, forms["float32"]["chosen"])
     float_model = export_saved_model(model, os.path.join(out, "saved_model"))
     folders = dict.fromkeys(forms["float32"]["formats"], float_model)
@@ -219,9 +219,6 @@ def model_description(model, fmt: str, content: bytes, training: dict, float_gro
         depth_scale: For int8: the factor its depth was multiplied by to match the float32 depth
             (`banet_tf.deploy.depth_scale`), so that its largest depth is `max_depth` times it.
     """
-    import banet_tf
-    from banet_tf.models.estimator import INT8_FLOAT_LAYERS
-
     info = inspect_tflite(content)
     if fmt in (*INTEGER, "qat_int8"):
         float_layers = {"always": list(INT8_FLOAT_LAYERS), "selected": list(float_groups)}

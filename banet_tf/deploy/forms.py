@@ -42,8 +42,17 @@ says what the GPU forms cost on this CPU against the fastest of all.
 from __future__ import annotations
 
 import re
+import warnings
 
 import numpy as np
+import tensorflow as tf
+
+from banet_tf.errors import ConfigError
+from banet_tf.fast.blocks import attention_parts, conv_same_on_blocks, directional_attention, windowed
+from banet_tf.fast.planes import from_planes, to_planes
+from banet_tf.layers import BlockConvolution, DirectionalAttention
+from banet_tf.quiet import native_output
+from banet_tf.runtime.litert import interleaved_times_ms, interpreter_of
 
 FUSION_LAYER = "attention_logits"
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
@@ -85,13 +94,6 @@ def _interpreter(input_shapes, compute, threads: int, precision: str):
 
     `precision` "int8": weights and maps int8, int8 in and out; "float32": float32 throughout.
     """
-    import warnings
-
-    import tensorflow as tf
-
-    from banet_tf.quiet import native_output
-    from banet_tf.runtime.litert import interpreter_of
-
     rng = np.random.default_rng(0)
     module = tf.Module()
     module.compute = tf.function(compute, autograph=False)
@@ -120,24 +122,18 @@ def _time_forms(input_shapes, compute, forms: dict, threads: int, runs: int, pre
     One invocation of each form per round (`interleaved_times_ms`), so that
     a busy neighbour slows all of them alike and does not pick the form.
     """
-    from banet_tf.runtime.litert import interleaved_times_ms
-
     interpreters = [_interpreter(input_shapes, compute(form), threads, precision) for form in forms.values()]
     times = interleaved_times_ms([interpreter.invoke for interpreter in interpreters], runs, warmup=5)
     return {name: float(np.median(t)) for name, t in zip(forms, times, strict=True)}
 
 
 def _constants(shapes, seed=0):
-    import tensorflow as tf
-
     rng = np.random.default_rng(seed)
     return [tf.constant(rng.normal(size=shape).astype(np.float32)) for shape in shapes]
 
 
 def _convolution_timing(layers):
     """`(input shapes, compute(form))` of `BlockConvolution` layers with constant weights of their shapes."""
-    from banet_tf.fast.blocks import conv_same_on_blocks
-
     shapes = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [_constants([tuple(layer.kernel.shape), (layer.filters,)]) for layer in layers]
     return shapes, lambda form: lambda *xs: [conv_same_on_blocks(x, k, b, form["block"])
@@ -151,9 +147,6 @@ def _attention_timing(layers):
     context and the map addition give the attention planes, and the fusion's stacking takes planes, so the
     converter cancels the transposes that each form begins or ends with, and keeps those it needs.
     """
-    from banet_tf.fast.blocks import directional_attention
-    from banet_tf.fast.planes import from_planes, to_planes
-
     maps = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [(_constants([tuple(k.shape) for k in layer.kernels]), _constants([(1,)] * len(layer.biases)))
                for layer in layers]
@@ -193,9 +186,6 @@ def _gpu_choice(timings: dict[str, float], forms: dict) -> tuple[str, dict]:
 
 def _groups(model) -> dict:
     """`{what: (layers, forms, timing)}` of the model's layers that have forms to choose from (see `choose_forms`)."""
-    from banet_tf.fast.blocks import attention_parts, windowed
-    from banet_tf.layers import BlockConvolution, DirectionalAttention
-
     convolutions = [layer for layer in model.layers if isinstance(layer, BlockConvolution)]
     attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
     forms = ATTENTION_FORMS
@@ -310,8 +300,6 @@ def set_layer_forms(model, layer_forms: dict[str, dict]) -> None:
             from (`choose_forms`' groups), or an attribute or value that is
             none of its forms'.
     """
-    from banet_tf.errors import ConfigError
-
     layers = {layer.name: (layer, forms) for layers, forms, _ in _groups(model).values() for layer in layers}
     for name, attributes in layer_forms.items():
         if name not in layers:

@@ -23,6 +23,8 @@ import warnings
 
 import numpy as np
 import tensorflow as tf
+from ai_edge_litert.interpreter import Interpreter, OpResolverType
+from tensorflow.lite.python.util import modify_model_io_type
 
 from banet_tf import internals
 from banet_tf.deploy import flatbuffer, input_grid, output_ranges
@@ -118,8 +120,6 @@ def preprocessing_maps(float_content: bytes) -> dict[str, np.ndarray]:
     The preprocessing is a per-channel affine map, so two constant images give
     each of its maps' exact range and, per channel, its slope and offset.
     """
-    from ai_edge_litert.interpreter import Interpreter, OpResolverType
-
     # Every tensor kept readable (the debugging option LiteRT warns about, used here on purpose), and
     # no delegate, which would leave the tensors inside its partition unwritten.
     with warnings.catch_warnings(), native_output():
@@ -233,8 +233,6 @@ def _quantize(debugger, denylisted_nodes: list[str], ranges: dict) -> tuple[byte
     Returns:
         `(model, the outputs put on their own range)`.
     """
-    from tensorflow.lite.python.util import modify_model_io_type
-
     with _debugger_quiet():
         debugger.options = tf.lite.experimental.QuantizationDebugOptions(denylisted_nodes=denylisted_nodes)
         content = debugger.get_nondebug_quantized_model()
@@ -309,10 +307,8 @@ def select_float(debugger, float_content: bytes, images, ranges: dict, candidate
     op_outputs = op_outputs or _op_outputs(float_content)
     references = predictions(float_content, images)
     denylist = _float_tail(op_outputs)
-    content, moved = _quantize(debugger, denylist, ranges)
-    difference = relative_difference(predictions(content, images), references)
     steps = [{"tried": None, "groups": [], "kept": True, "float_groups": [], "nodes": len(denylist),
-              "median_relative_difference": difference, "own_ranges": moved, "content": content}]
+              **_measured(debugger, denylist, ranges, images, references)}]
     best = steps[0]
     # Groups that brought the difference down, but by less than MIN_GAIN: tried again with the next group
     # (a feature conv kept float helps only once the stack it feeds is float too).
@@ -324,13 +320,11 @@ def select_float(debugger, float_content: bytes, images, ranges: dict, candidate
         if not own:
             continue
         names, nodes = pending_names + [name], pending_nodes + own
-        content, moved = _quantize(debugger, denylist + nodes, ranges)
-        difference = relative_difference(predictions(content, images), references)
-        kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
-        step = {"tried": " + ".join(names), "groups": names, "kept": kept,
-                "float_groups": best["float_groups"] + names if kept
-                else list(best["float_groups"]), "nodes": len(denylist) + len(nodes),
-                "median_relative_difference": difference, "own_ranges": moved, "content": content}
+        step = {"tried": " + ".join(names), "groups": names, "nodes": len(denylist) + len(nodes),
+                **_measured(debugger, denylist + nodes, ranges, images, references)}
+        difference = step["median_relative_difference"]
+        step["kept"] = kept = difference < (1 - MIN_GAIN) * best["median_relative_difference"]
+        step["float_groups"] = best["float_groups"] + names if kept else list(best["float_groups"])
         steps.append(step)
         if kept:
             denylist, best = denylist + nodes, step
@@ -340,6 +334,14 @@ def select_float(debugger, float_content: bytes, images, ranges: dict, candidate
     if best is not steps[-1]:  # the debugger's options follow the result, for `layer_errors`
         _quantize(debugger, denylist, ranges)
     return steps
+
+
+def _measured(debugger, denylist: list[str], ranges: dict, images, references) -> dict:
+    """The int8 model with `denylist` kept float: its median relative difference from `references`, its
+    outputs put on their own range, and its content (a step of `select_float`)."""
+    content, moved = _quantize(debugger, denylist, ranges)
+    return {"median_relative_difference": relative_difference(predictions(content, images), references),
+            "own_ranges": moved, "content": content}
 
 
 def selected(steps: list[dict]) -> dict:

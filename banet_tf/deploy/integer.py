@@ -46,6 +46,8 @@ import re
 import warnings
 
 import numpy as np
+from ai_edge_quantizer import calibrator, qtyping, quantizer, recipe_manager
+from ai_edge_quantizer.utils import qsv_utils
 
 from banet_tf.deploy import flatbuffer
 from banet_tf.deploy.export import convert, export_saved_model
@@ -116,8 +118,6 @@ def layer_groups(float_content: bytes) -> dict[str, list[str]]:
 
 def _recipe(groups: dict[str, list[str]], int8: list[str]):
     """w8a16 everywhere, then w8a8 for the ops of the `int8` groups (the quantizer's last matching rule wins)."""
-    from ai_edge_quantizer import qtyping, recipe_manager
-
     manager = recipe_manager.RecipeManager()
     manager.add_static_config(".*", qtyping.TFLOperationName.ALL_SUPPORTED, 16, 8)
     for group in int8:
@@ -137,8 +137,6 @@ def _quantizer_quiet():
 
 
 def _quantize(float_content: bytes, calibration, recipe) -> bytes:
-    from ai_edge_quantizer import quantizer
-
     q = quantizer.Quantizer(float_content, recipe)
     with _quantizer_quiet():
         return bytes(q.quantize(calibration, enable_progress_report=False, enable_progress_bar=False)
@@ -240,9 +238,6 @@ def convert_integer(float_content: bytes, representative_images, max_depth_m: fl
         target: The median relative difference from the float32 depth that int8 groups keep within.
         log: Receives one line per step.
     """
-    from ai_edge_quantizer import calibrator, recipe_manager
-    from ai_edge_quantizer.utils import qsv_utils
-
     images = [np.asarray(image, np.float32) for image in representative_images()]
     selection = images[:SELECTION_IMAGES]
     references = predictions(float_content, selection)

@@ -10,11 +10,22 @@ the largest quantization error. `breaches` is the export's gate.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import tempfile
+
+import keras
+import numpy as np
 
 from banet_tf import fileio
+from banet_tf.data.middlebury import load_motorcycle
+from banet_tf.data.pipeline import build_dataset
 from banet_tf.deploy.depth_scale import describe as describe_scale
-from banet_tf.metrics import METRIC_NAMES
+from banet_tf.deploy.scoring import relative_difference
+from banet_tf.metrics import METRIC_NAMES, compute_depth_metrics
+from banet_tf.runtime.imaging import fit_to_input, restore_to_image
+from banet_tf.runtime.litert import DepthModel, paired_times_ms
+from banet_tf.training.evaluation import evaluate, evaluate_predictions
 
 QUANTIZED = ("float16", "dynamic", "int8", "int8_gpu", "integer", "qat_int8")
 # The suffix of a quantized file's row under LiteRT's builtin kernels, without XNNPACK: what a runtime built
@@ -29,19 +40,25 @@ BUILTIN = " (builtin kernels)"
 COST_PAIRS = 1000
 
 
+@dataclasses.dataclass(frozen=True)
+class ParityOptions:
+    """`limits`: the largest |AbsRel delta|, |d25 delta| (points) and SILog increase of a quantized model;
+    `gate_on`: "split", or "all" to gate the Middlebury photo too; `samples`: the split's first N (None: all)."""
+
+    limits: dict
+    threads: int = 2
+    latency_runs: int = 20
+    samples: int | None = None
+    gate_on: str = "split"
+
+
 def middlebury_metrics(depth) -> dict:
     """The nine metrics of a depth of the real Middlebury scene (`middlebury_depth_of`), at its own resolution."""
-    from banet_tf.data.middlebury import load_motorcycle
-    from banet_tf.metrics import compute_depth_metrics
-
     return compute_depth_metrics(depth, load_motorcycle()[1])
 
 
 def middlebury_depth_of(predict, input_size):
     """A predictor's depth of the Middlebury photo, at the photo's resolution."""
-    from banet_tf.data.middlebury import load_motorcycle
-    from banet_tf.runtime.imaging import fit_to_input, restore_to_image
-
     network_input, placement = fit_to_input(load_motorcycle()[0], input_size)
     return restore_to_image(predict(network_input), placement)
 
@@ -52,12 +69,6 @@ def float_cost(int8_path: str, all_int8: bytes | None, threads: int, runs: int) 
     `float_layers_latency_cost` is `paired_cost` of the two models' times,
     pair by pair; the two latencies are each model's median.
     """
-    import tempfile
-
-    import numpy as np
-
-    from banet_tf.runtime.litert import DepthModel, paired_times_ms
-
     if all_int8 is None:  # nothing beyond the float tail was kept float: the model is the all-int8 one
         return {"int8_latency_ms": None, "all_int8_latency_ms": None, "float_layers_latency_cost": 0.0}
     with tempfile.TemporaryDirectory() as folder:
@@ -78,8 +89,6 @@ def paired_cost(selected, base) -> float:
     moves that pair's ratio far less than its times; the median then sets
     aside the pairs where it hit only one of them.
     """
-    import numpy as np
-
     selected, base = np.asarray(selected, dtype=float), np.asarray(base, dtype=float)
     if selected.shape != base.shape or not selected.size:
         raise ValueError(f"paired_cost needs one time per pair for both models; got {selected.size} and "
@@ -160,15 +169,9 @@ def parity_markdown(rows: dict) -> str:
     return "\n".join(lines)
 
 
-def _score(args, model, model_path, dataset, data_name, files, input_size) -> dict:
+def _score(options: ParityOptions, model, model_path, dataset, data_name, files, input_size) -> dict:
     """Each model's row: its file, size, LiteRT latency, metrics on the split and Middlebury, and its
     median relative difference from the float32 `.tflite`'s depth on both."""
-    import keras
-
-    from banet_tf.deploy.scoring import relative_difference
-    from banet_tf.runtime.litert import DepthModel
-    from banet_tf.training.evaluation import evaluate, evaluate_predictions
-
     def keras_predict(image):
         return keras.ops.convert_to_numpy(model(image[None], training=False))[0, ..., 0]
 
@@ -177,8 +180,8 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
                                   "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
     # Each file under XNNPACK, then each quantized one under LiteRT's builtin kernels (`BUILTIN`).
-    runtimes = {fmt: DepthModel(path, threads=args.threads) for fmt, path in files.items()}
-    runtimes.update({builtin_label(fmt): DepthModel(path, threads=args.threads, kernels="builtin")
+    runtimes = {fmt: DepthModel(path, threads=options.threads) for fmt, path in files.items()}
+    runtimes.update({builtin_label(fmt): DepthModel(path, threads=options.threads, kernels="builtin")
                      for fmt, path in files.items() if fmt in QUANTIZED})
     middlebury_depth = {label: middlebury_depth_of(runtime.predict, input_size) for label, runtime in runtimes.items()}
     split_depth = {label: [] for label in runtimes}
@@ -192,13 +195,13 @@ def _score(args, model, model_path, dataset, data_name, files, input_size) -> di
     for label, runtime in runtimes.items():
         rows[label] = {"file": os.path.abspath(runtime.path), "size_mb": os.path.getsize(runtime.path) / 1e6,
                        "kernels": "builtin" if label.endswith(BUILTIN) else "xnnpack",
-                       "latency_ms": runtime.benchmark(args.latency_runs)["median_ms"],
+                       "latency_ms": runtime.benchmark(options.latency_runs)["median_ms"],
                        "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[label]],
                                                                             [middlebury_depth["float32"]]),
                        "metrics": {data_name: evaluate_predictions(recorded(label), dataset)["metrics"],
                                    "middlebury": middlebury_metrics(middlebury_depth[label])}}
         print(f"  {label}: AbsRel {rows[label]['metrics'][data_name]['absrel']:.2f}, "
-              f"{rows[label]['latency_ms']:.1f} ms median over {args.latency_runs} runs, {args.threads} threads")
+              f"{rows[label]['latency_ms']:.1f} ms median over {options.latency_runs} runs, {options.threads} threads")
     for label in runtimes:
         rows[label]["split_vs_float32"] = 100.0 * relative_difference(split_depth[label], split_depth["float32"])
     return parity_rows(rows)
@@ -209,32 +212,32 @@ def builtin_label(fmt: str) -> str:
     return fmt + BUILTIN
 
 
-def write_parity(args, model, model_path, data, index, files, input_size, int8_report, all_int8, out,
-                 depth_scales=None):
+def write_parity(options: ParityOptions, model, model_path, data, index, export, input_size, out) -> list[str]:
     """Scores every model on the split and the Middlebury photo, writes parity.json/.md; returns the breaches.
 
-    `depth_scales`: the depth scale correction of each quantized model that had one (`depth_scale`).
+    `export`: the export's files, its int8 report and the all-int8 content, its depth scale corrections
+    (`export_run.ExportResult`).
     """
-    from banet_tf.data.pipeline import build_dataset
-
-    index = index.head(args.parity_samples)
+    files, int8_report, depth_scales = export.files, export.int8_report, export.depth_scales
+    index = index.head(options.samples)
     data_name = f"{data.dataset} {index.split} ({len(index)} images)"
     print(f"parity on {data_name} and the Middlebury scene")
-    rows = _score(args, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)
-    limits = {"absrel": args.max_absrel_delta, "d25": args.max_d25_delta, "silog": args.max_silog_delta}
-    gated = [data_name, "middlebury"] if args.gate_on == "all" else [data_name]
+    rows = _score(options, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)
+    limits = dict(options.limits)
+    gated = [data_name, "middlebury"] if options.gate_on == "all" else [data_name]
     # The gate holds on XNNPACK's rows; the builtin kernels' rows are measured against the same limits.
     failed = breaches({k: r for k, r in rows.items() if r.get("kernels") != "builtin"}, limits, gated)
     builtin_failed = breaches({k: r for k, r in rows.items() if r.get("kernels") == "builtin"}, limits, gated)
     int8_float = None
     if int8_report:
         int8_float = {"selection": int8_report["selection"], "layer_errors": int8_report["layer_errors"],
-                      **float_cost(files["int8"], all_int8, args.threads, args.latency_runs)}
+                      **float_cost(files["int8"], export.all_int8, options.threads, options.latency_runs)}
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
                                                           "breaches": failed, "builtin_breaches": builtin_failed,
                                                           "int8_float_layers": int8_float,
                                                           "depth_scale": depth_scales or {},
-                                                          "threads": args.threads, "latency_runs": args.latency_runs})
+                                                          "threads": options.threads,
+                                                          "latency_runs": options.latency_runs})
 
     def versus_float32(key):
         return ", ".join(f"{label} {row[key]:.2f} %" for label, row in rows.items()

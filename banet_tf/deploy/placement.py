@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import os
 
+from banet_tf.runtime import browser
+
 
 def gpu_placement(mode: str, out: str, files: dict, infos: dict) -> dict:
     """Measures where a GPU runtime (LiteRT.js on WebGPU) puts each file's ops, sets each `infos[fmt]["webgpu"]`
     and prints it; returns the runtime's record (`browser.webgpu_placement` without the files), or why none ran."""
-    from banet_tf.runtime import browser
-
     if mode == "off":
         measured = {"measured": False, "reason": "--gpu-placement off"}
     else:

@@ -12,8 +12,10 @@ both, so a change of dataset range never touches them.
 from __future__ import annotations
 
 import contextlib
+import json
 import re
 import warnings
+import zipfile
 
 import keras
 
@@ -21,7 +23,7 @@ from banet_tf.config import MIXED_PRECISION, ModelConfig
 from banet_tf.errors import ConfigError, ModelFileError
 from banet_tf.layers import PACKAGE, ImagePreprocessing
 from banet_tf.models.backbones import BACKBONE_NAME, build_backbone
-from banet_tf.models.head import INTERMEDIATE_NAMES, banet_head
+from banet_tf.models.head import INTERMEDIATE_NAMES, banet_head, stock_layers
 from banet_tf.models.registry import BACKBONE_SPECS
 
 INPUT_NAME = "images"
@@ -274,11 +276,6 @@ def _copy_weights(source: keras.Model, target: BanetDepthEstimator, path: str) -
 def _load_stock_layers(path: str) -> BanetDepthEstimator:
     """A `BanetDepthEstimator` file saved before the head's LiteRT forms: its weights are stored by the layout
     of the stock layers it had (`head.stock_layers`), so they are loaded into that build and copied over."""
-    import json
-    import zipfile
-
-    from banet_tf.models.head import stock_layers
-
     with zipfile.ZipFile(path) as archive:
         config = json.loads(archive.read("config.json"))["config"]
     with stock_layers():

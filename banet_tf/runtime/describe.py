@@ -15,6 +15,9 @@ import sys
 
 from banet_tf.commands import prog
 from banet_tf.errors import ModelFileError, run
+from banet_tf.runtime import metadata
+from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
+from banet_tf.runtime.metadata import summary
 
 
 def describe(path: str) -> dict:
@@ -23,9 +26,6 @@ def describe(path: str) -> dict:
     Raises:
         ModelFileError: naming the file, when it is missing or not a loadable `.tflite`.
     """
-    from banet_tf.runtime import metadata
-    from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
-
     if not os.path.isfile(path):
         raise ModelFileError(f"model file not found: {path}")
     with open(path, "rb") as f:
@@ -44,8 +44,6 @@ def describe(path: str) -> dict:
 
 def format_description(info: dict) -> str:
     """The text `describe`'s command line prints."""
-    from banet_tf.runtime.metadata import summary
-
     lines = [f"{info['path']} ({info['size_bytes'] / 1e6:.2f} MB)", f"  {summary(info['metadata'])}"]
     for key, value in sorted((info["metadata"] or {}).items()):
         lines.append(f"  {key}: {json.dumps(value, sort_keys=True)}")

@@ -29,11 +29,24 @@ import os
 import sys
 import time
 
+import cv2
 import numpy as np
 
+from banet_tf import fileio
 from banet_tf.commands import prog
 from banet_tf.errors import InputError, run
-from banet_tf.runtime.litert import ACCELERATORS, KERNELS
+from banet_tf.runtime.imaging import (
+    camera_matrix_fx,
+    colorize_depth,
+    colour_scale,
+    fit_to_input,
+    focal_scale,
+    read_rgb,
+    restore_to_image,
+    write_depth_outputs,
+)
+from banet_tf.runtime.litert import ACCELERATORS, KERNELS, DepthModel
+from banet_tf.runtime.metadata import summary
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -77,8 +90,6 @@ def predict_image(model, image, focal_px: float | None = None):
     from the training camera's to it (`imaging.focal_scale`); None keeps the
     network's own output, which is metric for the training camera.
     """
-    from banet_tf.runtime.imaging import fit_to_input, focal_scale, restore_to_image
-
     network_input, placement = fit_to_input(image, model.input_size)
     depth = restore_to_image(model.predict(network_input), placement)
     if focal_px is None:
@@ -89,11 +100,6 @@ def predict_image(model, image, focal_px: float | None = None):
 def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=print,
               focal_px: float | None = None) -> int:
     """Writes the colour-mapped depth of every frame of `path` to `out_path`; returns the frame count."""
-    import cv2
-
-    from banet_tf import fileio
-    from banet_tf.runtime.imaging import colorize_depth, colour_scale
-
     capture = cv2.VideoCapture(path)
     if not capture.isOpened():
         raise InputError(f"{path}: could not open the video (unreadable or an unsupported codec)")
@@ -185,7 +191,6 @@ def camera_message(model, focal_px: float | None) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from banet_tf.runtime.litert import DepthModel
 
     inputs = collect_inputs(args.inputs)
     if args.kernels != "xnnpack" and args.accelerator is not None:
@@ -196,13 +201,8 @@ def main(argv=None) -> int:
 
 
 def _predict_all(args, model, inputs) -> int:
-    from banet_tf.runtime.imaging import read_rgb, write_depth_outputs
-    from banet_tf.runtime.metadata import summary
-
     focal_px = args.focal_px
     if args.intrinsics:
-        from banet_tf.runtime.imaging import camera_matrix_fx
-
         if not os.path.isfile(args.intrinsics):
             raise InputError(f"--intrinsics: file not found: {args.intrinsics}")
         try:

@@ -17,20 +17,21 @@ import sys
 import time
 import zipfile
 
+import cv2
+
+from banet_tf import fileio
 from banet_tf.commands import prog
+from banet_tf.data.kitti import index_kitti
 from banet_tf.errors import run
+from banet_tf.runtime.imaging import depth_to_png16, read_rgb
+from banet_tf.runtime.infer import predict_image
+from banet_tf.runtime.litert import DepthModel
 
 BENCHMARK_IMAGES = 500
 
 
 def write_submission(model, samples, out_path: str, log=print) -> int:
     """Predicts `samples` (KITTI test `Sample`s) and writes the zip; returns the number of PNGs."""
-    import cv2
-
-    from banet_tf import fileio
-    from banet_tf.runtime.imaging import depth_to_png16, read_rgb
-    from banet_tf.runtime.infer import predict_image
-
     start = time.perf_counter()
     with fileio.atomic_path(out_path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as archive:
         for i, sample in enumerate(samples, start=1):
@@ -56,8 +57,6 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="interpreter CPU threads (default 2)")
     args = parser.parse_args(argv)
 
-    from banet_tf.data.kitti import index_kitti
-    from banet_tf.runtime.litert import DepthModel
 
     model = DepthModel(args.model, threads=args.threads)
     index = index_kitti(args.data_root, "test", selection_root=args.selection_root)

@@ -18,11 +18,17 @@ from __future__ import annotations
 import atexit
 import gc
 import os
+import platform
 import re
 import time
 import weakref
 
 import numpy as np
+from ai_edge_litert.compiled_model import CompiledModel
+from ai_edge_litert.cpu_options import CpuOptions
+from ai_edge_litert.hardware_accelerator import HardwareAccelerator
+from ai_edge_litert.interpreter import Interpreter, OpResolverType
+from ai_edge_litert.options import Options
 
 from banet_tf.errors import ModelFileError  # noqa: F401 (raised here, imported from here by callers)
 from banet_tf.internals import litert_ops
@@ -60,8 +66,6 @@ def interpreter_of(threads: int | None = None, kernels: str = "xnnpack", **model
     without it (`BUILTIN_WITHOUT_DEFAULT_DELEGATES`), what a device runtime built without XNNPACK, other
     delegates and an NPU's CPU fallback run.
     """
-    from ai_edge_litert.interpreter import Interpreter, OpResolverType
-
     if kernels not in KERNELS:
         raise ValueError(f"Unknown kernels {kernels!r}. Valid kernels: {', '.join(KERNELS)}.")
     resolver = OpResolverType.AUTO if kernels == "xnnpack" else OpResolverType.BUILTIN_WITHOUT_DEFAULT_DELEGATES
@@ -124,8 +128,6 @@ def cpu_description(cpuinfo: str = "/proc/cpuinfo") -> dict:
     (x86's AVX-512 VNNI or AVX-VNNI, Arm's dotprod), or None where int8
     GEMMs are no faster than float32 ones (x86 with AVX2 alone).
     """
-    import platform
-
     name, flags = None, set()
     try:
         with open(cpuinfo) as f:
@@ -208,11 +210,6 @@ class CompiledRunner:
         """Compiles for `accelerator` (with the CPU beside it); LiteRT's log goes to `_log`, not the screen."""
         with captured_native_output() as log:
             try:
-                from ai_edge_litert.compiled_model import CompiledModel
-                from ai_edge_litert.cpu_options import CpuOptions
-                from ai_edge_litert.hardware_accelerator import HardwareAccelerator
-                from ai_edge_litert.options import Options
-
                 flags = HardwareAccelerator.CPU
                 if accelerator != "cpu":
                     flags |= getattr(HardwareAccelerator, accelerator.upper())

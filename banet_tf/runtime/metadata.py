@@ -15,6 +15,10 @@ from __future__ import annotations
 import json
 import struct
 
+import flatbuffers
+import numpy as np
+from ai_edge_litert import schema_py_generated as schema
+
 from banet_tf.errors import ModelFileError
 
 METADATA_NAME = "banet_tf"
@@ -23,8 +27,6 @@ _IDENTIFIER = b"TFL3"
 
 
 def _schema():
-    from ai_edge_litert import schema_py_generated as schema
-
     return schema
 
 
@@ -41,9 +43,6 @@ def embed(content: bytes, description: dict, source: str = "the model") -> bytes
     Everything else in the flatbuffer is kept as it is: the graph, its
     buffers and any other metadata (the converter's `min_runtime_version`).
     """
-    import flatbuffers
-    import numpy as np
-
     schema = _schema()
     _model(content, source)
     model = schema.ModelT.InitFromPackedBuf(bytearray(content), 0)

@@ -6,6 +6,9 @@
 Writes `evaluation.json` and `evaluation.md`: parameters in millions, ms per
 image (Keras, this machine), and the nine KITTI-devkit metrics, beside the
 paper's row for the same variant and dataset (Tables I-IV, `banet_tf.paper`).
+
+TensorFlow and the model load inside `main`, once the arguments are checked, so that `--help` and argument
+errors are immediate.
 """
 
 from __future__ import annotations

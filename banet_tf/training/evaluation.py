@@ -13,6 +13,7 @@ import time
 import numpy as np
 import tensorflow as tf
 
+from banet_tf.config import DataConfig
 from banet_tf.data.index import DatasetError, DatasetIndex, read_depth, read_mask
 from banet_tf.metrics import MetricAccumulator, depth_metrics_tf
 
@@ -181,8 +182,6 @@ def data_config_for_model(model, dataset: str, data_root: str, scene_type: str =
     given, is the smallest that fits the dataset's frame into the input
     (2 where the frame size is unknown, as for CSV data).
     """
-    from banet_tf.config import DataConfig
-
     size = model.input_size
     if downsample is None:
         frame = EVALUATED_FRAME.get(dataset)

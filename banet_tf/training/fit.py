@@ -1,4 +1,8 @@
-"""`training/fit.py`: resolve the configuration, make sure the data exists, train."""
+"""`training/fit.py`: resolve the configuration, make sure the data exists, train.
+
+TensorFlow loads inside `main` (the trainer) and the sample's renderer inside `ensure_sample`, once the
+arguments are checked, so that `--help` and argument errors are immediate.
+"""
 
 from __future__ import annotations
 

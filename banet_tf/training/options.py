@@ -11,6 +11,8 @@ import argparse
 import json
 import os
 
+import yaml
+
 from banet_tf.commands import prog
 from banet_tf.config import (
     BACKBONES,
@@ -153,8 +155,6 @@ def read_config_file(path: str, _seen: tuple[str, ...] = ()) -> dict:
     with open(path) as f:
         text = f.read()
     if path.endswith((".yaml", ".yml")):
-        import yaml
-
         values = yaml.safe_load(text) or {}
     else:
         values = json.loads(text)

@@ -43,6 +43,7 @@ from banet_tf.data.registry import index_dataset
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import format_metrics_table
+from banet_tf.models.estimator import build_banet_from_config, load_model
 from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, make_eval_step, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
@@ -137,8 +138,6 @@ class Trainer:
         return train_index, val_index.head(self.train_config.max_val_samples)
 
     def _build(self):
-        from banet_tf.models.estimator import build_banet_from_config
-
         keras.utils.set_random_seed(self.train_config.seed)
         with self.strategy.scope():
             model = build_banet_from_config(self.model_config, precision=self.train_config.mixed_precision)
@@ -340,8 +339,6 @@ class Trainer:
                                   {"epoch": epoch + 1, "step": state.value("step"), "val": metrics})
 
     def _finish(self, val_ds, baseline_m, images, train_seconds, wall_seconds, state) -> dict:
-        from banet_tf.models.estimator import load_model
-
         throughput = {
             "images_per_s": images / train_seconds if train_seconds else None,
             "peak_memory_mb": _peak_memory_mb(),

@@ -22,6 +22,9 @@ Both key spellings torchvision has used are read: the current one
 misshapen tensor is refused, naming the first mismatch.
 
 Only this module imports torch (`pip install banet-tf[torch]`).
+
+torch is imported where a checkpoint is read, and Keras where the backbone is built, so that `--help`, argument
+errors and a missing torch are reported at once.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ import sys
 
 import numpy as np
 
+from banet_tf import fileio
 from banet_tf.errors import BanetError, MissingFileError, run
 
 # The published checkpoint spells `denselayer1.norm1` as `denselayer1.norm.1`.
@@ -161,7 +165,6 @@ def convert(checkpoint: str, out: str, log=print) -> str:
     if not out.endswith(".weights.h5"):
         raise ValueError(f"--out must end in '.weights.h5' (a Keras 3 weights file). Received: {out!r}")
     state_dict = read_state_dict(checkpoint)
-    from banet_tf import fileio
     from banet_tf.models.backbones import build_backbone
 
     # The backbone's variables do not depend on the input size.

@@ -8,7 +8,7 @@
 `deploy/export_tflite.py --qat` runs this module in its own process: tfmot
 works on tf_keras models only, and importing it turns `tf.keras` into tf_keras
 for the whole process. The run's Keras 3 model is rebuilt in tf_keras
-(`banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
+(`banet_tf.deploy.qat.rewrite`, with the twins of `banet_tf.deploy.legacy`), fake-quantization is inserted with tfmot's
 default 8-bit scheme (depthwise kernels per output channel, as the converter
 quantizes them: `QuantizeScheme`), and the model is fine-tuned for K steps on the run's
 own training pipeline, towards the float model's own depth (distillation; or,
@@ -41,36 +41,32 @@ so that the fine-tune corrects the deployed model's error and no other:
 depthwise kernels per channel; the stage convolutions whose maps stay float
 with weights fake-quantized only (`WeightsOnlyQuantizeConfig`); the attention
 kernels left to the converter (see `_config_for`).
+
+A process that runs QAT sets `TF_USE_LEGACY_KERAS=1` before TensorFlow loads (`python -m banet_tf.deploy.qat`
+does, in `__main__`): tfmot takes tf_keras through `tf.keras`. Importing this package loads neither: its names
+below come from their modules when first asked for, so that `banet_tf.deploy.qat.rewrite` (the tf_keras
+rebuild, which tfmot does not need) can be imported in a Keras 3 process.
 """
 
-import os
+import importlib
 
-# tfmot imports tf_keras through tf.keras; make that explicit before TensorFlow loads.
-os.environ.setdefault("TF_USE_LEGACY_KERAS", "1")
+_EXPORTS = {
+    "main": "cli",
+    "convert_qat": "convert",
+    **dict.fromkeys(("FLOAT_LAYERS", "DepthwiseWeightsQuantizer", "NoQuantizeConfig", "OutputQuantizeConfig",
+                     "QuantizeScheme", "WeightsOnlyQuantizeConfig", "quantize_configs", "quantize_model"), "schemes"),
+    **dict.fromkeys(("align_input_grid", "difference_from_float", "distillation_loss", "fine_tune",
+                     "initialise_ranges", "range_pins", "shift_input_normalisation"), "tuning"),
+}
+_MODULES = ("cli", "convert", "rewrite", "schemes", "tuning")
 
-from banet_tf.deploy.qat.cli import main  # noqa: E402
-from banet_tf.deploy.qat.convert import convert_qat  # noqa: E402
-from banet_tf.deploy.qat.schemes import (  # noqa: E402
-    FLOAT_LAYERS,
-    DepthwiseWeightsQuantizer,
-    NoQuantizeConfig,
-    OutputQuantizeConfig,
-    QuantizeScheme,
-    WeightsOnlyQuantizeConfig,
-    quantize_configs,
-    quantize_model,
-)
-from banet_tf.deploy.qat.tuning import (  # noqa: E402
-    align_input_grid,
-    difference_from_float,
-    distillation_loss,
-    fine_tune,
-    initialise_ranges,
-    range_pins,
-    shift_input_normalisation,
-)
+__all__ = sorted(_EXPORTS)
 
-__all__ = ["FLOAT_LAYERS", "DepthwiseWeightsQuantizer", "NoQuantizeConfig", "OutputQuantizeConfig", "QuantizeScheme",
-           "WeightsOnlyQuantizeConfig", "align_input_grid", "convert_qat", "difference_from_float",
-           "distillation_loss", "fine_tune", "initialise_ranges", "main", "quantize_configs",
-           "quantize_model", "range_pins", "shift_input_normalisation"]
+
+def __getattr__(name: str):
+    """The package's names and modules, imported on first use (PEP 562; see above why)."""
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -11,11 +11,18 @@ import time
 import numpy as np
 
 from banet_tf import fileio
-from banet_tf.deploy import input_grid, legacy, qat_options
+from banet_tf.config import DataConfig, from_dict
+from banet_tf.data.pipeline import build_dataset, naming_bad_files
+from banet_tf.data.registry import index_dataset
+from banet_tf.deploy import fold, input_grid, qat_options
+from banet_tf.deploy.forms import set_layer_forms
+from banet_tf.deploy.qat import rewrite
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
 from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges, range_pins
 from banet_tf.errors import run
+from banet_tf.losses import get_loss
+from banet_tf.models.estimator import load_model
 
 
 def parse_args(argv=None):
@@ -65,30 +72,24 @@ def rebuild(model, layer_forms: dict):
 
     The head's layers take `layer_forms` (`--forms`, `forms.qat_forms` of
     int8's choice) and the output BNs are folded, as the int8 export does;
-    the rebuild takes the folds into its weights (`legacy._folded`).
+    the rebuild takes the folds into its weights (`rewrite._folded`).
     """
-    from banet_tf.deploy import fold
-    from banet_tf.deploy.forms import set_layer_forms
-
     set_layer_forms(model, layer_forms)
     if layer_forms:
         kept = sorted({json.dumps(form, sort_keys=True) for form in layer_forms.values()})
         print(f"head forms of the int8 export: {'; '.join(kept)} ({', '.join(layer_forms)})", flush=True)
     folded = fold.fold_output_batchnorms(model)
     print(f"output BNs, {fold.describe(folded)}", flush=True)
-    return legacy.to_tf_keras(model, affine=True), folded
+    return rewrite.to_tf_keras(model, affine=True), folded
 
 
 def _rebuild(args, index, data):
     """The run's model rebuilt in tf_keras, its input size, the calibration images and the rebuild's report."""
-    from banet_tf.data.pipeline import build_dataset
-    from banet_tf.models.estimator import load_model
-
     model = load_model(args.model)
     tk_model, folded = rebuild(model, args.forms)
     calibration = [np.asarray(b["image"], np.float32)
                    for b in build_dataset(index.head(args.calibration_samples), data, "calibration", 1)]
-    gap = legacy.max_difference(model, tk_model, calibration[0])
+    gap = rewrite.max_difference(model, tk_model, calibration[0])
     print(f"tf_keras rebuild of {model.name}: {len(tk_model.layers)} layers, max |depth difference| "
           f"{gap:.2e} m against Keras 3", flush=True)
     return tk_model, model.input_size, calibration, {"keras3_tf_keras_max_diff_m": gap, "output_batchnorms": folded}
@@ -103,9 +104,6 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
     Raises:
         FloatingPointError: the loss became NaN or inf.
     """
-    from banet_tf.data.pipeline import build_dataset
-    from banet_tf.losses import get_loss
-
     held_out = [np.asarray(b["image"], np.float32) for b in build_dataset(
         index.head(args.calibration_samples + args.held_out_samples), data, "calibration", 1)][
         args.calibration_samples:] or calibration
@@ -136,9 +134,6 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from banet_tf.config import DataConfig, from_dict
-    from banet_tf.data.pipeline import naming_bad_files
-    from banet_tf.data.registry import index_dataset
 
     data = from_dict(DataConfig, args.data)
     index = index_dataset(data, args.split, progress=False)

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import tensorflow as tf
 
+from banet_tf.deploy.export import ExportError, check_deployable
+from banet_tf.deploy.int8 import dynamic_range_convolutions
 from banet_tf.quiet import native_output
 
 
 def convert_qat(qat_model, input_size) -> bytes:
     """The fine-tuned model as an int8 `.tflite`: uint8 RGB in, float32 metres out, builtin ops only."""
-    from banet_tf.deploy.export import ExportError, check_deployable
-    from banet_tf.deploy.int8 import dynamic_range_convolutions
-
     h, w = input_size
     function = tf.function(lambda images: qat_model(images, training=False), autograph=False)
     concrete = function.get_concrete_function(tf.TensorSpec((1, h, w, 3), tf.float32, name="images"))

@@ -186,7 +186,7 @@ def _config_for(layer, float_layers=None):
 def quantize_model(tk_model: tf_keras.Model, float_layers: str | None = None) -> tf_keras.Model:
     """The tf_keras BANet with fake-quantization inserted (tfmot's default 8-bit scheme plus the configs above).
 
-    `tk_model` comes from `legacy.to_tf_keras(model, affine=True)`: its only
+    `tk_model` comes from `rewrite.to_tf_keras(model, affine=True)`: its only
     BatchNormalization layers follow convolutions, which tfmot folds.
     `float_layers`: see `_config_for`.
     """

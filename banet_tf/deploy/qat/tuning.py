@@ -10,6 +10,7 @@ import tf_keras
 
 from banet_tf import internals
 from banet_tf.deploy import input_grid
+from banet_tf.deploy.scoring import relative_difference
 
 
 def _activation_range_variables(qat_model) -> dict[str, list]:
@@ -35,7 +36,7 @@ def _is_max(variable) -> bool:
     return variable.name.split(":")[0].endswith("_max")
 
 
-# The input normalisation's layer (a 1x1 convolution in the QAT graph, `legacy.to_tf_keras(affine=True)`).
+# The input normalisation's layer (a 1x1 convolution in the QAT graph, `rewrite.to_tf_keras(affine=True)`).
 PREPROCESSING = "preprocessing"
 
 
@@ -205,8 +206,6 @@ def distillation_loss(depth, teacher_depth):
 
 def difference_from_float(qat_model, teacher, images) -> float:
     """Median relative difference of the fake-quantized model's depth from the float model's on `images`."""
-    from banet_tf.deploy.scoring import relative_difference
-
     return relative_difference([qat_model(tf.constant(x), training=False).numpy() for x in images],
                                [teacher(tf.constant(x), training=False).numpy() for x in images])
 
