@@ -20,6 +20,7 @@ import keras
 from banet_tf.config import BACKBONES, VARIANTS, ModelConfig, parse_input_size
 from banet_tf.errors import run
 from banet_tf.layers import DirectionalAttention
+from banet_tf.models import names
 from banet_tf.models.backbones import BACKBONE_NAME
 from banet_tf.models.estimator import build_banet_from_config
 
@@ -33,7 +34,7 @@ def part_of(layer_name: str) -> str:
     + D2S), `attention` the 9x9 attention convolutions a^f_i, a^b_i and their
     concatenations, `fusion` the 3x3 conv G, the softmax, Eq. 3 and the output.
     """
-    if layer_name in (BACKBONE_NAME, "images", "preprocessing"):
+    if layer_name in (BACKBONE_NAME, names.INPUT, names.PREPROCESSING):
         return "backbone"
     if layer_name.startswith(("d2s_", "vanilla_")) or layer_name == "features":  # d2s_*_maps: a concatenation
         return "d2s_modules"

@@ -889,7 +889,8 @@ def test_the_float_tail_and_the_candidates_are_found_by_layer_name():
 def test_the_integer_only_files_layer_groups_are_found_by_layer_name():
     """Ops group by their Keras layer (the D2S branches and the attention's inputs as one each); the
     preprocessing and the tail are never tried in int8; the census line counts by type."""
-    from banet_tf.deploy.integer import INT16_LAYERS, _group, _layer, census_line
+    from banet_tf.deploy.integer import INT16_LAYERS, _layer, census_line
+    from banet_tf.models.names import layer_group as _group
 
     scopes = ["m/backbone_1/conv;m/backbone_1/bn", "m/d2s_feature_5_conv_1/convolution",
               "m/d2s_feature_context_pool_1/MatMul", "m/attention_inputs_planes_2_pixels_1/Reshape",

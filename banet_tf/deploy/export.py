@@ -33,11 +33,11 @@ import keras
 import tensorflow as tf
 
 import banet_tf
+from banet_tf.deploy.conversion import converted, make_converter
 from banet_tf.deploy.forms import apply_forms, differ
 from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
 from banet_tf.errors import BanetError
-from banet_tf.models.estimator import INT8_FLOAT_LAYERS
-from banet_tf.quiet import native_output
+from banet_tf.models.names import INT8_FLOAT_LAYERS
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
 
 FORMATS = ("float32", "float16", "dynamic", "int8", "int8_gpu", "integer")
@@ -128,12 +128,6 @@ def int8_float_reference(saved_models: dict[str, str], float_content: bytes, fmt
     return float_content
 
 
-def _converter(saved_model_dir: str):
-    converter = tf.lite.TFLiteConverter.from_saved_model(saved_model_dir, signature_keys=["serving_default"])
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
-    return converter
-
-
 def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None,
             select: bool = True, report: dict | None = None, target: float = INT8_TARGET) -> bytes:
     """One `.tflite` of the SavedModel, builtin ops only.
@@ -161,23 +155,13 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
         raise ValueError(f"{fmt} needs representative_images for calibration and the float32 model")
     try:
         if fmt in INTEGER:
-            content = convert_int8(_converter(saved_model_dir), representative_images, float_content, select,
-                                    report, target)
+            content = convert_int8(make_converter(saved_model_dir, "int8", representative_images),
+                                   representative_images, float_content, select, report, target)
         else:
-            content = _convert(_converter(saved_model_dir), fmt)
+            content = converted(make_converter(saved_model_dir, fmt))
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
     return check_deployable(content, fmt)
-
-
-def _convert(converter, fmt) -> bytes:
-    if fmt == "float16":
-        converter.optimizations = [tf.lite.Optimize.DEFAULT]
-        converter.target_spec.supported_types = [tf.float16]
-    elif fmt == "dynamic":
-        converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    with native_output():
-        return converter.convert()
 
 
 def check_deployable(content: bytes, fmt: str) -> bytes:

@@ -38,8 +38,9 @@ from banet_tf.layers import (
     MapwiseConvolution,
     OutputBatchNormFold,
 )
+from banet_tf.models import names
 
-OUTPUT_BN_SUFFIX = "_out_bn"
+OUTPUT_BN_SUFFIX = names.OUTPUT_BN_SUFFIX
 
 
 def fold_output_batchnorms(model) -> dict:

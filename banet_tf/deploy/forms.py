@@ -47,14 +47,16 @@ import warnings
 import numpy as np
 import tensorflow as tf
 
+from banet_tf.deploy.conversion import converted, make_converter
 from banet_tf.errors import ConfigError
 from banet_tf.fast.blocks import attention_parts, conv_same_on_blocks, directional_attention, windowed
 from banet_tf.fast.planes import from_planes, to_planes
 from banet_tf.layers import BlockConvolution, DirectionalAttention
+from banet_tf.models import names
 from banet_tf.quiet import native_output
 from banet_tf.runtime.litert import interleaved_times_ms, interpreter_of
 
-FUSION_LAYER = "attention_logits"
+FUSION_LAYER = names.FUSION_LOGITS
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
 FUSION_FORMS = {"1x4 blocks": {"block": (1, 4)}, "1x2 blocks": {"block": (1, 2)}, "plain": {"block": (1, 1)}}
 ATTENTION_FORMS = {
@@ -98,17 +100,13 @@ def _interpreter(input_shapes, compute, threads: int, precision: str):
     module = tf.Module()
     module.compute = tf.function(compute, autograph=False)
     function = module.compute.get_concrete_function(*(tf.TensorSpec((1, *s), tf.float32) for s in input_shapes))
-    converter = tf.lite.TFLiteConverter.from_concrete_functions([function], module)
-    if precision == "int8":
-        converter.optimizations = [tf.lite.Optimize.DEFAULT]
-        converter.representative_dataset = lambda: ([rng.normal(size=(1, *s)).astype(np.float32)
-                                                     for s in input_shapes] for _ in range(2))
-        converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
-        # int8 in and out: the convolutions alone are timed, not a quantization of their inputs.
-        converter.inference_input_type = converter.inference_output_type = tf.int8
-    with native_output(), warnings.catch_warnings():
+    def inputs():  # two random calibration inputs (the forms' timing needs ranges, not real maps)
+        return ([rng.normal(size=(1, *s)).astype(np.float32) for s in input_shapes] for _ in range(2))
+
+    converter = make_converter((function, module), "int8_only" if precision == "int8" else "float32", inputs)
+    with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Statistics for quantized inputs")
-        content = converter.convert()
+        content = converted(converter)
     interpreter = interpreter_of(threads, model_content=content)
     with native_output():  # the XNNPACK delegate's start-up line, on the first invoke
         interpreter.allocate_tensors()
@@ -199,7 +197,7 @@ def _groups(model) -> dict:
               "attention": (attention, forms, _attention_timing)}
     stages: dict[int, list] = {}
     for layer in convolutions:
-        match = re.fullmatch(r"d2s_[a-z]+_(\d+)_conv", layer.name)
+        match = names.STAGE_CONVOLUTION.fullmatch(layer.name)
         if match and layer.filters <= STAGE_CONV_MAX_FILTERS:
             stages.setdefault(int(match.group(1)), []).append(layer)
     for stage, layers in sorted(stages.items()):

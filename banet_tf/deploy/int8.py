@@ -30,8 +30,7 @@ from banet_tf import internals
 from banet_tf.deploy import flatbuffer, input_grid, output_ranges
 from banet_tf.deploy.flatbuffer import BuiltinOperator, TensorType
 from banet_tf.deploy.scoring import predictions, relative_difference
-from banet_tf.models.estimator import INT8_FLOAT_LAYERS
-from banet_tf.models.head import INT8_FLOAT_CANDIDATES
+from banet_tf.models.names import INT8_FLOAT_CANDIDATES, INT8_FLOAT_LAYERS
 from banet_tf.quiet import deprecated_interpreter_warning, native_output
 from banet_tf.runtime.litert import interpreter_of, op_details
 
@@ -79,12 +78,8 @@ def _float_tail(op_outputs: list[str]) -> list[str]:
 
 
 def convert_int8(converter, representative_images, float_content, select, report, target) -> bytes:
-    def calibration():
-        return ([image] for image in representative_images())
-
-    converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    converter.representative_dataset = calibration
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8, tf.lite.OpsSet.TFLITE_BUILTINS]
+    """The int8 file of a calibrating converter (`conversion.make_converter(..., "int8", ...)`): the float-layer
+    selection (`select_float`), the input's full range and grid, the own output ranges (see the module)."""
     images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
     op_outputs = _op_outputs(float_content)
     # Calibrated once; each quantization below reuses the ranges. The debug dataset serves `layer_errors`.

@@ -55,6 +55,7 @@ from banet_tf.deploy.flatbuffer import TENSOR_TYPE_NAMES, BuiltinOperator, Tenso
 from banet_tf.deploy.forms import apply_forms
 from banet_tf.deploy.scoring import predictions, relative_difference
 from banet_tf.fast.integer import integer_forms
+from banet_tf.models import names
 from banet_tf.quiet import captured_native_output
 from banet_tf.runtime.litert import KERNELS
 
@@ -66,7 +67,7 @@ SELECTION_IMAGES = 8
 # Layers whose activations stay int16: the input's consumer, Eq. 2's fusion and softmax (an int8 softmax
 # turns a step of its int8 logits into a 1/256 step of every attention weight: on one seed, the builtin
 # kernels' rounding of the context pooling then moved AbsRel by 0.8), Eq. 3's sigmoid and the scaling to metres.
-INT16_LAYERS = ("preprocessing", "attention_logits", "attention", "depth_normalized", "depth")
+INT16_LAYERS = names.INT16_LAYERS
 INT16_MAX = 32767
 
 
@@ -91,19 +92,12 @@ def _layer(op_scope: str) -> str | None:
     return re.sub(r"(_\d+)+$", "", parts[1]) if len(parts) > 2 else None
 
 
-def _group(layer: str) -> str:
-    """A layer's group: a D2S branch (`d2s_forward_3_conv` -> `d2s_forward`), the attention's inputs, or itself."""
-    if layer.startswith("d2s_"):
-        return "_".join(layer.split("_")[:2])
-    return "attention_inputs" if layer.startswith("attention_inputs") else layer
-
-
 def _scopes(content: bytes) -> list[tuple[str, str]]:
     """`(op name, output tensor name)` of each op of the main subgraph, in order."""
     model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    names = flatbuffer.op_kinds(model)
-    return [(names[op.opcodeIndex], flatbuffer.tensor_name(graph.tensors[op.outputs[0]])) for op in graph.operators]
+    kinds = flatbuffer.op_kinds(model)
+    return [(kinds[op.opcodeIndex], flatbuffer.tensor_name(graph.tensors[op.outputs[0]])) for op in graph.operators]
 
 
 def layer_groups(float_content: bytes) -> dict[str, list[str]]:
@@ -112,7 +106,7 @@ def layer_groups(float_content: bytes) -> dict[str, list[str]]:
     for _, scope in _scopes(float_content):
         layer = _layer(scope)
         if layer is not None and layer not in INT16_LAYERS:
-            groups.setdefault(_group(layer), []).append(scope)
+            groups.setdefault(names.layer_group(layer), []).append(scope)
     return dict(sorted(groups.items(), key=lambda item: -len(item[1])))
 
 
@@ -156,13 +150,13 @@ def integer_input_and_output(content: bytes, max_depth_m: float) -> bytes:
     int16_input.quantization.scale, int16_input.quantization.zeroPoint = [1.0], [0]
     # The output's scale, and that of the tensors before it that a reshape only renames (a reshape keeps
     # its input's quantization), back to the op that computes it.
-    producers, names = flatbuffer.producers(graph), flatbuffer.op_kinds(model)
+    producers, kinds = flatbuffer.producers(graph), flatbuffer.op_kinds(model)
     tensor = output_index
     while True:
         graph.tensors[tensor].quantization.scale = [max_depth_m / INT16_MAX]
         graph.tensors[tensor].quantization.zeroPoint = [0]
         producer = producers.get(tensor)
-        if producer is None or names[producer.opcodeIndex] != "RESHAPE":
+        if producer is None or kinds[producer.opcodeIndex] != "RESHAPE":
             break
         tensor = producer.inputs[0]
     uint8_input = schema.TensorT()
@@ -194,8 +188,8 @@ def census(content: bytes) -> dict[str, int]:
     """`{"OP type": count}` of a `.tflite`'s ops, each by the type of its first output."""
     model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    names = flatbuffer.op_kinds(model)
-    counts = collections.Counter(f"{names[op.opcodeIndex]} {TENSOR_TYPE_NAMES[graph.tensors[op.outputs[0]].type]}"
+    kinds = flatbuffer.op_kinds(model)
+    counts = collections.Counter(f"{kinds[op.opcodeIndex]} {TENSOR_TYPE_NAMES[graph.tensors[op.outputs[0]].type]}"
                                  for op in graph.operators)
     return dict(sorted(counts.items()))
 
@@ -214,13 +208,13 @@ def exceptions(content: bytes) -> list[dict]:
     """The ops with a float output, each with its reason: none, or a DEQUANTIZE at the very end."""
     model = flatbuffer.read(content)
     graph = model.subgraphs[0]
-    names = flatbuffer.op_kinds(model)
+    kinds = flatbuffer.op_kinds(model)
     floats = (TensorType.FLOAT32, TensorType.FLOAT16)
     found = []
     for position, op in enumerate(graph.operators):
         if graph.tensors[op.outputs[0]].type in floats:
-            last = position == len(graph.operators) - 1 and names[op.opcodeIndex] == "DEQUANTIZE"
-            found.append({"op": names[op.opcodeIndex], "output": flatbuffer.tensor_name(graph.tensors[op.outputs[0]]),
+            last = position == len(graph.operators) - 1 and kinds[op.opcodeIndex] == "DEQUANTIZE"
+            found.append({"op": kinds[op.opcodeIndex], "output": flatbuffer.tensor_name(graph.tensors[op.outputs[0]]),
                           "reason": "the output in metres, for a runtime without integer outputs" if last else
                           "the quantizer does not cover this op"})
     return found

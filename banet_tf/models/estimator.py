@@ -22,16 +22,16 @@ import keras
 from banet_tf.config import MIXED_PRECISION, ModelConfig
 from banet_tf.errors import ConfigError, ModelFileError
 from banet_tf.layers import PACKAGE, ImagePreprocessing
+from banet_tf.models import names
 from banet_tf.models.backbones import BACKBONE_NAME, build_backbone
 from banet_tf.models.head import INTERMEDIATE_NAMES, banet_head, stock_layers
 from banet_tf.models.registry import BACKBONE_SPECS
 
-INPUT_NAME = "images"
-OUTPUT_NAME = "depth"
+INPUT_NAME, OUTPUT_NAME = names.INPUT, names.OUTPUT
 # Layers whose ops stay float in an int8 model (post-training and QAT alike): Eq. 2's softmax,
 # Eq. 3's sum_i A_i * f_i (from int8 logits and features), the sigmoid and the scaling to metres.
 # In int8 the depth would have 256 levels. `head.INT8_FLOAT_CANDIDATES` lists what may stay float too.
-INT8_FLOAT_LAYERS = ("attention", "depth_logits", "depth_normalized", OUTPUT_NAME)
+INT8_FLOAT_LAYERS = names.INT8_FLOAT_LAYERS
 
 
 @contextlib.contextmanager
@@ -84,10 +84,10 @@ class BanetDepthEstimator(keras.Model):
             raise ConfigError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(MIXED_PRECISION)}.")
         with _global_policy(precision):
             images = keras.Input((*config.input_size, 3), name=INPUT_NAME)
-            x = ImagePreprocessing(BACKBONE_SPECS[config.backbone].preprocessing, name="preprocessing")(images)
+            x = ImagePreprocessing(BACKBONE_SPECS[config.backbone].preprocessing, name=names.PREPROCESSING)(images)
             stages = build_backbone(config.backbone, config.input_size, config.backbone_weights)(x)
             head = banet_head(stages, config.variant)
-            depth = keras.layers.Activation("sigmoid", name="depth_normalized", dtype="float32")(
+            depth = keras.layers.Activation("sigmoid", name=names.DEPTH_NORMALIZED, dtype="float32")(
                 head["depth_logits"])
             depth = keras.layers.Rescaling(config.max_depth_m, name=OUTPUT_NAME, dtype="float32")(depth)
         kwargs.setdefault("name", f"banet_{config.variant}_{config.backbone}")

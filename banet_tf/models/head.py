@@ -55,6 +55,7 @@ from banet_tf.layers import (
     MapwiseConvolution,
     StageBatchNormalization,
 )
+from banet_tf.models import names
 from banet_tf.models.registry import VARIANT_DIRECTIONS
 
 STAGE_STRIDES = (2, 4, 8, 16, 32)
@@ -90,14 +91,7 @@ INTERMEDIATE_NAMES = (
     "depth_logits",
 )
 
-# What an int8 export may keep float beyond the float tail (`estimator.INT8_FLOAT_LAYERS`), in the
-# order `banet_tf.deploy.int8.select_float` tries them: (name, regular expression on these layer
-# names). First the D2S modules' map stacks after each stage's 1x1 conv and depth-to-space (one int8
-# scale for five stages' maps), then each feature module's stage 1x1 conv, the coarsest first.
-INT8_FLOAT_CANDIDATES = (
-    ("D2S map stacks", r"d2s_[a-z]+_\d_d2s|d2s_[a-z]+_(?:local|context|add|out_bn|maps)\w*|features"),
-    *((f"feature 1x1 conv, stage {i}", f"d2s_feature_{i}_conv") for i in (5, 4, 3, 2, 1)),
-)
+INT8_FLOAT_CANDIDATES = names.INT8_FLOAT_CANDIDATES  # see `banet_tf.models.names`
 
 
 def global_context(local_maps, name):
@@ -204,7 +198,7 @@ def d2s_maps(stages, strides, name, context="global", output_activation=True, ou
     if not output_activation:
         return MapAddition(name=output_name)([local_maps, context_maps])
     x = MapAddition(name=f"{name}_add")([local_maps, context_maps])
-    x = MapBatchNormalization(name=f"{name}_out_bn")(x)
+    x = MapBatchNormalization(name=f"{name}{names.OUTPUT_BN_SUFFIX}")(x)
     return keras.layers.ReLU(name=output_name)(x)
 
 
@@ -292,24 +286,24 @@ def banet_head(stages, variant="full"):
     if variant == "vanilla":
         s5 = stages[-1]
         x = keras.layers.Conv2D(strides[-1] ** 2, 1, name="vanilla_conv")(s5)
-        return {"depth_logits": DepthToSpace(strides[-1], name="depth_logits")(x)}
+        return {"depth_logits": DepthToSpace(strides[-1], name=names.DEPTH_LOGITS)(x)}
 
     context = "local" if variant == "local" else "global"
     markov = variant == "markov"
     outputs = {}
     attention_parts = []
     for direction in VARIANT_DIRECTIONS[variant]:
-        maps = d2s_maps(stages, strides, name=f"d2s_{direction}", context=context)
+        maps = d2s_maps(stages, strides, name=names.d2s_module(direction), context=context)
         outputs[f"{direction}_attention"] = attention_maps(maps, direction, markov=markov)
         attention_parts.append(outputs[f"{direction}_attention"])
 
-    outputs["features"] = d2s_maps(stages, strides, name="d2s_feature", context=context,
+    outputs["features"] = d2s_maps(stages, strides, name=names.d2s_module("feature"), context=context,
                                    output_activation=False, output_name="features")
-    x = concatenate_maps(attention_parts, name="attention_inputs")
+    x = concatenate_maps(attention_parts, name=names.ATTENTION_INPUTS)
     fusion = keras.layers.Conv2D if _STOCK_LAYERS.get() else BlockConvolution
-    outputs["attention_logits"] = fusion(len(stages), FUSION_KERNEL, padding="same", name="attention_logits")(x)
-    outputs["attention"] = MapSoftmax(name="attention")(outputs["attention_logits"])
-    outputs["depth_logits"] = AttentionFusion(name="depth_logits")(
+    outputs["attention_logits"] = fusion(len(stages), FUSION_KERNEL, padding="same", name=names.FUSION_LOGITS)(x)
+    outputs["attention"] = MapSoftmax(name=names.ATTENTION)(outputs["attention_logits"])
+    outputs["depth_logits"] = AttentionFusion(name=names.DEPTH_LOGITS)(
         [outputs["attention"], outputs["features"]]
     )
     return outputs

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import tensorflow as tf
 
+from banet_tf.deploy.conversion import converted, make_converter
 from banet_tf.deploy.export import ExportError, check_deployable
 from banet_tf.deploy.int8 import dynamic_range_convolutions
-from banet_tf.quiet import native_output
 
 
 def convert_qat(qat_model, input_size) -> bytes:
@@ -19,14 +19,8 @@ def convert_qat(qat_model, input_size) -> bytes:
     # converts to the same bytes.
     holder = tf.Module()
     holder.model_variables = list(qat_model.variables)
-    converter = tf.lite.TFLiteConverter.from_concrete_functions([concrete], holder)
-    converter.optimizations = [tf.lite.Optimize.DEFAULT]
-    converter.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS]
-    # The fake-quant ranges of the QAT graph are the quantization; the input range is [0, 255] at scale 1.
-    converter.inference_input_type = tf.uint8
     try:
-        with native_output():
-            content = converter.convert()
+        content = converted(make_converter((concrete, holder), "qat_int8"))
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"qat_int8 conversion failed with builtin ops only: {error}") from error
     # The convolutions whose output stays float (`WeightsOnlyQuantizeConfig`, the float layers) get

@@ -17,7 +17,7 @@ import tf_keras
 
 from banet_tf import internals
 from banet_tf.deploy import legacy
-from banet_tf.models.estimator import INT8_FLOAT_LAYERS
+from banet_tf.models.names import INT8_FLOAT_LAYERS
 
 quantize = tfmot.quantization.keras
 MovingAverageQuantizer = quantize.quantizers.MovingAverageQuantizer

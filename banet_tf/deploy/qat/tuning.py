@@ -11,6 +11,7 @@ import tf_keras
 from banet_tf import internals
 from banet_tf.deploy import input_grid
 from banet_tf.deploy.scoring import relative_difference
+from banet_tf.models import names
 
 
 def _activation_range_variables(qat_model) -> dict[str, list]:
@@ -37,7 +38,7 @@ def _is_max(variable) -> bool:
 
 
 # The input normalisation's layer (a 1x1 convolution in the QAT graph, `rewrite.to_tf_keras(affine=True)`).
-PREPROCESSING = "preprocessing"
+PREPROCESSING = names.PREPROCESSING
 
 
 def _full_input_range(layer, observed) -> tuple[float, float]:
