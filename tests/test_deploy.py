@@ -774,7 +774,7 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
 
     from banet_tf.config import from_dict
     from banet_tf.data.registry import index_dataset
-    from banet_tf.deploy.export import convert, export_saved_model
+    from banet_tf.deploy.export import convert, convert_with_report, export_saved_model
     from banet_tf.deploy.export_run import calibration_images
     from banet_tf.models.estimator import load_model
 
@@ -806,8 +806,9 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     conv.kernel.assign(kernel * factor)
     saved = export_saved_model(model, str(tmp_path / "saved_model"))
     float_content = convert(saved, "float32")
-    on, target = {}, 0.005
-    content = convert(saved, "int8", images, float_content=float_content, report=on, target=target)
+    target = 0.005
+    content, on = convert_with_report(saved, "int8", images, float_content=float_content, target=target)
+    on = {"selection": on.selection}
     # The selection's first step is the model without it: everything int8 but the float tail. With the
     # selection, the outlier's own convolution stays float, and that step alone brings the int8 depth
     # closer to float32 by more than the selection's minimum gain. How much closer the whole selection

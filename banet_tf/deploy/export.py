@@ -35,7 +35,7 @@ import tensorflow as tf
 import banet_tf
 from banet_tf.deploy.conversion import converted, make_converter
 from banet_tf.deploy.forms import apply_forms, differ
-from banet_tf.deploy.int8 import INT8_TARGET, convert_int8
+from banet_tf.deploy.int8 import INT8_TARGET, Int8Report, convert_int8
 from banet_tf.errors import BanetError
 from banet_tf.models.names import INT8_FLOAT_LAYERS
 from banet_tf.runtime.litert import interpreter_of, op_counts, tensor_summary
@@ -129,8 +129,16 @@ def int8_float_reference(saved_models: dict[str, str], float_content: bytes, fmt
 
 
 def convert(saved_model_dir: str, fmt: str, representative_images=None, float_content: bytes | None = None,
-            select: bool = True, report: dict | None = None, target: float = INT8_TARGET) -> bytes:
-    """One `.tflite` of the SavedModel, builtin ops only.
+            select: bool = True, target: float = INT8_TARGET) -> bytes:
+    """`convert_with_report`'s file alone."""
+    return convert_with_report(saved_model_dir, fmt, representative_images, float_content, select, target)[0]
+
+
+def convert_with_report(saved_model_dir: str, fmt: str, representative_images=None,
+                        float_content: bytes | None = None, select: bool = True,
+                        target: float = INT8_TARGET) -> tuple[bytes, Int8Report | None]:
+    """One `.tflite` of the SavedModel, builtin ops only, and for `INTEGER` formats what their conversion did
+    (`int8.Int8Report`; None for the others).
 
     Args:
         saved_model_dir: From `export_saved_model`.
@@ -143,25 +151,21 @@ def convert(saved_model_dir: str, fmt: str, representative_images=None, float_co
             needs (False: everything int8 but the float tail).
         target: For `INTEGER` formats: the median relative difference from the float32
             depth that `select_float` aims at.
-        report: For `INTEGER` formats: a dict that receives `"selection"` (each step of
-            `select_float`; the first keeps its `"content"`, the all-int8
-            model), `"layer_errors"` (`layer_errors` of the result),
-            `"input_grid"` (`int8.align_input_grid`'s report) and `"own_ranges"`
-            (the outputs that `output_ranges` put on their own range).
     """
     if fmt not in FORMATS:
         raise ValueError(f"Unknown format {fmt!r}. Valid formats: {', '.join(FORMATS)}.")
     if fmt in INTEGER and (representative_images is None or float_content is None):
         raise ValueError(f"{fmt} needs representative_images for calibration and the float32 model")
+    report = None
     try:
         if fmt in INTEGER:
-            content = convert_int8(make_converter(saved_model_dir, "int8", representative_images),
-                                   representative_images, float_content, select, report, target)
+            content, report = convert_int8(make_converter(saved_model_dir, "int8", representative_images),
+                                           representative_images, float_content, select, target)
         else:
             content = converted(make_converter(saved_model_dir, fmt))
     except Exception as error:  # the converter raises ConverterError and plain exceptions alike
         raise ExportError(f"{fmt} conversion failed with builtin ops only: {error}") from error
-    return check_deployable(content, fmt)
+    return check_deployable(content, fmt), report
 
 
 def check_deployable(content: bytes, fmt: str) -> bytes:

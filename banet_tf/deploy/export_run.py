@@ -29,7 +29,7 @@ from banet_tf.deploy import depth_scale, fold, input_grid, output_ranges
 from banet_tf.deploy.export import (
     INTEGER,
     ExportError,
-    convert,
+    convert_with_report,
     export_saved_models,
     gpu_compatibility,
     input_size_of,
@@ -38,7 +38,7 @@ from banet_tf.deploy.export import (
     model_description,
 )
 from banet_tf.deploy.forms import choose_export_forms, qat_forms
-from banet_tf.deploy.int8 import FLOAT_CANDIDATES, selected
+from banet_tf.deploy.int8 import FLOAT_CANDIDATES, Int8Report
 from banet_tf.deploy.integer import census_line, export_integer
 from banet_tf.deploy.placement import gpu_placement
 from banet_tf.deploy.scoring import predictions
@@ -64,12 +64,12 @@ class ExportOptions:
 
 @dataclasses.dataclass
 class ExportResult:
-    """`files`: the `.tflite` path of each format. `int8_report`: the int8 conversion's report (empty without
+    """`files`: the `.tflite` path of each format. `int8_report`: the int8 conversion's report (None without
     int8). `all_int8`: the all-int8 model's content where the selection kept something float, else None.
     `depth_scales`: the depth scale correction of each integer file that had one (`depth_scale`)."""
 
     files: dict[str, str]
-    int8_report: dict
+    int8_report: Int8Report | None
     all_int8: bytes | None
     depth_scales: dict
 
@@ -108,9 +108,9 @@ def training_description(data, train_split: str, model_path: str) -> dict:
     return {"dataset": data.dataset, "split": train_split, **camera}
 
 
-def print_selection(report: dict, fmt: str = "int8") -> None:
+def print_selection(report: Int8Report, fmt: str = "int8") -> None:
     """One line per step of an integer format's float-layer selection."""
-    for step in report["selection"]:
+    for step in report.selection:
         tried = "all int8 but the float tail" if step["tried"] is None else \
             f"{step['tried']} float{'' if step['kept'] else ' (not kept: it does not help)'}"
         print(f"  {fmt}, {tried}: median |int8 - float32| / float32 "
@@ -182,7 +182,7 @@ class _Export:
             if {*INTEGER, "integer"} & set(formats) else None
         self.report = {"model": os.path.abspath(self.model_path), "input_size": list(input_size_of(self.model)),
                        "output_batchnorms": folded, "forms": self.forms, "files": {}}
-        self.integer_reports: dict = {fmt: {} for fmt in INTEGER if fmt in formats}  # convert's report of each
+        self.integer_reports: dict[str, Int8Report] = {}  # the conversion's report of each integer format
         for fmt in (fmt for fmt in formats if fmt != "integer"):
             self._convert(fmt)
         if "integer" in formats:
@@ -220,19 +220,19 @@ class _Export:
         self.report["files"][fmt] = file_info(content)
 
     def _convert(self, fmt: str) -> None:
-        integer = self.integer_reports.get(fmt)
         float_reference = int8_float_reference(self.saved_models, self.float_content, fmt) \
-            if integer is not None else None
-        content = convert(self.saved_models[fmt], fmt, self.calibration, float_content=float_reference,
-                          select=not self.options.all_int8, report=integer, target=self.options.int8_target)
+            if fmt in INTEGER else None
+        content, integer = convert_with_report(self.saved_models[fmt], fmt, self.calibration, float_reference,
+                                               not self.options.all_int8, self.options.int8_target)
         if fmt == "float32":
             self.float_content = content
         if integer is not None:
+            self.integer_reports[fmt] = integer
             print_selection(integer, fmt)
-            print(f"  {fmt}: {input_grid.describe(integer['input_grid'])}", flush=True)
-            print(f"  {fmt}: {output_ranges.describe(integer['own_ranges'])}", flush=True)
+            print(f"  {fmt}: {input_grid.describe(integer.input_grid)}", flush=True)
+            print(f"  {fmt}: {output_ranges.describe(integer.own_ranges)}", flush=True)
             content = self._corrected(fmt, content)
-        self._write(fmt, content, selected(integer["selection"])["float_groups"] if integer is not None else ())
+        self._write(fmt, content, integer.float_groups if integer is not None else ())
         info = self.report["files"][fmt]
         analyzer = "no GPU-delegate warning" if info["gpu_delegate"]["compatible"] else \
             f"{len(info['gpu_delegate']['warnings'])} GPU-delegate warning(s)"
@@ -250,8 +250,8 @@ class _Export:
     def _write_qat(self) -> None:
         """`banet_qat_int8.tflite`: QAT in its own process, then the same depth scale correction as int8's."""
         path = os.path.join(self.out, "banet_qat_int8.tflite")
-        int8_report = self.integer_reports.get("int8", {})
-        kept = selected(int8_report["selection"])["float_groups"] if int8_report else ()
+        int8_report = self.integer_reports.get("int8")
+        kept = int8_report.float_groups if int8_report is not None else ()
         code = run_qat(self.options, self.model_path, self.data, self.train_split, self.loss, path,
                        os.path.join(self.out, "qat.json"), kept, qat_forms(self.forms["int8"]["chosen"]))
         if code:
@@ -263,16 +263,13 @@ class _Export:
     def _finish(self) -> ExportResult:
         all_int8 = None
         for fmt, integer in self.integer_reports.items():
-            # int8's all-int8 model, timed beside the result when the selection kept something float.
-            first = integer["selection"][0].pop("content")
-            if fmt == "int8":
-                all_int8 = None if selected(integer["selection"]) is integer["selection"][0] else first
-            entry = self.report["files"][fmt]
-            entry.update(float_selection=integer["selection"], input_grid=integer["input_grid"],
-                         own_ranges=integer["own_ranges"])
+            first = integer.take_all_int8()  # int8's, timed beside the result when something stayed float
+            all_int8 = first if fmt == "int8" else all_int8
+            self.report["files"][fmt].update(float_selection=integer.selection, input_grid=integer.input_grid,
+                                             own_ranges=integer.own_ranges)
         for fmt, scale in self.depth_scales.items():
             self.report["files"][fmt]["depth_scale"] = scale
         self.report["webgpu"] = gpu_placement(self.options.gpu_placement, self.out, self.files,
                                               self.report["files"])
         fileio.write_json(os.path.join(self.out, "export.json"), self.report)
-        return ExportResult(self.files, self.integer_reports.get("int8", {}), all_int8, self.depth_scales)
+        return ExportResult(self.files, self.integer_reports.get("int8"), all_int8, self.depth_scales)

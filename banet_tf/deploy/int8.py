@@ -16,6 +16,7 @@ QuantizationDebugger's per-layer error of the result, for the parity report.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import itertools
 import re
@@ -77,7 +78,30 @@ def _float_tail(op_outputs: list[str]) -> list[str]:
     return tail + op_outputs[-1:]
 
 
-def convert_int8(converter, representative_images, float_content, select, report, target) -> bytes:
+@dataclasses.dataclass
+class Int8Report:
+    """What `convert_int8` did: `selection`, each step of `select_float` (the first, everything int8 but the
+    float tail, keeps its `"content"` for a side-by-side latency); `own_ranges`, the outputs put on their own
+    range (`output_ranges`); `input_grid`, `align_input_grid`'s report; `layer_errors`, `layer_errors`'s."""
+
+    selection: list[dict]
+    own_ranges: list[dict]
+    input_grid: dict | None
+    layer_errors: list[dict]
+
+    @property
+    def float_groups(self) -> list[str]:
+        """The candidate groups the result keeps float."""
+        return selected(self.selection)["float_groups"]
+
+    def take_all_int8(self) -> bytes | None:
+        """The all-int8 model's content, where the selection kept something float (else None); the report
+        keeps it no longer (it is not written to `export.json`)."""
+        first = self.selection[0].pop("content", None)
+        return None if selected(self.selection) is self.selection[0] else first
+
+
+def convert_int8(converter, representative_images, float_content, select, target) -> tuple[bytes, Int8Report]:
     """The int8 file of a calibrating converter (`conversion.make_converter(..., "int8", ...)`): the float-layer
     selection (`select_float`), the input's full range and grid, the own output ranges (see the module)."""
     images = [np.asarray(image, np.float32) for image in itertools.islice(representative_images(), SELECTION_IMAGES)]
@@ -98,15 +122,9 @@ def convert_int8(converter, representative_images, float_content, select, report
     own = selected(steps)["own_ranges"]
     for step in steps:
         step.pop("own_ranges")
-    if report is not None:
-        # The all-int8 model (the first step) stays, for a side-by-side latency; the others go.
-        for step in steps[1:]:
-            step.pop("content")
-        report["selection"] = steps
-        report["own_ranges"] = own
-        report["input_grid"] = grid
-        report["layer_errors"] = layer_errors(debugger, ranges)
-    return content
+    for step in steps[1:]:  # the all-int8 model (the first step) stays, for a side-by-side latency
+        step.pop("content")
+    return content, Int8Report(steps, own, grid, layer_errors(debugger, ranges))
 
 
 def preprocessing_maps(float_content: bytes) -> dict[str, np.ndarray]:

@@ -229,8 +229,8 @@ def write_parity(options: ParityOptions, model, model_path, data, index, export,
     failed = breaches({k: r for k, r in rows.items() if r.get("kernels") != "builtin"}, limits, gated)
     builtin_failed = breaches({k: r for k, r in rows.items() if r.get("kernels") == "builtin"}, limits, gated)
     int8_float = None
-    if int8_report:
-        int8_float = {"selection": int8_report["selection"], "layer_errors": int8_report["layer_errors"],
+    if int8_report is not None:
+        int8_float = {"selection": int8_report.selection, "layer_errors": int8_report.layer_errors,
                       **float_cost(files["int8"], export.all_int8, options.threads, options.latency_runs)}
     fileio.write_json(os.path.join(out, "parity.json"), {"rows": rows, "limits": limits, "gated": gated,
                                                           "breaches": failed, "builtin_breaches": builtin_failed,
