@@ -809,11 +809,11 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     target = 0.005
     content, on = convert_with_report(saved, "int8", images, float_content=float_content, target=target)
     on = {"selection": on.selection}
-    # The selection's first step is the model without it: everything int8 but the float tail. With the
-    # selection, the outlier's own convolution stays float, and that step alone brings the int8 depth
-    # closer to float32 by more than the selection's minimum gain. How much closer the whole selection
-    # comes depends on the briefly trained model (0.75 to 0.6 of the all-int8 difference was seen), so
-    # the test holds it to what every kept group guarantees: MIN_GAIN each.
+    # The selection's first step is the model without it: everything int8 but the float tail. The selection
+    # then keeps float what carries the outlier: the map stacks it shares one int8 scale with, and its own
+    # convolution where that still gains MIN_GAIN once the stacks are float. Which of the two does most
+    # depends on the briefly trained model: the whole selection came to 0.6-0.77 of the all-int8 difference,
+    # and on one model the stage-5 convolution gained nothing after the stacks (2.8043 % to 2.8042 %).
     from banet_tf.deploy.int8 import MIN_GAIN, selected
 
     alone = on["selection"][0]
@@ -821,14 +821,17 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     assert alone["median_relative_difference"] > target, (alone["median_relative_difference"], factor, shares)
     final = selected(on["selection"])
     steps = [(step["tried"], step["kept"], step["median_relative_difference"]) for step in on["selection"]]
-    assert "feature 1x1 conv, stage 5" in final["float_groups"], steps
+    assert {"D2S map stacks", "feature 1x1 conv, stage 5"} & set(final["float_groups"]), steps
+    assert final["median_relative_difference"] <= 0.85 * alone["median_relative_difference"], steps
     kept = [step for step in on["selection"] if step["kept"]]
-    outlier = [i for i, step in enumerate(kept) if "feature 1x1 conv, stage 5" in step["groups"]][0]
-    assert kept[outlier]["median_relative_difference"] < (
-        (1 - MIN_GAIN) * kept[outlier - 1]["median_relative_difference"]), steps
-    assert final["median_relative_difference"] <= (
-        (1 - MIN_GAIN) ** (len(kept) - 1) * alone["median_relative_difference"]), steps
-    # The convolution kept float computes in float from an int8 kernel (dynamic range): a quarter of the size.
+    for before, step in zip(kept, kept[1:], strict=False):  # every group kept gained MIN_GAIN at least
+        assert step["median_relative_difference"] < (1 - MIN_GAIN) * before["median_relative_difference"], steps
+    for step in on["selection"][1:]:  # and every group not kept did not
+        if not step["kept"]:
+            best = max((k for k in kept if on["selection"].index(k) < on["selection"].index(step)),
+                       key=lambda k: on["selection"].index(k))
+            assert step["median_relative_difference"] >= (1 - MIN_GAIN) * best["median_relative_difference"], steps
+    # A convolution kept float computes in float from an int8 kernel (dynamic range): a quarter of the size.
     from ai_edge_litert.interpreter import Interpreter
 
     from banet_tf.runtime.litert import op_details
@@ -837,7 +840,11 @@ def test_the_float_layer_selection_rescues_a_model_with_one_outlier_layer(traine
     tensors = {t["index"]: t for t in interpreter.get_tensor_details()}
     (conv_op,) = [op for op in op_details(interpreter) if op["op_name"] == "CONV_2D"
                   and "/d2s_feature_5_conv" in tensors[op["outputs"][0]]["name"]]
-    assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32 and tensors[conv_op["inputs"][1]]["dtype"] == np.int8
+    if "feature 1x1 conv, stage 5" in final["float_groups"]:
+        assert tensors[conv_op["outputs"][0]]["dtype"] == np.float32, steps
+    else:
+        assert tensors[conv_op["outputs"][0]]["dtype"] == np.int8, steps
+    assert tensors[conv_op["inputs"][1]]["dtype"] == np.int8
 
 
 def test_a_group_that_helps_too_little_alone_is_tried_again_with_the_next(monkeypatch):
