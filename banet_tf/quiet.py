@@ -154,4 +154,7 @@ def install() -> None:
     """Quiets TensorFlow's first import, unless it already happened or `BANET_VERBOSE` is set."""
     if verbose() or "tensorflow" in sys.modules or any(isinstance(f, _QuietTensorFlow) for f in sys.meta_path):
         return
+    # TensorFlow's C++ warnings (the converter's "Ignored output_format", ...) too, as `./dev` does: the
+    # installed commands run without it.
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
     sys.meta_path.insert(0, _QuietTensorFlow())

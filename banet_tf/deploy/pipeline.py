@@ -27,6 +27,10 @@ from banet_tf.data.middlebury import load_motorcycle
 from banet_tf.errors import run
 from banet_tf.runtime.imaging import write_image
 
+# The flags passed on to training/fit.py and to deploy/export_tflite.py, as they are spelt there.
+TRAINING_FLAGS = ("seed", "epochs", "steps_per_epoch", "max_val_samples")
+EXPORT_FLAGS = ("formats", "parity_samples", "gpu_placement")
+
 
 def _stage(title: str, command: str, args: list[str]) -> int:
     """Runs the installed command's module in its own process, in this folder, and returns its exit status."""
@@ -44,7 +48,7 @@ def _flags(args, *names: str) -> list[str]:
     return flags
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None):
     parser = argparse.ArgumentParser(prog=prog("python deploy/pipeline.py"), description=__doc__.split("\n\n")[0])
     parser.add_argument("--run", help="export and run this finished run folder instead of training a new one")
     parser.add_argument("--runs", default="runs", help="folder of run folders (default runs)")
@@ -52,6 +56,14 @@ def main(argv=None) -> int:
     parser.add_argument("--epochs", type=int, help="training epochs, passed to training/fit.py (default: its own)")
     parser.add_argument("--steps-per-epoch", type=int,
                         help="training steps per epoch, passed to training/fit.py (default: the whole split)")
+    parser.add_argument("--max-val-samples", type=int,
+                        help="validate each epoch on the first N samples only, passed to training/fit.py")
+    parser.add_argument("--parity-samples", type=int,
+                        help="score the first N validation samples only in the parity report, passed to "
+                             "deploy/export_tflite.py (default: all)")
+    parser.add_argument("--gpu-placement", choices=("auto", "off"),
+                        help="passed to deploy/export_tflite.py: off skips measuring where WebGPU runs each "
+                             "file's ops (default auto)")
     parser.add_argument("--formats", nargs="+", metavar="FORMAT",
                         help="the .tflite formats to export, passed to deploy/export_tflite.py (default: all); "
                              "inference runs int8 where it is among them, else float32")
@@ -59,20 +71,24 @@ def main(argv=None) -> int:
                         help="also quantization-aware fine-tuning and its int8 model in the export (about 5 more "
                              "minutes on 2 cores)")
     args = parser.parse_args(argv)
+    if args.run is not None:
+        for name in TRAINING_FLAGS:
+            if getattr(args, name) is not None:
+                parser.error(f"--{name.replace('_', '-')} trains a new run; it does not apply to --run")
+    return args
 
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     if args.run is None:
-        training = _flags(args, "seed", "epochs", "steps_per_epoch")
-        code = _stage("1/3 train", "banet-fit", ["--out", args.runs, *training])
+        code = _stage("1/3 train", "banet-fit", ["--out", args.runs, *_flags(args, *TRAINING_FLAGS)])
         if code:
             return code
         run = fileio.latest_run(args.runs)
     else:
-        for name in ("seed", "epochs", "steps_per_epoch"):
-            if getattr(args, name) is not None:
-                parser.error(f"--{name.replace('_', '-')} trains a new run; it does not apply to --run")
         run = args.run
-    export_code = _stage("2/3 export and parity", "banet-export", ["--run", run, *_flags(args, "formats"),
-                                                                    *(["--qat"] if args.qat else [])])
+    exporting = ["--run", run, *_flags(args, *EXPORT_FLAGS), *(["--qat"] if args.qat else [])]
+    export_code = _stage("2/3 export and parity", "banet-export", exporting)
     if export_code not in (0, 1):
         return export_code
 
