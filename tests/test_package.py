@@ -74,16 +74,23 @@ def test_the_installed_page_server_names_what_to_install_in_the_package(installe
 
 @pytest.mark.slow
 def test_the_installed_pipeline_trains_exports_and_infers_from_another_folder(installed):
+    # The embedded sample where the pipeline looks for it (data/sample_kitti under the current folder), written
+    # small beforehand as `training/fit.py` writes it (its marker last): the 200-sample one takes a minute.
+    from banet_tf import fileio
+    from banet_tf.data.sample import write_kitti_sample
+
+    sample = installed[2] / "data" / "sample_kitti"
+    fileio.write_json(str(sample / ".complete"), write_kitti_sample(str(sample), count=24, seed=5))
     result = _run(installed, "banet-pipeline", "--epochs", "1", "--steps-per-epoch", "2", "--max-val-samples", "4",
                   "--formats", "float32", "--parity-samples", "4", "--gpu-placement", "off", timeout=900)
     assert result.returncode == 0, (result.stdout[-3000:], result.stderr[-3000:])
     cwd = installed[2]
     run = cwd / "runs" / "kitti_full_mobilenet_v2"
-    assert (cwd / "data" / "sample_kitti").is_dir()
     assert json.loads((run / "export" / "parity.json").read_text())["rows"].keys() >= {"keras", "float32"}
     assert (run / "depth" / "middlebury_motorcycle_depth.npy").is_file()
     assert "$ banet-fit --out runs --epochs 1 --steps-per-epoch 2 --max-val-samples 4" in result.stdout
     assert "--parity-samples 4 --gpu-placement off" in result.stdout
+    assert "writing the KITTI-layout sample" not in result.stdout  # the one written above was taken
     # As quiet as under ./dev: TensorFlow's and LiteRT's native notices are kept back.
     assert not [line for line in (result.stdout + result.stderr).splitlines()
                 if quiet.NOTICES.search(line) or "tf_tfl_flatbuffer_helpers" in line], result.stderr[-2000:]
