@@ -60,7 +60,7 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
     import keras
     import tensorflow as tf
 
-    from banet_tf.deploy import int8
+    from banet_tf.deploy import input_grid, int8
     from banet_tf.layers import ImagePreprocessing
 
     images = keras.Input((16, 24, 3))
@@ -75,7 +75,7 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
     debugger = tf.lite.experimental.QuantizationDebugger(converter=converter,
                                                          debug_dataset=lambda: ([x] for x in samples[:1]))
     maps = int8.preprocessing_maps(float_content)
-    ranged = int8.full_input_range(debugger.calibrated_model, maps)
+    ranged = input_grid.full_input_range(debugger.calibrated_model, maps)
     # Each map of the normalisation gets its own exact range over [0, 255]: x / 127.5 on [0, 2] (one gray
     # level a step), x / 127.5 - 1 on [-1, 1]; the input [0, 255].
     from tensorflow.lite.tools import flatbuffer_utils
@@ -84,7 +84,7 @@ def test_the_post_training_shift_leaves_the_calibrated_models_function_alone():
     recorded = sorted((round(t.quantization.min[0], 5), round(t.quantization.max[0], 5)) for t in tensors
                       if (t.name.decode() in maps) and t.quantization is not None and t.quantization.min is not None)
     assert recorded == [(-1.0, 1.0), (0.0, 2.0), (0.0, 255.0)], recorded
-    aligned, grid = int8.align_input_grid(ranged, maps)
+    aligned, grid = input_grid.align_input_grid(ranged, maps)
     assert grid is not None and grid["compensated_in"] == "conv", grid
     assert grid["range"] == pytest.approx([-256 / 255, 254 / 255], abs=1e-6)
 

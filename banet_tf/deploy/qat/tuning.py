@@ -62,7 +62,7 @@ def initialise_ranges(tk_model, qat_model, images) -> int:
     head's maps span other scales). Starting from the calibrated float ranges,
     as post-training quantization does, fine-tuning only refines them. The
     input and its normalisation get the range of all of [0, 255], as in the
-    post-training int8 model (`int8.full_input_range`).
+    post-training int8 model (`input_grid.full_input_range`).
 
     Returns:
         How many ranges were set.
