@@ -45,7 +45,10 @@ def test_metadata_round_trip_keeps_the_graph(tiny_tflite):
     description = {"variant": "full", "backbone": "mobilenet_v2", "input": {"size": [8, 8]},
                    "training": {"focal_px": 360.77}}
     content = metadata.embed(tiny_tflite, description)
-    assert metadata.read(content) == description
+    read = metadata.read(content)
+    assert {k: v for k, v in read.items() if k != metadata.DIGEST_KEY} == description
+    assert metadata.verified(content) == (read, True)
+    assert metadata.verified(tiny_tflite) == (None, False)
     x = np.random.default_rng(1).uniform(0, 1, (1, 8, 8, 3)).astype("float32")
     np.testing.assert_array_equal(_outputs(content, x), _outputs(tiny_tflite, x))
     # The converter's own metadata (min_runtime_version) is kept; a second embed replaces ours.
@@ -56,8 +59,57 @@ def test_metadata_round_trip_keeps_the_graph(tiny_tflite):
         return sorted(model.Metadata(i).Name().decode() for i in range(model.MetadataLength()))
 
     again = metadata.embed(content, {"variant": "vanilla"})
-    assert metadata.read(again) == {"variant": "vanilla"}
+    assert metadata.verified(again)[0]["variant"] == "vanilla" and again.count(b"content_sha256") == 1
     assert names(again) == sorted({*names(tiny_tflite), metadata.METADATA_NAME})
+
+
+def test_every_changed_byte_of_an_exported_model_is_refused_by_its_digest(tiny_tflite):
+    """Each byte of a described model, flipped in turn: the digest check refuses every one, before any parsing."""
+    from banet_tf.errors import ModelFileError
+    from banet_tf.runtime import metadata
+
+    content = metadata.embed(tiny_tflite, {"variant": "full", "format": "float32"})
+    assert metadata.verified(content, "m.tflite")[1]
+    refused = 0
+    for i in range(len(content)):
+        for flip in (0x01, 0x80):
+            changed = bytearray(content)
+            changed[i] ^= flip
+            with pytest.raises(ModelFileError, match=r"^m.tflite:? ") as error:
+                metadata.verified(bytes(changed), "m.tflite")
+            refused += "does not match the digest its export recorded" in str(error.value)
+    # Every flip is refused. All say so as a digest mismatch but those that break the file identifier (4 bytes)
+    # or the digest's own key (19): the key cannot be found, and the entry's JSON then no longer parses.
+    assert refused >= 2 * (len(content) - 4 - len('"content_sha256": "'))
+    # A digest removed from the description, with the file made to agree, is refused too, not taken as none.
+    stripped = content.replace(b'"content_sha256": "', b'"content_sha25X": "')
+    with pytest.raises(ModelFileError, match="records no content_sha256"):
+        metadata.verified(stripped, "m.tflite")
+    with pytest.raises(ModelFileError, match="does not match the digest"):
+        metadata.verified(content[:-1], "m.tflite")
+
+
+def test_the_runtime_and_describe_refuse_a_changed_model_with_one_line(tiny_tflite, tmp_path):
+    import cv2
+
+    from banet_tf.runtime import metadata
+
+    content = bytearray(metadata.embed(tiny_tflite, {"format": "float32", "variant": "full"}))
+    weights = bytes(content).find(np.random.default_rng(0).normal(size=(3, 3, 3, 1)).astype("float32")
+                                  .transpose(3, 0, 1, 2).tobytes()[:8])
+    assert weights > 0
+    content[weights + 2] ^= 0x10  # one weight's low mantissa bits: a model that still loads, with another depth
+    model = tmp_path / "changed.tflite"
+    model.write_bytes(bytes(content))
+    image = tmp_path / "frame.png"
+    cv2.imwrite(str(image), np.full((16, 16, 3), 100, np.uint8))
+    expected = (f"error: {model}: its content does not match the digest its export recorded "
+                "(the file is damaged or was changed)\n")
+    for command in ([sys.executable, "deploy/infer_tflite.py", str(model), str(image), "--out", str(tmp_path / "o")],
+                    [sys.executable, "-m", "banet_tf.runtime.describe", str(model)]):
+        result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+        assert (result.returncode, result.stderr, result.stdout) == (2, expected, "")
+    assert not (tmp_path / "o").exists()
 
 
 def test_metadata_refuses_what_is_not_a_model_or_not_its_json(tiny_tflite, tmp_path):
@@ -67,11 +119,13 @@ def test_metadata_refuses_what_is_not_a_model_or_not_its_json(tiny_tflite, tmp_p
     with pytest.raises(ModelFileError, match="notes.txt is not a .tflite"):
         metadata.read(b"not a flatbuffer at all", "notes.txt")
     content = metadata.embed(tiny_tflite, {"variant": "full"})
-    spoiled = content.replace(b'{"variant": "full"}', b'{"variant": "full"!')  # the same length: offsets hold
+    spoiled = content.replace(b'"variant": "full"}', b'"variant": "full"!')  # the same length: offsets hold
     assert spoiled != content
     with pytest.raises(ModelFileError, match="m.tflite: its banet_tf metadata is not JSON"):
         metadata.read(spoiled, "m.tflite")
-    listed = content.replace(b'{"variant": "full"}', b'["variant", "full"]')
+    start = content.index(b'{"content_sha256"')
+    end = content.index(b"}", start) + 1
+    listed = content[:start] + b'["variant"' + b" " * (end - start - 11) + b"]" + content[end:]
     with pytest.raises(ModelFileError, match="not a JSON object"):
         metadata.read(listed, "m.tflite")
     with pytest.raises(ModelFileError, match="cut.tflite: not a readable .tflite flatbuffer"):
@@ -98,10 +152,11 @@ def test_describe_prints_metadata_tensors_and_ops(tiny_tflite, tmp_path):
     assert "BANet-forward (mobilenet_v2), float32, 8x8 input, depth in m up to 80.0" in text.stdout
     assert "input serving_default_x:0: 1x8x8x3 float32" in text.stdout or "1x8x8x3 float32" in text.stdout
     assert "CONV_2D 1" in text.stdout
+    assert "content digest: holds (SHA-256, as its export recorded it)" in text.stdout
     assert "warning" not in text.stderr
     as_json = subprocess.run([*command, "--json", str(bare)], capture_output=True, text=True, check=True)
     info = json.loads(as_json.stdout)
-    assert info["metadata"] is None and info["ops"] == {"CONV_2D": 1}
+    assert info["metadata"] is None and info["ops"] == {"CONV_2D": 1} and info["digest"] == "none recorded"
     assert info["input"][0]["shape"] == [1, 8, 8, 3] and info["output"][0]["shape"] == [1, 8, 8, 1]
     assert "bare.tflite has no banet_tf metadata" in as_json.stderr
     missing = subprocess.run([*command, str(tmp_path / "none.tflite")], capture_output=True, text=True)

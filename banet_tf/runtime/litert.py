@@ -164,31 +164,32 @@ class CompiledRunner:
             the accelerator, or the CPU and why.
     """
 
-    def __init__(self, path: str, accelerator: str, threads: int):
+    def __init__(self, content: bytes, accelerator: str, threads: int):
         if accelerator not in ACCELERATORS:
             raise ValueError(f"Unknown accelerator {accelerator!r}. Valid accelerators: {', '.join(ACCELERATORS)}.")
         global _started
         self._model, self._log = None, []
+        self._content = content  # the model's bytes, which LiteRT reads from, live as long as it does
         # LiteRT logs the set-up of the environments it makes: for the compile, the buffers, and the first run.
         with captured_native_output():
-            self._start(path, accelerator, threads)
+            self._start(accelerator, threads)
             self.run(np.zeros(self._input_shape, self._input_dtype))  # a warm-up run, out of sight
             gc.collect()  # a failed attempt's environment, held by its traceback, is let go (and logs it) here
         _OPEN.add(self)
         _started = True
 
-    def _start(self, path: str, accelerator: str, threads: int) -> None:
+    def _start(self, accelerator: str, threads: int) -> None:
         if accelerator == "cpu":
-            self._compile(path, "cpu", threads)
+            self._compile("cpu", threads)
             self.engine = "LiteRT's CompiledModel on the CPU (XNNPACK)"
         else:
             name = accelerator.upper()
             try:
-                self._compile(path, accelerator, threads)
+                self._compile(accelerator, threads)
                 reason = _absence(self._log, accelerator)
             except RuntimeError as error:
                 reason = _absence(self._log, accelerator) or " ".join(str(error).split())
-                self._compile(path, "cpu", threads)
+                self._compile("cpu", threads)
                 self.engine = f"the CPU: no usable {name} here ({reason})"
             else:
                 if reason is not None:
@@ -206,15 +207,15 @@ class CompiledRunner:
         self._output_size = int(np.prod(output["shape"]))
         self._output_dtype = np.dtype(output["dtype"])
 
-    def _compile(self, path: str, accelerator: str, threads: int) -> None:
+    def _compile(self, accelerator: str, threads: int) -> None:
         """Compiles for `accelerator` (with the CPU beside it); LiteRT's log goes to `_log`, not the screen."""
         with captured_native_output() as log:
             try:
                 flags = HardwareAccelerator.CPU
                 if accelerator != "cpu":
                     flags |= getattr(HardwareAccelerator, accelerator.upper())
-                self._model = CompiledModel.from_file(
-                    path, options=Options(hardware_accelerators=flags, cpu_options=CpuOptions(num_threads=threads)))
+                self._model = CompiledModel.from_buffer(
+                    self._content, options=Options(hardware_accelerators=flags, cpu_options=CpuOptions(num_threads=threads)))
             finally:
                 self._log = log
 
@@ -267,12 +268,15 @@ class DepthModel:
     Attributes:
         description: The model's `banet_tf` metadata (`banet_tf.runtime.metadata`),
             or None for a model converted elsewhere.
+        digest_holds: True when the file matches the digest its export
+            recorded; False for a model converted elsewhere, which has none.
         engine: What runs the model, in words (the interpreter, or
             `CompiledRunner.engine`).
 
     Raises:
-        ModelFileError: naming the file, when it is missing, corrupt, or its
-            input is not one RGB image tensor of static size.
+        ModelFileError: naming the file, when it is missing, corrupt, does not
+            match the digest its export recorded, or its input is not one RGB
+            image tensor of static size.
     """
 
     def __init__(self, path: str, threads: int = 2, accelerator: str | None = None, kernels: str = "xnnpack"):
@@ -283,15 +287,17 @@ class DepthModel:
         if kernels != "xnnpack" and accelerator is not None:
             raise ValueError(f"kernels={kernels!r} is for the interpreter; a CompiledModel ({accelerator}) picks "
                              "its own")
+        with open(path, "rb") as f:
+            content = f.read()
+        # The digest is checked before LiteRT sees the bytes, and LiteRT is given these bytes, not the path.
+        self.description, self.digest_holds = metadata.verified(content, path)
         try:
-            self.interpreter = interpreter_of(threads, kernels, model_path=path)
+            self.interpreter = interpreter_of(threads, kernels, model_content=content)
             with native_output():
                 self.interpreter.allocate_tensors()
         except (ValueError, RuntimeError) as error:
             raise ModelFileError(f"{path} is not a loadable .tflite model: {error}") from error
         self.path, self.threads = path, threads
-        with open(path, "rb") as f:
-            self.description = metadata.read(f.read(), path)
         inputs, outputs = self.interpreter.get_input_details(), self.interpreter.get_output_details()
         if len(inputs) != 1 or len(outputs) != 1:
             raise ModelFileError(
@@ -316,7 +322,7 @@ class DepthModel:
             ("XNNPACK" if kernels == "xnnpack" else "LiteRT's builtin kernels, without XNNPACK") + ")"
         if accelerator is not None:
             try:
-                self._compiled = CompiledRunner(path, accelerator, threads)
+                self._compiled = CompiledRunner(content, accelerator, threads)
             except RuntimeError as error:
                 raise ModelFileError(f"{path}: LiteRT's CompiledModel cannot run it: "
                                      f"{' '.join(str(error).split())}") from error

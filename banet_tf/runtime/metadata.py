@@ -8,10 +8,19 @@ the output (units, max depth), the training data and the effective focal
 length its images had, and which layers stay float. A device reads it with
 `ai_edge_litert`'s own schema module and `flatbuffers`, both of which the
 LiteRT wheel brings.
+
+The entry also records `content_sha256`, the SHA-256 of the whole file
+with the digest's own 64 hex digits read as zeros: adding it changes
+nothing else, and any other byte that changes (a weight, a scale, the
+graph, the description) no longer matches. `verified` checks it before a
+runtime hands the bytes to LiteRT, which loads any flatbuffer that parses.
+The check needs no parsing: the digest is found by its key, so a damaged
+flatbuffer is refused for its content before anything reads its tables.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import struct
 
@@ -24,6 +33,14 @@ from banet_tf.errors import ModelFileError
 METADATA_NAME = "banet_tf"
 # The flatbuffer file identifier of a LiteRT model.
 _IDENTIFIER = b"TFL3"
+DIGEST_KEY = "content_sha256"
+# How the digest appears in the entry's JSON (json.dumps's default separators), and what it is hashed as.
+_DIGEST_PREFIX = f'"{DIGEST_KEY}": "'.encode()
+_DIGEST_LENGTH = 64
+_PLACEHOLDER = b"0" * _DIGEST_LENGTH
+_HEX = frozenset(b"0123456789abcdef")
+_MAX_METADATA = 64  # a converter writes one or two entries; more is a damaged count
+DIGEST_MISMATCH = "its content does not match the digest its export recorded (the file is damaged or was changed)"
 
 
 def _schema():
@@ -46,18 +63,77 @@ def embed(content: bytes, description: dict, source: str = "the model") -> bytes
     schema = _schema()
     _model(content, source)
     model = schema.ModelT.InitFromPackedBuf(bytearray(content), 0)
+    description = {**description, DIGEST_KEY: _PLACEHOLDER.decode()}
     payload = json.dumps(description, sort_keys=True).encode()
-    kept = [m for m in (model.metadata or []) if _name(m.name) != METADATA_NAME]
-    buffer = schema.BufferT()
-    buffer.data = np.frombuffer(payload, np.uint8)
-    model.buffers = [*(model.buffers or []), buffer]
-    entry = schema.MetadataT()
-    entry.name = METADATA_NAME
-    entry.buffer = len(model.buffers) - 1
-    model.metadata = [*kept, entry]
+    data = np.frombuffer(payload, np.uint8)
+    earlier = next((m for m in (model.metadata or []) if _name(m.name) == METADATA_NAME), None)
+    if earlier is not None:  # its buffer takes the new description, so that no old digest stays behind
+        model.buffers[earlier.buffer].data = data
+    else:
+        buffer = schema.BufferT()
+        buffer.data = data
+        model.buffers = [*(model.buffers or []), buffer]
+        entry = schema.MetadataT()
+        entry.name = METADATA_NAME
+        entry.buffer = len(model.buffers) - 1
+        model.metadata = [*(model.metadata or []), entry]
     builder = flatbuffers.Builder(len(content) + len(payload) + 1024)
     builder.Finish(model.Pack(builder), file_identifier=_IDENTIFIER)
-    return bytes(builder.Output())
+    sealed = bytearray(builder.Output())
+    start = _digest_span(sealed, source)
+    if start is None:
+        raise ModelFileError(f"{source}: its {METADATA_NAME} metadata lost its {DIGEST_KEY} on the way in")
+    sealed[start:start + _DIGEST_LENGTH] = _sha256(sealed, start).encode()
+    return bytes(sealed)
+
+
+def _sha256(content, start: int) -> str:
+    """The SHA-256 of `content` with its digest's 64 digits, at `start`, read as zeros; nothing is copied."""
+    view = memoryview(content)
+    digest = hashlib.sha256(view[:start])
+    digest.update(_PLACEHOLDER)
+    digest.update(view[start + _DIGEST_LENGTH:])
+    return digest.hexdigest()
+
+
+def _digest_span(content, source: str) -> int | None:
+    """Where the recorded digest's 64 digits start in `content`, or None when no digest is recorded.
+
+    Raises:
+        ModelFileError: naming `source`, when it records more than one digest.
+    """
+    found = content.find(_DIGEST_PREFIX)
+    if found < 0:
+        return None
+    if content.find(_DIGEST_PREFIX, found + 1) >= 0:
+        raise ModelFileError(f"{source}: it records more than one {DIGEST_KEY}; {DIGEST_MISMATCH}")
+    return found + len(_DIGEST_PREFIX)
+
+
+def verified(content: bytes, source: str = "the model") -> tuple[dict | None, bool]:
+    """`(description, digest_holds)` of a `.tflite`'s content, its recorded digest checked first.
+
+    `digest_holds` is True when the content matches the digest its export
+    recorded, and False for a model with no `banet_tf` entry at all
+    (converted elsewhere), which has nothing to check.
+
+    Raises:
+        ModelFileError: naming `source`, with `DIGEST_MISMATCH`, when the
+            content does not match its digest, or when it has a `banet_tf`
+            entry without one (so its digest was damaged or removed); or
+            as `read` does.
+    """
+    start = _digest_span(content, source)
+    if start is not None:
+        recorded = content[start:start + _DIGEST_LENGTH]
+        if len(recorded) < _DIGEST_LENGTH or not _HEX.issuperset(recorded) or \
+                _sha256(content, start).encode() != recorded:
+            raise ModelFileError(f"{source}: {DIGEST_MISMATCH}")
+    description = read(content, source)
+    if start is None and description is not None:
+        raise ModelFileError(f"{source}: its {METADATA_NAME} metadata records no {DIGEST_KEY}, so {DIGEST_MISMATCH}; "
+                             "a file exported before banet-tf recorded digests must be exported again")
+    return description, start is not None
 
 
 def _name(name) -> str:
@@ -71,10 +147,12 @@ def read(content: bytes, source: str = "the model") -> dict | None:
         ModelFileError: naming `source`, when the content is no `.tflite` or
             its `banet_tf` entry is not the JSON object the export writes.
     """
-    model = _model(content, source)
     try:
+        model = _model(content, source)
         raw = _metadata_bytes(model)
-    except (struct.error, IndexError, ValueError) as error:
+    except ModelFileError:
+        raise
+    except (struct.error, IndexError, ValueError, TypeError, OverflowError) as error:
         raise ModelFileError(f"{source}: not a readable .tflite flatbuffer (cut short or corrupt): {error}") from error
     if raw is not None:
         try:
@@ -89,6 +167,8 @@ def read(content: bytes, source: str = "the model") -> dict | None:
 
 def _metadata_bytes(model) -> bytes | None:
     """The buffer of the model's `banet_tf` metadata entry, or None when it has none."""
+    if model.MetadataLength() > _MAX_METADATA:
+        raise ValueError(f"it claims {model.MetadataLength()} metadata entries")
     for i in range(model.MetadataLength()):
         entry = model.Metadata(i)
         if _name(entry.Name()) != METADATA_NAME:
@@ -101,9 +181,9 @@ def _metadata_bytes(model) -> bytes | None:
 
 
 def read_file(path: str) -> dict | None:
-    """`read` of the file at `path`."""
+    """`read` of the file at `path`, its digest checked (`verified`)."""
     with open(path, "rb") as f:
-        return read(f.read(), path)
+        return verified(f.read(), path)[0]
 
 
 def summary(description: dict | None) -> str:
