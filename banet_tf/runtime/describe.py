@@ -3,8 +3,9 @@
 Prints the model's `banet_tf` metadata (`banet_tf.runtime.metadata`), its
 input and output tensors (shape, dtype, scale and zero point), its
 operators by count, and whether its content matches the digest its export
-recorded (a file that does not is refused, as the runtime refuses it). `--json` prints the same as one JSON object. A model
-without the metadata is described from its graph alone, with a warning.
+recorded (a file that does not is refused, as the runtime refuses it).
+`--json` prints the same as one JSON object. A model without the metadata
+is described from its graph alone, with a warning.
 """
 
 from __future__ import annotations

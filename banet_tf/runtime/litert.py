@@ -214,8 +214,8 @@ class CompiledRunner:
                 flags = HardwareAccelerator.CPU
                 if accelerator != "cpu":
                     flags |= getattr(HardwareAccelerator, accelerator.upper())
-                self._model = CompiledModel.from_buffer(
-                    self._content, options=Options(hardware_accelerators=flags, cpu_options=CpuOptions(num_threads=threads)))
+                options = Options(hardware_accelerators=flags, cpu_options=CpuOptions(num_threads=threads))
+                self._model = CompiledModel.from_buffer(self._content, options=options)
             finally:
                 self._log = log
 
