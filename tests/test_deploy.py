@@ -1046,6 +1046,12 @@ def test_the_browser_gives_the_python_runtimes_depth_on_wasm_and_webgpu(exported
     assert difference.mean() < 1.0 and difference.max() <= 16, (difference.mean(), difference.max())
 
 
+def _flipped(content: bytes, at: int) -> bytes:
+    changed = bytearray(content)
+    changed[at] ^= 0x01
+    return bytes(changed)
+
+
 @pytest.mark.slow
 def test_the_page_reports_bad_input_and_a_missing_gpu_on_the_page(exported, tmp_path):
     from conftest import require_browser
@@ -1063,17 +1069,22 @@ def test_the_page_reports_bad_input_and_a_missing_gpu_on_the_page(exported, tmp_
     files = [("openPhoto", b"not an image at all", "notes.png", "notes.png is not an image this browser can decode"),
              ("openTflite", b"\x00" * 64, "random.tflite", "random.tflite is not a .tflite model"),
              ("openTflite", vector, "vector.tflite", "vector.tflite is not a BANet depth model: its input is 1x10"),
-             ("openTflite", real[: len(real) // 3], "cut.tflite", "cut.tflite: ")]
+             ("openTflite", real[: len(real) // 3], "cut.tflite", "cut.tflite: "),
+             ("openTflite", _flipped(real, len(real) // 2), "changed.tflite",
+              "changed.tflite: its content does not match the digest its export recorded (the file is damaged or "
+              "was changed)")]
     expressions = []
     for function, content, name, _ in files:
         expressions += [_page_call(function, bytes=_encoded(np.frombuffer(content, np.uint8)), name=name),
                         "window.banet.errorText()"]
     with BrowserPage(str(folder)) as page:
-        out = page.evaluate(expressions, query="model=banet_int8.tflite&backend=wasm")
+        out = page.evaluate([*expressions, "window.banet.readModel('banet_int8.tflite')"],
+                            query="model=banet_int8.tflite&backend=wasm")
     assert out["exceptions"] == [], out["exceptions"]
     for i, (_, _, name, message) in enumerate(files):
         answer, shown = out["results"][2 * i: 2 * i + 2]
         assert not answer["ok"] and message in answer["error"] and shown == answer["error"], (name, answer, shown)
+    assert out["results"][-1]["value"]["digest"] == "holds", out["results"][-1]
     # Without WebGPU the page says so, and runs on WASM.
     with BrowserPage(str(folder), webgpu=False) as page:
         out = page.evaluate(["window.banet.webgpuStatus()", "window.banet.errorText()", "window.banet.choice()"],

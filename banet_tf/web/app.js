@@ -94,6 +94,50 @@ function tensorInfo(tensor) {
   };
 }
 
+// The digest its export records (banet_tf.runtime.metadata): SHA-256 of the file, its own 64 digits read as zeros.
+const DIGEST_PREFIX = new TextEncoder().encode('"content_sha256": "');
+const DIGEST_MISMATCH = 'its content does not match the digest its export recorded (the file is damaged or was changed)';
+
+/** Where `pattern` first occurs in `bytes` at or after `from`, or -1. */
+function findBytes(bytes, pattern, from = 0) {
+  for (let at = bytes.indexOf(pattern[0], from); at >= 0; at = bytes.indexOf(pattern[0], at + 1)) {
+    let i = 1;
+    while (i < pattern.length && bytes[at + i] === pattern[i]) i += 1;
+    if (i === pattern.length) return at;
+  }
+  return -1;
+}
+
+function hex(buffer) {
+  return [...new Uint8Array(buffer)].map((b) => b.toString(16).padStart(2, '0')).join('');
+}
+
+/**
+ * `readModel`, the file's recorded digest checked first, as the Python runtime checks it before LiteRT sees the
+ * bytes: `digest` is 'holds', or 'none recorded' for a model converted elsewhere (no banet_tf entry). A file that
+ * does not match, or whose banet_tf entry has lost its digest, is a PageError naming `source`.
+ */
+export async function checkedModel(bytes, source) {
+  const found = findBytes(bytes, DIGEST_PREFIX);
+  if (found >= 0) {
+    if (findBytes(bytes, DIGEST_PREFIX, found + 1) >= 0) {
+      throw new PageError(`${source}: it records more than one content_sha256; ${DIGEST_MISMATCH}`);
+    }
+    const start = found + DIGEST_PREFIX.length;
+    const recorded = new TextDecoder().decode(bytes.subarray(start, start + 64));
+    const zeroed = bytes.slice();
+    zeroed.fill(48, start, start + 64);  // '0'
+    if (hex(await crypto.subtle.digest('SHA-256', zeroed)) !== recorded) {
+      throw new PageError(`${source}: ${DIGEST_MISMATCH}`);
+    }
+  }
+  const info = readModel(bytes, source);
+  if (found < 0 && info.description !== null) {
+    throw new PageError(`${source}: its ${METADATA_NAME} metadata records no content_sha256, so ${DIGEST_MISMATCH}`);
+  }
+  return {...info, digest: found >= 0 ? 'holds' : 'none recorded'};
+}
+
 /**
  * What a .tflite says of itself: its banet_tf description (null when it has none), its one input and
  * output, and its operator count. Throws a PageError naming `source` for anything else.
@@ -359,7 +403,7 @@ async function compiled(name, backend, threads) {
   const key = `${name}|${backend}|${threads}`;
   if (state.current?.key === key) return state.current.entry;
   const bytes = await modelBytes(name);
-  const info = readModel(bytes, name);
+  const info = await checkedModel(bytes, name);
   await ensureRuntime(backend);
   releaseCompiled();
   const logStart = state.log.length;
@@ -540,6 +584,7 @@ function showMetadata(name, info) {
   rows.push(['input', `${info.input.shape.join('x')} ${info.input.dtype}` +
     (info.input.scale ? `, scale ${info.input.scale}, zero point ${info.input.zeroPoint}` : '')]);
   rows.push(['output', `${info.output.shape.join('x')} ${info.output.dtype}`], ['operators', String(info.ops)]);
+  rows.push(['content digest', info.digest === 'holds' ? 'holds (SHA-256, as its export recorded it)' : 'none recorded']);
   definitions($('metadata'), rows);
   $('focal').placeholder = trainingFocal(info) === null ? 'not recorded' : "the training camera's";
 }
@@ -683,7 +728,7 @@ async function runOnView() {
 }
 
 async function selectModel(name) {
-  const info = readModel(await modelBytes(name), name);
+  const info = await checkedModel(await modelBytes(name), name);
   showMetadata(name, info);
 }
 
@@ -697,7 +742,7 @@ async function openPhoto(file) {
 
 async function openTflite(file) {
   const bytes = new Uint8Array(await file.arrayBuffer());
-  readModel(bytes, file.name);  // refused here, with the reason, unless it is a BANet .tflite
+  await checkedModel(bytes, file.name);  // refused here, with the reason, unless it is an intact BANet .tflite
   const name = `local: ${file.name}`;
   state.files.set(name, bytes);
   if (state.current?.key.startsWith(`${name}|`)) releaseCompiled();  // a new file under the same name
@@ -888,7 +933,7 @@ const ready = queued(start);
 window.banet = {
   ready,
   PageError,
-  readModel: api(async (name) => readModel(await modelBytes(name), name)),
+  readModel: api(async (name) => checkedModel(await modelBytes(name), name)),
   predict: api(predict),
   predictInput: api(predictInput),
   time: api(time),
