@@ -65,8 +65,59 @@ def test_read_rgb_names_bad_files(tmp_path):
         imaging.read_rgb(str(tmp_path / "missing.png"))
     broken = tmp_path / "broken.png"
     broken.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
-    with pytest.raises(ValueError, match="Could not decode .*broken.png"):
+    with pytest.raises(ValueError, match="broken.png: not a readable image: not a PNG file"):
         imaging.read_rgb(str(broken))
+
+
+def png_claiming(width: int, height: int, bit_depth: int = 8, colour: int = 2) -> bytes:
+    """A PNG whose header (with a valid CRC) says `width` x `height`, with a few bytes of image data."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + \
+        chunk(b"IEND", b"")
+
+
+def test_images_are_checked_from_their_headers_before_decoding(tmp_path, monkeypatch):
+    import cv2
+
+    from banet_tf.data.image_header import image_header
+
+    huge = tmp_path / "huge.png"
+    huge.write_bytes(png_claiming(60000, 60000))
+    with pytest.raises(ValueError, match=r"huge.png: 60000 x 60000 pixels \(3600.0 MP\) is over the 100 MP limit"):
+        imaging.read_rgb(str(huge))
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(png_claiming(0, 10))
+    with pytest.raises(ValueError, match="empty.png: its header says 0 x 10 pixels; an image cannot be empty"):
+        imaging.read_rgb(str(empty))
+    rgb = np.random.default_rng(0).integers(0, 255, (30, 40, 3), dtype=np.uint8)
+    photo = tmp_path / "photo.jpg"
+    cv2.imwrite(str(photo), rgb)
+    assert image_header(str(photo)).pixels == 1200
+    monkeypatch.setenv("BANET_MAX_IMAGE_PIXELS", "1000")
+    with pytest.raises(ValueError, match=r"photo.jpg: 40 x 30 pixels \(0.0 MP\) is over the 0.001 MP limit"):
+        imaging.read_rgb(str(photo))
+    monkeypatch.delenv("BANET_MAX_IMAGE_PIXELS")
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(photo.read_bytes()[:-100])
+    with pytest.raises(ValueError, match="cut.jpg: not a readable image: truncated JPEG"):
+        imaging.read_rgb(str(cut))
+    tiff = tmp_path / "scan.tiff"
+    cv2.imwrite(str(tiff), rgb)
+    with pytest.raises(ValueError, match=r"scan.tiff: not an image this project reads \(PNG, JPEG, BMP, WebP\)"):
+        imaging.read_rgb(str(tiff))
+    # Grey, RGBA and 16-bit images are converted to 8-bit RGB, as OpenCV converts them.
+    for name, image, channels in (("grey.png", rgb[..., 0], 1), ("rgba.png", np.dstack([rgb, rgb[..., :1]]), 4),
+                                  ("deep.png", rgb.astype(np.uint16) * 257, 3)):
+        cv2.imwrite(str(tmp_path / name), image)
+        assert image_header(str(tmp_path / name)).channels == channels
+        assert imaging.read_rgb(str(tmp_path / name)).shape == (30, 40, 3)
+    np.testing.assert_array_equal(imaging.read_rgb(str(tmp_path / "deep.png")), rgb[..., ::-1])  # written as BGR
 
 
 def test_atomic_write_leaves_old_file_on_failure(tmp_path):

@@ -41,7 +41,8 @@ import numpy as np
 from banet_tf import fileio
 from banet_tf.data import index_cache
 from banet_tf.data.headers import ArrayFile, array_file, load_array, png_header
-from banet_tf.errors import BanetError
+from banet_tf.data.image_header import image_header
+from banet_tf.errors import BanetError, InputError
 
 VALIDATION_LEVELS = ("full", "headers")
 
@@ -135,15 +136,19 @@ class DatasetIndex:
 
 
 def _image_size(path: str, full: bool) -> tuple[int, int]:
-    if path.lower().endswith(".png") and not full:
-        height, width, _, _ = png_header(path)
-        return height, width
-    if path.lower().endswith(".png"):
-        png_header(path)
-    image = cv2.imread(path, cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError("cannot be decoded as an image (unreadable or corrupt)")
-    return image.shape[:2]
+    """The image's size from its header (`image_header`: format, pixel limit, channels); `full` decodes it too."""
+    try:
+        header = image_header(path)
+    except InputError as error:  # the sample's reason; the index names the file
+        raise ValueError(str(error).removeprefix(f"{path}: ")) from None
+    if full:
+        image = cv2.imread(path, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        if image is None:
+            raise ValueError("cannot be decoded as an image (unreadable or corrupt)")
+        if image.shape[:2] != (header.height, header.width):
+            raise ValueError(f"decodes to {image.shape[1]} x {image.shape[0]} pixels where its header says "
+                             f"{header.width} x {header.height}")
+    return header.height, header.width
 
 
 def _map_size(shape: tuple[int, ...], what: str) -> tuple[int, int]:

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from banet_tf import fileio
+from banet_tf.data.image_header import image_header
 from banet_tf.errors import InputError, MissingFileError
 
 # KITTI's convention for depth PNGs: uint16, metres = value / 256, 0 = none.
@@ -218,10 +219,21 @@ def write_depth_outputs(out_dir: str, stem: str, depth_m: np.ndarray, max_depth_
 
 
 def read_rgb(path: str) -> np.ndarray:
-    """Reads an image file as (h, w, 3) uint8 RGB, naming the file if it cannot."""
+    """Reads an image file as (h, w, 3) uint8 RGB, naming the file if it cannot.
+
+    The header is checked first (`banet_tf.data.image_header`): the format,
+    the size against the pixel limit, the channels. Grey, grey + alpha,
+    RGBA and 16-bit images are converted as OpenCV converts them to 8-bit
+    colour (alpha dropped, 16 bits shifted to 8), and a JPEG's EXIF
+    orientation is applied.
+    """
     if not os.path.isfile(path):
         raise MissingFileError(f"Image not found: {path}")
+    header = image_header(path)
     image = cv2.imread(path, cv2.IMREAD_COLOR)
     if image is None:
         raise InputError(f"Could not decode {path} as an image (unreadable, truncated or not an image file).")
+    if image.shape[:2] not in ((header.height, header.width), (header.width, header.height)):
+        raise InputError(f"{path}: decoded to {image.shape[1]} x {image.shape[0]} pixels where its header says "
+                         f"{header.width} x {header.height} (a damaged file)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

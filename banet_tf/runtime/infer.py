@@ -34,6 +34,7 @@ import numpy as np
 
 from banet_tf import fileio
 from banet_tf.commands import prog
+from banet_tf.data.image_header import DEFAULT_MAX_PIXELS, MAX_PIXELS_VARIABLE, check_size
 from banet_tf.errors import InputError, run
 from banet_tf.runtime.imaging import (
     camera_matrix_fx,
@@ -103,6 +104,7 @@ def run_video(model, path: str, out_path: str, max_depth_m: float | None, log=pr
     capture = cv2.VideoCapture(path)
     if not capture.isOpened():
         raise InputError(f"{path}: could not open the video (unreadable or an unsupported codec)")
+    check_size(int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), path)
     fps = capture.get(cv2.CAP_PROP_FPS) or 10.0
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
     frames, writer = 0, None
@@ -159,6 +161,9 @@ def parse_args(argv=None):
                         help="also time N invocations and print the median and p90 latency")
     parser.add_argument("--max-depth", type=float, default=None,
                         help="top of the colour scale in metres (default: each image's 99th percentile)")
+    parser.add_argument("--max-pixels", type=int, default=None, metavar="N",
+                        help="refuse an image or video frame of more than N pixels, read from its header before "
+                             f"anything is decoded (default {DEFAULT_MAX_PIXELS}, or {MAX_PIXELS_VARIABLE})")
     camera = parser.add_mutually_exclusive_group()
     camera.add_argument("--focal-px", type=float, default=None, metavar="F",
                         help="focal length fx of the inputs' camera, in pixels of the images as given: the depth is "
@@ -174,6 +179,8 @@ def parse_args(argv=None):
         parser.error(f"--threads must be >= 1, got {args.threads}")
     if args.benchmark < 0:
         parser.error(f"--benchmark must be >= 0, got {args.benchmark}")
+    if args.max_pixels is not None and args.max_pixels < 1:
+        parser.error(f"--max-pixels must be >= 1, got {args.max_pixels}")
     if args.focal_px is not None and not (np.isfinite(args.focal_px) and args.focal_px > 0):
         parser.error(f"--focal-px must be a focal length in pixels > 0, got {args.focal_px}")
     return args
@@ -191,7 +198,8 @@ def camera_message(model, focal_px: float | None) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-
+    if args.max_pixels is not None:
+        os.environ[MAX_PIXELS_VARIABLE] = str(args.max_pixels)
     inputs = collect_inputs(args.inputs)
     if args.kernels != "xnnpack" and args.accelerator is not None:
         raise InputError(f"--kernels {args.kernels} is for the interpreter; leave out --accelerator")
