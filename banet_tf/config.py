@@ -12,6 +12,7 @@ from typing import Any
 
 from banet_tf.errors import ConfigError
 from banet_tf.models.registry import BACKBONE_SPECS, VARIANT_DIRECTIONS
+from banet_tf.textfiles import read_json
 
 VARIANTS = tuple(VARIANT_DIRECTIONS)
 BACKBONES = tuple(BACKBONE_SPECS)
@@ -307,6 +308,27 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+
+def read_run_config(path: str) -> dict:
+    """A run folder's `config.json`: its `data`, `model` and `train` sections, each checked to be a mapping.
+
+    Raises:
+        ConfigError: naming the file, with the line and column of a syntax
+            error, or the section that is missing or not a mapping.
+    """
+    saved = read_json(path)
+    for section in ("data", "model", "train"):
+        if not isinstance(saved, dict) or not isinstance(saved.get(section), dict):
+            raise ConfigError(f"{path}: not a run's config: no {section!r} section (a mapping)")
+    return saved
+
+
+def run_setting(saved: dict, section: str, key: str, path: str):
+    """`saved[section][key]` of a run's config, or a ConfigError naming the file and the missing setting."""
+    if key not in saved[section]:
+        raise ConfigError(f"{path}: not a run's config: no {section}.{key}")
+    return saved[section][key]
 
 
 def from_dict(cls, values: dict[str, Any]):

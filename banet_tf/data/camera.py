@@ -24,13 +24,13 @@ Sources, as each dataset ships them:
 from __future__ import annotations
 
 import functools
-import json
 import os
 
 import numpy as np
 
-from banet_tf.data.index import DatasetError
+from banet_tf.data.index import DatasetError, DatasetFileError
 from banet_tf.runtime.imaging import camera_matrix_fx, projection_fx
+from banet_tf.textfiles import read_json, read_text
 
 DIODE_FX = 886.81
 # Beside a run's best.keras: the camera its training images had (`training_camera`).
@@ -50,14 +50,21 @@ def kitti_calibration_fx(path: str) -> dict[str, float]:
     if not os.path.isfile(path):
         raise DatasetError(f"kitti: calibration file not found: {path} (KITTI raw ships one per date)")
 
-    with open(path) as f:
-        entries = dict(line.split(":", 1) for line in f if ":" in line)
+    entries = {}
+    for number, line in enumerate(read_text(path, DatasetFileError).splitlines(), start=1):
+        key, colon, value = line.partition(":")
+        if colon:
+            entries.setdefault(key.strip(), (number, value))
     found = {}
     for camera, key in KITTI_P_RECT.items():
-        values = entries.get(key, "").split()
-        found[camera] = projection_fx(values, 12)
+        if key not in entries:
+            raise DatasetFileError(f"kitti: {path}: no {key} line (a KITTI raw calib_cam_to_cam.txt has "
+                                   f"{' and '.join(KITTI_P_RECT.values())})")
+        number, value = entries[key]
+        found[camera] = projection_fx(value.split(), 12)
         if found[camera] is None:
-            raise DatasetError(f"kitti: {path}: {key} is not 12 numbers with fx > 0 (got {values[:12]})")
+            raise DatasetFileError(f"kitti: {path}:{number}: {key} is not 12 numbers with fx > 0 "
+                                   f"(got {value.split()[:12]})")
     return found
 
 
@@ -72,7 +79,7 @@ def intrinsics_fx(path: str, source: str = "kitti") -> float:
     try:
         return camera_matrix_fx(path)
     except ValueError as error:
-        raise DatasetError(f"{source}: {error}") from error
+        raise DatasetFileError(f"{source}: {error}") from error
 
 
 def parse_fx(cell: str, where: str) -> float:
@@ -82,7 +89,7 @@ def parse_fx(cell: str, where: str) -> float:
     except ValueError:
         fx = float("nan")
     if not np.isfinite(fx) or fx <= 0:
-        raise DatasetError(f"csv: {where}: fx must be a focal length in pixels > 0, got {cell.strip()!r}")
+        raise DatasetFileError(f"csv: {where}: fx must be a focal length in pixels > 0, got {cell.strip()!r}")
     return fx
 
 
@@ -120,11 +127,11 @@ def read_camera(folder: str) -> dict | None:
     path = os.path.join(folder, CAMERA_FILE)
     if not os.path.isfile(path):
         return None
-    with open(path) as f:
-        try:
-            camera = json.load(f)
-        except json.JSONDecodeError as error:
-            raise DatasetError(f"{path} is not JSON: {error}") from error
+    camera = read_json(path, DatasetFileError)
     if not isinstance(camera, dict) or "focal_px" not in camera:
-        raise DatasetError(f"{path} does not describe a camera (no focal_px)")
+        raise DatasetFileError(f"{path} does not describe a camera (no focal_px)")
+    focal = camera["focal_px"]
+    if focal is not None and (isinstance(focal, bool) or not isinstance(focal, int | float) or
+                              not np.isfinite(focal) or focal <= 0):
+        raise DatasetFileError(f"{path}: focal_px must be a focal length in pixels > 0 or null, got {focal!r}")
     return camera

@@ -19,7 +19,7 @@ import sys
 from banet_tf.commands import prog
 from banet_tf.config import DATASETS, DataConfig
 from banet_tf.data import diode, kitti
-from banet_tf.data.index import DatasetError, DatasetIndex
+from banet_tf.data.index import DatasetError, DatasetFileError, DatasetIndex
 from banet_tf.data.registry import index_dataset
 from banet_tf.errors import run
 
@@ -65,6 +65,8 @@ def check(config: DataConfig, splits: list[str], required: bool) -> dict:
     for split in splits:
         try:
             index = index_dataset(config, split)
+        except DatasetFileError:
+            raise  # a malformed file, not an absent split
         except DatasetError as error:
             if required:
                 raise

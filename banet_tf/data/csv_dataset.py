@@ -13,11 +13,11 @@ folder holding `<split>.csv` files (`train.csv`, `val.csv`, ...).
 
 from __future__ import annotations
 
-import csv
 import os
 
 from banet_tf.data.camera import parse_fx
-from banet_tf.data.index import BadSample, DatasetError, DatasetIndex, Sample, validate
+from banet_tf.data.index import BadSample, DatasetError, DatasetFileError, DatasetIndex, Sample, validate
+from banet_tf.textfiles import csv_rows
 
 COLUMNS = ("image", "depth", "mask", "fx")
 
@@ -49,15 +49,14 @@ def index_csv(data_root: str, split: str | None = None, max_depth_m: float = 80.
     path = csv_path(data_root, split)
     split = split or os.path.splitext(os.path.basename(path))[0]
     base = os.path.dirname(os.path.abspath(path))
-    with open(path, newline="") as f:
-        rows = [(n, row) for n, row in enumerate(csv.reader(f), start=1) if any(cell.strip() for cell in row)]
+    rows = csv_rows(path, DatasetFileError)
     if rows and [c.strip().lower() for c in rows[0][1]] in [list(COLUMNS[:k]) for k in (2, 3, 4)]:
         rows = rows[1:]
     if not rows:
         raise DatasetError(f"csv: {path} lists no samples (expected rows image,depth[,mask[,fx]])")
     problems = [f"row {n}: {len(row)} column(s) {row}" for n, row in rows if len(row) not in (2, 3, 4)]
     if problems:
-        raise DatasetError(
+        raise DatasetFileError(
             f"csv: {path} has rows without the columns image,depth[,mask[,fx]]: {'; '.join(problems[:5])}"
             + (f" and {len(problems) - 5} more" if len(problems) > 5 else "")
         )

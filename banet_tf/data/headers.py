@@ -8,6 +8,7 @@ an object array is refused. The standard library and numpy only.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import struct
 import zipfile
@@ -111,10 +112,10 @@ def _npy_header(path: str, start: int, length: int) -> ArrayFile:
     name = _NPY_DTYPES.get(dtype.str)
     if name is None:
         raise ValueError(f"unsupported dtype {dtype} (supported: {', '.join(sorted(set(_NPY_DTYPES.values())))})")
-    expected = int(np.prod(shape)) * dtype.itemsize
-    if start + length - offset < expected:
-        raise ValueError(f"truncated: the header promises {expected} bytes of data, "
-                         f"the file has {start + length - offset}")
+    expected = math.prod(int(s) for s in shape) * dtype.itemsize
+    if start + length - offset != expected:
+        raise ValueError(f"{'truncated' if start + length - offset < expected else 'too long'}: the header "
+                         f"promises {expected} bytes of data, the file has {start + length - offset}")
     return ArrayFile(path=path, offset=offset, dtype=name, shape=tuple(int(s) for s in shape))
 
 

@@ -41,7 +41,7 @@ import numpy as np
 from banet_tf import fileio
 from banet_tf.data import index_cache
 from banet_tf.data.headers import ArrayFile, array_file, load_array, png_header
-from banet_tf.data.image_header import image_header
+from banet_tf.data.image_header import check_size, image_header
 from banet_tf.errors import BanetError, InputError
 
 VALIDATION_LEVELS = ("full", "headers")
@@ -52,6 +52,11 @@ _MASK_DTYPES = ("float32", "float64", "uint8", "bool")
 
 class DatasetError(BanetError, ValueError):
     """A dataset on disk is missing, empty or has bad samples."""
+
+
+class DatasetFileError(DatasetError):
+    """A dataset's file that is there but malformed (a calibration, intrinsics, a CSV list): an error wherever
+    it is read, never a split taken as absent."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -161,10 +166,34 @@ def read_depth(sample: Sample) -> np.ndarray:
     """Depth of a sample in metres, (h, w) float32, 0 = none (before masking). For tests and checks."""
     if sample.depth_array is not None:
         return load_array(sample.depth_array).astype(np.float32)
-    depth = cv2.imread(sample.depth, cv2.IMREAD_UNCHANGED)
+    return _decoded_png(sample.depth, png_header(sample.depth)[:2]).astype(np.float32) / 256.0
+
+
+def read_depth_file(path: str) -> np.ndarray:
+    """A depth map file on its own (16-bit PNG, `.npy` or `.npz`), checked as the index checks it, in metres.
+
+    Raises:
+        DatasetFileError: naming the file, for any header, size, dtype or
+            decoding problem.
+    """
+    try:
+        size, array = _map_header(path, "depth")
+        if array is not None:
+            return load_array(array).astype(np.float32)
+        return _decoded_png(path, size).astype(np.float32) / 256.0
+    except (ValueError, OSError) as error:
+        raise DatasetFileError(f"{path}: {str(error).removeprefix(f'{path}: ')}") from None
+
+
+def _decoded_png(path: str, size: tuple[int, int]) -> np.ndarray:
+    """A depth or mask PNG decoded as it is stored, checked against the size its header gave."""
+    depth = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if depth is None:
-        raise ValueError("depth PNG cannot be decoded (corrupt data)")
-    return depth.astype(np.float32) / 256.0
+        raise ValueError("PNG cannot be decoded (corrupt data)")
+    if depth.shape[:2] != size:
+        raise ValueError(f"PNG decodes to {depth.shape[1]}x{depth.shape[0]} where its header says "
+                         f"{size[1]}x{size[0]}")
+    return depth
 
 
 def read_mask(sample: Sample) -> np.ndarray | None:
@@ -172,9 +201,7 @@ def read_mask(sample: Sample) -> np.ndarray | None:
         return None
     if sample.mask_array is not None:
         return load_array(sample.mask_array) != 0
-    mask = cv2.imread(sample.mask, cv2.IMREAD_UNCHANGED)
-    if mask is None:
-        raise ValueError("mask PNG cannot be decoded (corrupt data)")
+    mask = _decoded_png(sample.mask, png_header(sample.mask)[:2])
     return (mask if mask.ndim == 2 else mask[..., 0]) != 0
 
 
@@ -187,6 +214,14 @@ def _map_file(path: str, role: str, image: str,
     """
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{role} file missing: {path}")
+    size, array = _map_header(path, role)
+    if size != image_size:
+        raise ValueError(f"{role} is {size[0]}x{size[1]} but its image {image} is {image_size[0]}x{image_size[1]}")
+    return size, array
+
+
+def _map_header(path: str, role: str) -> tuple[tuple[int, int], ArrayFile | None]:
+    """A depth or mask file's size from its header, with the pixel limit, and its array's location if an array."""
     array = None
     if path.lower().endswith(".png"):
         height, width, bit_depth, colour_type = png_header(path)
@@ -203,8 +238,10 @@ def _map_file(path: str, role: str, image: str,
         size = _map_size(array.shape, role)
     else:
         raise ValueError(f"unsupported {role} format; expected a {'16-bit ' * (role == 'depth')}.png, .npy or .npz")
-    if size != image_size:
-        raise ValueError(f"{role} is {size[0]}x{size[1]} but its image {image} is {image_size[0]}x{image_size[1]}")
+    try:
+        check_size(*size, path)
+    except InputError as error:
+        raise ValueError(str(error).removeprefix(f"{path}: ")) from None
     return size, array
 
 

@@ -6,8 +6,10 @@ here with each file's size and modification time. On the next look, a sample
 whose files all have the same size and mtime is taken from the cache; a sample
 with an added, removed or changed file is checked again (and so is one whose
 files changed just before the cache was written, `trusted`), and the cache is
-rewritten. A cache that cannot be read, or that an other version of the
-project wrote, is ignored with a one-line warning and never trusted.
+rewritten. A cache that cannot be read, that an other version of the
+project wrote, or whose content no longer matches the SHA-256 it was written
+with (a changed byte that still parses), is ignored with a one-line warning
+and never trusted.
 
 Where: `$BANET_CACHE_DIR/index/`, else `$XDG_CACHE_HOME/banet_tf/index/`, else
 `~/.cache/banet_tf/index/`, one JSON file per (dataset, split, split folder,
@@ -30,8 +32,8 @@ import time
 
 from banet_tf import fileio
 
-# Bumped whenever what a cached entry means changes (its fields, or what validation checks).
-VERSION = 1
+# Bumped whenever what a cached entry means changes (its fields, or what validation checks, or the file's form).
+VERSION = 2
 # Files modified this shortly before the cache was written are checked again (`trusted`).
 RACY_NS = 2_000_000_000
 
@@ -101,15 +103,26 @@ def load(path: str, key: dict) -> tuple[dict, int]:
         entries, written_ns = content["entries"], content["written_ns"]
         if not isinstance(entries, dict) or not isinstance(written_ns, int):
             raise ValueError("entries is not a mapping, or written_ns not an integer")
+        if content.get("sha256") != _digest(key, written_ns, entries):
+            _warn(path, "its content does not match the digest it was written with (damaged or changed)")
+            return {}, 0
         return entries, written_ns
-    except (OSError, ValueError, KeyError, TypeError) as error:  # json.JSONDecodeError is a ValueError
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as error:  # JSONDecodeError: a ValueError
         _warn(path, f"unreadable ({type(error).__name__}: {error})")
         return {}, 0
 
 
 def save(path: str, key: dict, entries: dict) -> None:
-    content = {"version": VERSION, "key": key, "written_ns": time.time_ns(), "entries": entries}
+    written_ns = time.time_ns()
+    content = {"version": VERSION, "key": key, "written_ns": written_ns, "entries": entries,
+               "sha256": _digest(key, written_ns, entries)}
     fileio.write_text(path, json.dumps(content, separators=(",", ":")) + "\n")
+
+
+def _digest(key: dict, written_ns: int, entries: dict) -> str:
+    """The SHA-256 of what a cache file says, in one canonical form, so that a changed value is not trusted."""
+    canonical = json.dumps([key, written_ns, entries], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
 
 
 def as_json(value):

@@ -25,13 +25,12 @@ and argument errors are immediate (the reason `FORMATS` is repeated here).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
 from banet_tf import fileio
 from banet_tf.commands import prog
-from banet_tf.config import DataConfig, from_dict
+from banet_tf.config import DataConfig, from_dict, read_run_config, run_setting
 from banet_tf.deploy import qat_options
 from banet_tf.errors import run
 
@@ -141,11 +140,10 @@ def _run_folder(parser, args):
     for path in (config_path, model_path):
         if not os.path.isfile(path):
             parser.error(f"{run} is not a finished run: no {os.path.basename(path)}")
-    with open(config_path) as f:
-        saved = json.load(f)
+    saved = read_run_config(config_path)
     data = from_dict(DataConfig, saved["data"])
-    val = args.split or saved["train"]["val_split"]
-    loss = {"loss": saved["train"]["loss"], "variance_focus": saved["train"]["variance_focus"]}
+    val = args.split or run_setting(saved, "train", "val_split", config_path)
+    loss = {key: run_setting(saved, "train", key, config_path) for key in ("loss", "variance_focus")}
     return model_path, data, data.split, val, args.out or os.path.join(run, "export"), loss
 
 

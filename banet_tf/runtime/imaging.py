@@ -14,6 +14,7 @@ import numpy as np
 from banet_tf import fileio
 from banet_tf.data.image_header import image_header
 from banet_tf.errors import InputError, MissingFileError
+from banet_tf.textfiles import read_text
 
 # KITTI's convention for depth PNGs: uint16, metres = value / 256, 0 = none.
 DEPTH_PNG_SCALE = 256.0
@@ -71,8 +72,7 @@ def camera_matrix_fx(path: str) -> float:
     Raises:
         ValueError: naming the file, when it is not nine numbers with fx > 0 (OSError when it cannot be read).
     """
-    with open(path) as f:
-        values = f.read().split()
+    values = read_text(path, InputError).split()
     fx = projection_fx(values, 9)
     if fx is None:
         raise ValueError(f"{path} is not a 3x3 camera matrix with fx > 0, row by row (got {values[:9]})")

@@ -14,7 +14,6 @@ errors are immediate.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
@@ -70,7 +69,7 @@ def parse_args(argv=None):
 
 def _sources(parser, args):
     """`(model, model_path, data config, split, out folder)` of `--run` or of `--model` with its dataset flags."""
-    from banet_tf.config import DataConfig, from_dict
+    from banet_tf.config import DataConfig, from_dict, read_run_config, run_setting
     from banet_tf.models.estimator import load_model
     from banet_tf.training.evaluation import data_config_for_model, default_eval_split
 
@@ -78,13 +77,13 @@ def _sources(parser, args):
         config_path = os.path.join(args.run, "config.json")
         if not os.path.isfile(config_path):
             parser.error(f"{args.run} is not a run folder: no config.json")
-        with open(config_path) as f:
-            saved = json.load(f)
+        saved = read_run_config(config_path)
         model_path = os.path.join(args.run, "best.keras")
         if not os.path.isfile(model_path):
             parser.error(f"model file not found: {model_path}")
         data = from_dict(DataConfig, saved["data"])
-        return load_model(model_path), model_path, data, args.split or saved["train"]["val_split"], args.out or args.run
+        val = args.split or run_setting(saved, "train", "val_split", config_path)
+        return load_model(model_path), model_path, data, val, args.out or args.run
     if not (args.dataset and args.data_root):
         parser.error("--model needs --dataset and --data-root")
     if not os.path.isfile(args.model):

@@ -8,10 +8,7 @@ with `data`, `model` and `train` sections), then the flags given.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-
-import yaml
 
 from banet_tf.commands import prog
 from banet_tf.config import (
@@ -27,6 +24,7 @@ from banet_tf.config import (
     parse_input_size,
 )
 from banet_tf.errors import ConfigError, MissingFileError
+from banet_tf.textfiles import parse_json, parse_yaml, read_text
 
 SAMPLE_ROOT = os.path.join("data", "sample_kitti")
 SAMPLE_COUNT = 200
@@ -152,12 +150,12 @@ def read_config_file(path: str, _seen: tuple[str, ...] = ()) -> dict:
         raise MissingFileError(f"config file not found: {path}" + (f" (the base of {_seen[-1]})" if _seen else ""))
     if os.path.realpath(path) in map(os.path.realpath, _seen):
         raise ConfigError(f"{path}: its bases form a cycle: {' -> '.join([*_seen, path])}")
-    with open(path) as f:
-        text = f.read()
+    text = read_text(path)
     if path.endswith((".yaml", ".yml")):
-        values = yaml.safe_load(text) or {}
+        values = parse_yaml(text, path)
+        values = {} if values is None else values
     else:
-        values = json.loads(text)
+        values = parse_json(text, path)
     if not isinstance(values, dict) or set(values) - {"base", "data", "model", "train"}:
         raise ConfigError(f"{path}: expected a mapping with 'data', 'model' and 'train' sections (and an optional "
                           f"'base'); got keys {sorted(values) if isinstance(values, dict) else type(values).__name__}")

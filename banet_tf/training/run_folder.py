@@ -8,7 +8,7 @@ import os
 import tensorflow as tf
 
 from banet_tf import fileio
-from banet_tf.config import DataConfig, ModelConfig, TrainConfig
+from banet_tf.config import DataConfig, ModelConfig, TrainConfig, read_run_config
 from banet_tf.errors import ConfigError
 
 
@@ -47,8 +47,7 @@ def config_dict(data, model, train):
 
 
 def check_resume_config(path: str, current: dict) -> None:
-    with open(path) as f:
-        saved = json.load(f)
+    saved = read_run_config(path)
     differences = []
     for section in ("data", "model", "train"):
         for key, value in current[section].items():

@@ -44,6 +44,7 @@ from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import format_metrics_table
 from banet_tf.models.estimator import build_banet_from_config, load_model
+from banet_tf.textfiles import read_json
 from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, make_eval_step, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
@@ -353,8 +354,7 @@ class Trainer:
         if not self.chief:
             return {"train": throughput}
         best_path = os.path.join(self.run_dir, "best.keras")
-        with open(os.path.join(self.run_dir, "best_epoch.json")) as f:
-            best = json.load(f)
+        best = read_json(os.path.join(self.run_dir, "best_epoch.json"))
         # The table is the best model's, evaluated again from the saved file.
         result = evaluate(load_model(best_path), val_ds, baseline_m)
         summary = {
