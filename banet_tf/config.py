@@ -8,6 +8,7 @@ names it, before any model is built or any file is read.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 from banet_tf.errors import ConfigError
@@ -331,12 +332,36 @@ def run_setting(saved: dict, section: str, key: str, path: str):
     return saved[section][key]
 
 
+_SCALAR_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
+
+
+def _check_type(owner: str, name: str, annotation: str, value) -> None:
+    """Refuses a config value of the wrong type (a number that is text, a null where none is allowed, NaN)."""
+    optional = annotation.endswith(" | None")
+    base = annotation.removesuffix(" | None")
+    if base not in _SCALAR_TYPES or (value is None and optional):
+        return  # sizes are parsed by parse_input_size, which names what is wrong
+    number = base in ("int", "float")
+    valid = isinstance(value, _SCALAR_TYPES[base]) and not (number and isinstance(value, bool))
+    if valid and base == "float":
+        try:
+            valid = math.isfinite(float(value))
+        except OverflowError:
+            valid = False
+    if not valid:
+        kind = {"int": "a whole number", "float": "a finite number", "str": "text", "bool": "true or false"}[base]
+        raise ConfigError(f"{owner}.{name} must be {kind}{' or null' if optional else ''}. Received: {value!r}")
+
+
 def from_dict(cls, values: dict[str, Any]):
     """Builds one of the config dataclasses from a dict, naming unknown fields."""
     known = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - known)
     if unknown:
         raise ConfigError(f"Unknown {cls.__name__} field(s) {unknown}. Valid fields: {sorted(known)}.")
+    for field in dataclasses.fields(cls):
+        if field.name in values:
+            _check_type(cls.__name__, field.name, str(field.type), values[field.name])
     values = dict(values)
     for key in ("input_size", "crop_size"):
         if values.get(key) is not None and key in known:

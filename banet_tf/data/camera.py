@@ -24,6 +24,7 @@ Sources, as each dataset ships them:
 from __future__ import annotations
 
 import functools
+import math
 import os
 
 import numpy as np
@@ -66,6 +67,15 @@ def kitti_calibration_fx(path: str) -> dict[str, float]:
             raise DatasetFileError(f"kitti: {path}:{number}: {key} is not 12 numbers with fx > 0 "
                                    f"(got {value.split()[:12]})")
     return found
+
+
+def _is_focal_length(value) -> bool:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return math.isfinite(float(value)) and value > 0
+    except OverflowError:
+        return False
 
 
 def intrinsics_fx(path: str, source: str = "kitti") -> float:
@@ -131,7 +141,6 @@ def read_camera(folder: str) -> dict | None:
     if not isinstance(camera, dict) or "focal_px" not in camera:
         raise DatasetFileError(f"{path} does not describe a camera (no focal_px)")
     focal = camera["focal_px"]
-    if focal is not None and (isinstance(focal, bool) or not isinstance(focal, int | float) or
-                              not np.isfinite(focal) or focal <= 0):
+    if focal is not None and not _is_focal_length(focal):
         raise DatasetFileError(f"{path}: focal_px must be a focal length in pixels > 0 or null, got {focal!r}")
     return camera

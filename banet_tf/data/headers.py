@@ -11,6 +11,7 @@ import dataclasses
 import math
 import os
 import struct
+import tokenize
 import zipfile
 
 import numpy as np
@@ -100,8 +101,9 @@ def _npy_header(path: str, start: int, length: int) -> ArrayFile:
             if version not in readers:
                 raise ValueError(f"unsupported .npy format version {version}")
             shape, fortran_order, dtype = readers[version](f)
-        except ValueError as error:
-            raise ValueError(f"not a valid .npy array ({error})") from None
+        except (ValueError, SyntaxError, TypeError, RecursionError, tokenize.TokenError) as error:
+            # numpy reads the header with ast.literal_eval: a damaged one fails in any of these ways
+            raise ValueError(f"not a valid .npy array ({type(error).__name__}: {error})") from None
         offset = f.tell()
     if dtype.hasobject:
         raise ValueError(

@@ -205,5 +205,5 @@ def resolve(argv=None) -> tuple[DataConfig, ModelConfig, TrainConfig, bool]:
         model = from_dict(ModelConfig, sections["model"])
         train = from_dict(TrainConfig, sections["train"])
     except ValueError as error:
-        parser.error(str(error))
+        parser.error((f"{args.config} (with the flags): " if args.config else "") + str(error))
     return data, model, train, sample
