@@ -66,6 +66,32 @@ def run_tflite(content: bytes, x):
     return interpreter.get_tensor(interpreter.get_output_details()[0]["index"])[0]
 
 
+def tiny_tflite() -> bytes:
+    """A small float32 image model `.tflite` (a 3x3 convolution of a 1x8x8x3 image to one map), without metadata."""
+    import tensorflow as tf
+
+    kernel = tf.constant(np.random.default_rng(0).normal(size=(3, 3, 3, 1)).astype("float32"))
+
+    @tf.function(input_signature=[tf.TensorSpec((1, 8, 8, 3), tf.float32)])
+    def f(x):
+        return tf.nn.relu(tf.nn.conv2d(x, kernel, 1, "SAME"))
+
+    return tf.lite.TFLiteConverter.from_concrete_functions([f.get_concrete_function()], f).convert()
+
+
+def png_claiming(width: int, height: int, bit_depth: int = 8, colour: int = 2) -> bytes:
+    """A PNG whose header (with a valid CRC) says `width` x `height`, with a few bytes of image data."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + \
+        chunk(b"IEND", b"")
+
+
 def copy_tree(source, destination):
     import shutil
 

@@ -83,3 +83,40 @@ def test_the_export_passes_its_qat_flags_on_as_the_qat_command_takes_them():
     qat = parser.parse_args(forwarded)
     assert (qat.steps, qat.batch_size, qat.learning_rate, qat.target, qat.ranges) == (7, 3, 1e-5, "ground-truth",
                                                                                      "moving")
+
+
+def _one_error_line(result, message: str) -> None:
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr, result.stderr[-2000:]
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith(message), result.stderr[-2000:]
+
+
+def test_hostile_files_get_one_line_naming_the_file_and_what_is_wrong(kitti_root, tmp_path):
+    """The rows of the hostile-input table: a huge image header, a YAML syntax error, a damaged calibration."""
+    import shutil
+
+    from conftest import png_claiming, tiny_tflite
+
+    from banet_tf.runtime import metadata
+
+    model = tmp_path / "model.tflite"
+    model.write_bytes(metadata.embed(tiny_tflite(), {"variant": "full", "format": "float32"}))
+    huge = tmp_path / "huge.png"
+    huge.write_bytes(png_claiming(60000, 60000))
+    _one_error_line(_python(["deploy/infer_tflite.py", str(model), str(huge), "--out", str(tmp_path / "out")]),
+                    f"error: {huge}: 60000 x 60000 pixels (3600.0 MP) is over the 100 MP limit")
+    assert not (tmp_path / "out").exists()
+    config = tmp_path / "bad.yaml"
+    config.write_text("data:\n  data_root: /data/kitti\nmodel: [unclosed\n")
+    _one_error_line(_python(["training/fit.py", "--config", str(config)]), f"error: {config}:4:1: not valid YAML: ")
+    as_json = tmp_path / "bad.json"
+    as_json.write_text('{"data": {"data_root": "/data"},\n "model": {"variant": "full",}}\n')
+    _one_error_line(_python(["training/fit.py", "--config", str(as_json)]),
+                    f"error: {as_json}:2:30: not valid JSON: Expecting property name enclosed in double quotes")
+    root = shutil.copytree(kitti_root[0], tmp_path / "kitti")
+    calibration = sorted(root.glob("**/calib_cam_to_cam.txt"))[0]  # one date's
+    calibration.write_text("".join(line + "\n" for line in calibration.read_text().splitlines()
+                                   if not line.startswith("P_rect_02")))
+    _one_error_line(_python(["-m", "banet_tf.data.check", "--dataset", "kitti", "--data-root", str(root)]),
+                    f"error: kitti: {calibration}: no P_rect_02 line")

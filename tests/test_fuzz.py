@@ -41,6 +41,7 @@ TEXT_READERS = ("yaml", "calibration", "camera")
 def originals(tmp_path_factory):
     """One small, valid file of each kind, as the project writes or reads them."""
     import cv2
+    from conftest import tiny_tflite
 
     from banet_tf.runtime import metadata
 
@@ -56,7 +57,7 @@ def originals(tmp_path_factory):
     files["npy"] = folder / "depth.npy"
     np.save(files["npy"], rng.uniform(1, 80, (48, 64)).astype(np.float32))
     files["model"] = folder / "model.tflite"
-    files["model"].write_bytes(metadata.embed(_tiny_tflite(), {"variant": "full", "format": "float32",
+    files["model"].write_bytes(metadata.embed(tiny_tflite(), {"variant": "full", "format": "float32",
                                                                "training": {"focal_px": 360.7}}))
     files["yaml"] = folder / "recipe.yaml"
     files["yaml"].write_text("# a recipe\ndata:\n  dataset: kitti\n  data_root: /data/kitti\n  max_depth_m: 80.0\n"
@@ -69,18 +70,6 @@ def originals(tmp_path_factory):
                                            "samples_with_fx": 8, "fx_range": [721.5, 721.5], "mixed": False}))
     files["index_cache"] = _index_cache(tmp_path_factory.mktemp("kitti"), tmp_path_factory.mktemp("cache"))
     return files
-
-
-def _tiny_tflite() -> bytes:
-    import tensorflow as tf
-
-    kernel = tf.constant(np.random.default_rng(0).normal(size=(3, 3, 3, 1)).astype("float32"))
-
-    @tf.function(input_signature=[tf.TensorSpec((1, 8, 8, 3), tf.float32)])
-    def f(x):
-        return tf.nn.relu(tf.nn.conv2d(x, kernel, 1, "SAME"))
-
-    return tf.lite.TFLiteConverter.from_concrete_functions([f.get_concrete_function()], f).convert()
 
 
 def _kitti_calibration() -> str:

@@ -69,21 +69,9 @@ def test_read_rgb_names_bad_files(tmp_path):
         imaging.read_rgb(str(broken))
 
 
-def png_claiming(width: int, height: int, bit_depth: int = 8, colour: int = 2) -> bytes:
-    """A PNG whose header (with a valid CRC) says `width` x `height`, with a few bytes of image data."""
-    import struct
-    import zlib
-
-    def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
-
-    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, colour, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 64)) + \
-        chunk(b"IEND", b"")
-
-
 def test_images_are_checked_from_their_headers_before_decoding(tmp_path, monkeypatch):
     import cv2
+    from conftest import png_claiming
 
     from banet_tf.data.image_header import image_header
 

@@ -16,16 +16,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @pytest.fixture(scope="module")
 def tiny_tflite():
     """A small float32 image model `.tflite` (a 3x3 convolution to one map) without metadata."""
-    import tensorflow as tf
+    from conftest import tiny_tflite
 
-    kernel = tf.constant(np.random.default_rng(0).normal(size=(3, 3, 3, 1)).astype("float32"))
-
-    @tf.function(input_signature=[tf.TensorSpec((1, 8, 8, 3), tf.float32)])
-    def f(x):
-        return tf.nn.relu(tf.nn.conv2d(x, kernel, 1, "SAME"))
-
-    converter = tf.lite.TFLiteConverter.from_concrete_functions([f.get_concrete_function()], f)
-    return converter.convert()
+    return tiny_tflite()
 
 
 def _outputs(content: bytes, x: np.ndarray) -> np.ndarray:
