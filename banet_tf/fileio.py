@@ -11,6 +11,8 @@ import contextlib
 import io
 import json
 import os
+import re
+import shutil
 import tempfile
 
 import numpy as np
@@ -39,6 +41,33 @@ def atomic_path(path: str):
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+# What `atomic_path` and a SavedModel's temporary folder are named while they are written (mkstemp's 8 characters).
+_TEMPORARY = re.compile(r"^\.(.+\.[a-z0-9_]{8}\.tmp(\..*)?|saved_model\.[a-z0-9_]{8})$")
+
+
+def remove_temporaries(folder: str) -> list[str]:
+    """Removes what a killed writer left in `folder` (its temporary files and folders); returns their names.
+
+    A process killed outright (SIGKILL, a power cut) runs no `finally`, so the
+    temporary beside the file it was writing stays. The files under their
+    final names are whole; this clears the rest, before a new run writes there.
+    One writer per folder at a time: another's temporaries would go too.
+    """
+    if not os.path.isdir(folder):
+        return []
+    removed = []
+    for name in sorted(os.listdir(folder)):
+        path = os.path.join(folder, name)
+        if not _TEMPORARY.match(name) or os.path.islink(path):
+            continue
+        if os.path.isdir(path):
+            shutil.rmtree(path)
+        else:
+            os.remove(path)
+        removed.append(name)
+    return removed
 
 
 def write_bytes(path: str, data: bytes) -> None:

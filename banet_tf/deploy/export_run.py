@@ -172,6 +172,10 @@ class _Export:
         self.float_content: bytes | None = None
 
     def run(self) -> ExportResult:
+        left = fileio.remove_temporaries(self.out)
+        if left:
+            print(f"  removed {len(left)} temporary file(s) that a killed export left in {self.out}: "
+                  f"{', '.join(left)}")
         folded = fold.fold_output_batchnorms(self.model)
         print(f"  output BNs, {fold.describe(folded)}")
         self.forms, formats = choose_export_forms(self.model, list(self.options.formats), self.options.threads,
