@@ -30,7 +30,7 @@ def test_kitti_calibration_and_intrinsics_errors_name_the_file(tmp_path):
 
     calib = tmp_path / "calib_cam_to_cam.txt"
     calib.write_text("calib_time: 09-Jan-2012 13:57:47\nP_rect_02: 7.2e+02 0 6.0e+02\n")
-    with pytest.raises(DatasetError, match=r"calib_cam_to_cam.txt: P_rect_02 is not 12 numbers"):
+    with pytest.raises(DatasetError, match=r"calib_cam_to_cam.txt:2: P_rect_02 is not 12 numbers"):
         kitti_calibration_fx(str(calib))
     matrix = tmp_path / "cam.txt"
     matrix.write_text("720 0 600 0 720 170 0 0\n")
@@ -85,7 +85,7 @@ def test_the_run_camera_file_and_its_log_line(tmp_path):
     (tmp_path / CAMERA_FILE).write_text(json.dumps(camera))
     assert read_camera(str(tmp_path)) == camera
     (tmp_path / CAMERA_FILE).write_text('{"focal_px": 360.5')
-    with pytest.raises(DatasetError, match=rf"{CAMERA_FILE} is not JSON"):
+    with pytest.raises(DatasetError, match=rf"{CAMERA_FILE}:1:19: not valid JSON: Expecting ',' delimiter"):
         read_camera(str(tmp_path))
     (tmp_path / CAMERA_FILE).write_text('{"fx": 360.5}')
     with pytest.raises(DatasetError, match=rf"{CAMERA_FILE} does not describe a camera \(no focal_px\)"):

@@ -166,7 +166,7 @@ def read_depth(sample: Sample) -> np.ndarray:
     """Depth of a sample in metres, (h, w) float32, 0 = none (before masking). For tests and checks."""
     if sample.depth_array is not None:
         return load_array(sample.depth_array).astype(np.float32)
-    return _decoded_png(sample.depth, png_header(sample.depth)[:2]).astype(np.float32) / 256.0
+    return _decoded_png(sample.depth, png_header(sample.depth)[:2], "depth").astype(np.float32) / 256.0
 
 
 def read_depth_file(path: str) -> np.ndarray:
@@ -180,18 +180,18 @@ def read_depth_file(path: str) -> np.ndarray:
         size, array = _map_header(path, "depth")
         if array is not None:
             return load_array(array).astype(np.float32)
-        return _decoded_png(path, size).astype(np.float32) / 256.0
+        return _decoded_png(path, size, "depth").astype(np.float32) / 256.0
     except (ValueError, OSError) as error:
         raise DatasetFileError(f"{path}: {str(error).removeprefix(f'{path}: ')}") from None
 
 
-def _decoded_png(path: str, size: tuple[int, int]) -> np.ndarray:
+def _decoded_png(path: str, size: tuple[int, int], role: str) -> np.ndarray:
     """A depth or mask PNG decoded as it is stored, checked against the size its header gave."""
     depth = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if depth is None:
-        raise ValueError("PNG cannot be decoded (corrupt data)")
+        raise ValueError(f"{role} PNG cannot be decoded (corrupt data)")
     if depth.shape[:2] != size:
-        raise ValueError(f"PNG decodes to {depth.shape[1]}x{depth.shape[0]} where its header says "
+        raise ValueError(f"{role} PNG decodes to {depth.shape[1]}x{depth.shape[0]} where its header says "
                          f"{size[1]}x{size[0]}")
     return depth
 
@@ -201,7 +201,7 @@ def read_mask(sample: Sample) -> np.ndarray | None:
         return None
     if sample.mask_array is not None:
         return load_array(sample.mask_array) != 0
-    mask = _decoded_png(sample.mask, png_header(sample.mask)[:2])
+    mask = _decoded_png(sample.mask, png_header(sample.mask)[:2], "mask")
     return (mask if mask.ndim == 2 else mask[..., 0]) != 0
 
 
