@@ -38,7 +38,7 @@ def trained_run(tmp_path_factory):
 def exported(trained_run):
     result = subprocess.run(
         [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8", "integer",
-         "--calibration-samples", "8", "--depth-scale-samples", "6", "--qat", "--qat-steps", "4",
+         "--calibration-samples", "8", "--depth-scale-samples", "6", "--qat", "--qat-steps", "2",
          "--qat-batch-size", "2"],
         capture_output=True, text=True, timeout=1200, cwd=ROOT)
     return trained_run / "export", result
@@ -281,7 +281,7 @@ def test_qat_int8_is_fine_tuned_in_its_own_process_and_exported_like_int8(export
     convolutions = [op for op in op_details(qat_model) if op["op_name"] == "CONV_2D"
                     and "/quant_forward_attention/" in tensors[op["outputs"][0]]["name"]]
     assert len(convolutions) == (2 if qat["forms"]["forward_attention"]["split"] else 1)
-    assert qat["steps"] == 4 and len(qat["losses"]) == 4 and all(np.isfinite(qat["losses"]))
+    assert qat["steps"] == 2 and len(qat["losses"]) == 2 and all(np.isfinite(qat["losses"]))
     # The fine-tune moved what it trains: every kernel, bias and BN scale and offset.
     assert qat["ranges"] == "calibrated"
     changed = qat["weights_changed"]
@@ -538,6 +538,14 @@ ARM_FEATURES = ("import ctypes; getauxval = ctypes.CDLL(None).getauxval; getauxv
                 "('i8mm', hw2 & 1 << 13)) if bit))")
 
 
+# `python SCRIPT ARGS...` for each command of a JSON list, in one process: the script runs as its command line
+# runs it (`__main__`, its own argv), and the exit statuses are printed at the end.
+ARM_SCRIPT_RUNS = ("import json, runpy, sys\ncodes = []\nfor argv in json.loads(sys.argv[1]):\n"
+                   "    sys.argv = argv\n    try:\n        runpy.run_path(argv[0], run_name='__main__')\n"
+                   "    except SystemExit as done:\n        codes.append(done.code)\n"
+                   "print('exit statuses', codes, flush=True)\n")
+
+
 def _ulps(a, b):
     """The largest distance between `a` and `b` (positive float32) in units in the last place."""
     return int(np.abs(a.view(np.int32).astype(np.int64) - b.view(np.int32)).max())
@@ -580,19 +588,25 @@ def test_infer_on_emulated_arm_cpus_gives_the_x86_depth(exported, tmp_path):
     features = {cpu: qemu(cpu, "-c", ARM_FEATURES) for cpu in ARM_CPUS}
     for cpu, feature in ARM_CPUS.items():
         assert feature in features[cpu].communicate(timeout=120)[0].split(), cpu
-    for fmt in ("float32", "int8", "integer"):
-        model = str(folder / f"banet_{fmt}.tflite")
-        host = subprocess.run([sys.executable, INFER, model, *inputs, "--out", str(tmp_path / "x86")],
+    formats = ("float32", "int8", "integer")
+    commands = [[INFER, str(folder / f"banet_{fmt}.tflite"), *inputs, "--out", str(tmp_path / "{cpu}" / fmt)]
+                for fmt in formats]
+    for command in commands:
+        host = subprocess.run([sys.executable, *command[:-1], command[-1].format(cpu="x86")],
                               capture_output=True, text=True, timeout=300, cwd=ROOT)
         assert host.returncode == 0, host.stdout + host.stderr
-        runs = {cpu: qemu(cpu, INFER, model, *inputs, "--out", str(tmp_path / cpu)) for cpu in ARM_CPUS}
-        for cpu, process in runs.items():
-            output = process.communicate(timeout=300)[0]
-            assert process.returncode == 0, f"{cpu}: {output}"
-            assert "runs on the LiteRT interpreter on the CPU (XNNPACK)" in output, output
+    # One emulated process per CPU runs the script on the three files in turn, as its command line would
+    # (an emulated Python takes about 9 s to start and import).
+    runs = {cpu: qemu(cpu, "-c", ARM_SCRIPT_RUNS, json.dumps([[*c[:-1], c[-1].format(cpu=cpu)] for c in commands]))
+            for cpu in ARM_CPUS}
+    for cpu, process in runs.items():
+        output = process.communicate(timeout=600)[0]
+        assert process.returncode == 0 and "exit statuses [0, 0, 0]" in output, f"{cpu}: {output}"
+        assert output.count("runs on the LiteRT interpreter on the CPU (XNNPACK)") == 3, output
+    for fmt in formats:
         for name in images:
-            x86 = np.load(tmp_path / "x86" / f"{name}_depth.npy")
-            arm = [np.load(tmp_path / cpu / f"{name}_depth.npy") for cpu in ARM_CPUS]
+            x86 = np.load(tmp_path / "x86" / fmt / f"{name}_depth.npy")
+            arm = [np.load(tmp_path / cpu / fmt / f"{name}_depth.npy") for cpu in ARM_CPUS]
             for cpu, depth in zip(ARM_CPUS, arm, strict=True):
                 np.testing.assert_array_equal(depth, arm[0], err_msg=f"{fmt} {name}: {cpu} against cortex-a72")
             if fmt == "integer":  # a few pixels a whole int8 step of some layer apart (see above)

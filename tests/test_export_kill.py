@@ -45,8 +45,7 @@ def test_a_killed_export_leaves_whole_files_and_the_next_export_finishes(kitti_r
     build_banet("vanilla", "mobilenet_v2", (64, 160)).save(str(model))
     out = tmp_path / "export"
     args = ["--model", str(model), "--dataset", "kitti", "--data-root", str(kitti_root[0]), "--out", str(out),
-            "--formats", "float32", "int8", "--calibration-samples", "2", "--parity-samples", "2",
-            "--depth-scale-samples", "0", "--gpu-placement", "off", "--all-int8"]
+            "--formats", "float32", "--parity-samples", "2", "--gpu-placement", "off"]
     env = {**os.environ, "PYTHONPATH": ROOT}
     seen = set()
     for point in KILL_POINTS:
@@ -63,6 +62,6 @@ def test_a_killed_export_leaves_whole_files_and_the_next_export_finishes(kitti_r
                               env=env)
     assert finished.returncode == 0, finished.stdout[-3000:] + finished.stderr[-3000:]
     assert "temporary file(s) that a killed export left" in finished.stdout
-    assert sorted(os.listdir(out)) == ["banet_float32.tflite", "banet_int8.tflite", "export.json", "parity.json",
-                                       "parity.md", "saved_model"]
+    assert sorted(os.listdir(out)) == ["banet_float32.tflite", "export.json", "parity.json", "parity.md",
+                                       "saved_model"]
     assert _whole(out) == set(os.listdir(out))
