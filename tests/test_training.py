@@ -278,7 +278,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(kitti_root, tmp_path,
 
     monkeypatch.setattr(trainer_module, "get_loss", poisoned)
     data = DataConfig(dataset="kitti", data_root=str(kitti_root[0]), input_size=(96, 320), downsample=4)
-    model = ModelConfig(backbone="mobilenet_v2", input_size=(96, 320))
+    model = ModelConfig(variant="vanilla", backbone="mobilenet_v2", input_size=(96, 320))  # the loss, not the head
     train = TrainConfig(out_dir=str(tmp_path), name="nan", epochs=1, steps_per_epoch=4, batch_size=2,
                         checkpoint_every_steps=1, val_split="val", max_val_samples=2)
     with pytest.raises(trainer_module.TrainingDiverged, match=r"loss became nan at step 3 .*last good checkpoint"):
