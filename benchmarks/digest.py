@@ -7,9 +7,11 @@ Builds the model with random weights (the file's size, the only thing the
 check's time depends on, is that of a trained one), converts it to float32
 with the project's export code and embeds its metadata, as the export does.
 Then, `--runs` times each, in turn: reading the file, the digest check
-alone (`metadata.verified`), and the interpreter's load of the bytes
+alone (`metadata.verified`), the interpreter's load of the bytes
 (`Interpreter` and `allocate_tensors`), which `DepthModel` runs after the
-check. Prints the medians and writes them as JSON with the CPU.
+check, and the first invocation (where XNNPACK packs the weights): the
+time from a file on disk to its first depth. Prints the medians and the
+check's share of that time, and writes them as JSON with the CPU.
 A benchmark, not a test: nothing is asserted.
 """
 
@@ -61,28 +63,36 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     with tempfile.TemporaryDirectory() as folder:
         path = args.model or build_densenet161(folder)
-        times: dict[str, list[float]] = {"read_ms": [], "digest_check_ms": [], "interpreter_load_ms": []}
+        keys = ("read_ms", "digest_check_ms", "interpreter_load_ms", "first_invoke_ms")
+        times: dict[str, list[float]] = {key: [] for key in keys}
         for _ in range(args.runs):
-            start = time.perf_counter()
+            marks = [time.perf_counter()]
             with open(path, "rb") as f:
                 content = f.read()
-            checked = time.perf_counter()
+            marks.append(time.perf_counter())
             _, holds = metadata.verified(content, path)
-            loaded = time.perf_counter()
+            marks.append(time.perf_counter())
             interpreter = interpreter_of(2, model_content=content)
             interpreter.allocate_tensors()
-            done = time.perf_counter()
+            marks.append(time.perf_counter())
+            details = interpreter.get_input_details()[0]
+            interpreter.set_tensor(details["index"], np.zeros(details["shape"], details["dtype"]))
+            interpreter.invoke()
+            marks.append(time.perf_counter())
             del interpreter
-            for key, (a, b) in zip(times, ((start, checked), (checked, loaded), (loaded, done)), strict=True):
+            for key, a, b in zip(keys, marks, marks[1:], strict=False):
                 times[key].append(1000.0 * (b - a))
         size = os.path.getsize(path)
     result = {"model": args.model or "BANet-full densenet161 192x608 float32 (random weights)",
               "size_mb": round(size / 1e6, 1), "digest_holds": holds, "runs": args.runs, "cpu": cpu_description(),
               **{key: round(float(np.median(value)), 1) for key, value in times.items()}}
-    result["check_over_load"] = round(result["digest_check_ms"] / result["interpreter_load_ms"], 3)
+    to_depth = sum(result[key] for key in keys)
+    result["check_share_of_first_depth"] = round(result["digest_check_ms"] / to_depth, 3)
     print(f"{result['model']}: {result['size_mb']} MB on {result['cpu']['name']}: read {result['read_ms']} ms, "
-          f"digest check {result['digest_check_ms']} ms, interpreter load {result['interpreter_load_ms']} ms "
-          f"(check/load {result['check_over_load']}), medians of {args.runs}")
+          f"digest check {result['digest_check_ms']} ms, interpreter load {result['interpreter_load_ms']} ms, "
+          f"first invoke {result['first_invoke_ms']} ms; the check is "
+          f"{100 * result['check_share_of_first_depth']:.1f} % of the {to_depth:.0f} ms from the file to its first "
+          f"depth (medians of {args.runs})")
     fileio.write_json(args.out, result)
     return 0
 

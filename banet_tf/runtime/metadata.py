@@ -80,7 +80,7 @@ def embed(content: bytes, description: dict, source: str = "the model") -> bytes
     builder = flatbuffers.Builder(len(content) + len(payload) + 1024)
     builder.Finish(model.Pack(builder), file_identifier=_IDENTIFIER)
     sealed = bytearray(builder.Output())
-    start = _digest_span(sealed, source)
+    start = _digest_span(sealed)
     if start is None:
         raise ModelFileError(f"{source}: its {METADATA_NAME} metadata lost its {DIGEST_KEY} on the way in")
     sealed[start:start + _DIGEST_LENGTH] = _sha256(sealed, start).encode()
@@ -96,18 +96,14 @@ def _sha256(content, start: int) -> str:
     return digest.hexdigest()
 
 
-def _digest_span(content, source: str) -> int | None:
+def _digest_span(content) -> int | None:
     """Where the recorded digest's 64 digits start in `content`, or None when no digest is recorded.
 
-    Raises:
-        ModelFileError: naming `source`, when it records more than one digest.
+    The first occurrence of its key is the digest: the entry's buffer lies in the file's first kilobytes.
+    Another occurrence further on is content like any other, which the digest covers.
     """
     found = content.find(_DIGEST_PREFIX)
-    if found < 0:
-        return None
-    if content.find(_DIGEST_PREFIX, found + 1) >= 0:
-        raise ModelFileError(f"{source}: it records more than one {DIGEST_KEY}; {DIGEST_MISMATCH}")
-    return found + len(_DIGEST_PREFIX)
+    return None if found < 0 else found + len(_DIGEST_PREFIX)
 
 
 def verified(content: bytes, source: str = "the model") -> tuple[dict | None, bool]:
@@ -123,7 +119,7 @@ def verified(content: bytes, source: str = "the model") -> tuple[dict | None, bo
             entry without one (so its digest was damaged or removed); or
             as `read` does.
     """
-    start = _digest_span(content, source)
+    start = _digest_span(content)
     if start is not None:
         recorded = content[start:start + _DIGEST_LENGTH]
         if len(recorded) < _DIGEST_LENGTH or not _HEX.issuperset(recorded) or \

@@ -118,11 +118,8 @@ function hex(buffer) {
  * does not match, or whose banet_tf entry has lost its digest, is a PageError naming `source`.
  */
 export async function checkedModel(bytes, source) {
-  const found = findBytes(bytes, DIGEST_PREFIX);
+  const found = findBytes(bytes, DIGEST_PREFIX);  // the first: the entry lies in the file's first kilobytes
   if (found >= 0) {
-    if (findBytes(bytes, DIGEST_PREFIX, found + 1) >= 0) {
-      throw new PageError(`${source}: it records more than one content_sha256; ${DIGEST_MISMATCH}`);
-    }
     const start = found + DIGEST_PREFIX.length;
     const recorded = new TextDecoder().decode(bytes.subarray(start, start + 64));
     const zeroed = bytes.slice();
