@@ -357,10 +357,19 @@ def test_a_second_look_checks_only_what_changed(kitti_root, tmp_path, monkeypatc
     assert len(third) == len(first) - 1 and removed_name not in {s.name for s in third.samples}
     # Only the mended sample (back-dated since the cache saw it) is checked, unless it was the one removed.
     assert set(inspected) == {"2011_09_26_drive_0001_sync/image_02/0000000005"} - {removed_name}
-    # A cache that is corrupt, or from another version, is ignored with one line, and rewritten.
+    # A cache that is corrupt, changed, or from another version, is ignored with one line, and rewritten.
+    import hashlib
+
+    def sealed(body: str) -> str:  # a cache file as another version would have written it, its digest whole
+        return hashlib.sha256(body.encode()).hexdigest() + "\n" + body
+
     path = tmp_path / "cache" / "index" / cache_file
-    for spoil, why in ((lambda text: text[: len(text) // 2], "unreadable"),
-                       (lambda text: text.replace(f'"version":{index_cache.VERSION}', '"version":0', 1),
+    digest_changed = "its content does not match the digest it was written with"
+    for spoil, why in ((lambda text: text[: len(text) // 2], digest_changed),
+                       (lambda text: text.replace('"image_size":[', '"image_size":[1', 1), digest_changed),
+                       (lambda text: sealed(text.partition("\n")[2][:-9]), "unreadable"),
+                       (lambda text: sealed(text.partition("\n")[2].replace(f'"version":{index_cache.VERSION}',
+                                                                            '"version":0', 1)),
                         "written by index cache version 0")):
         path.write_text(spoil(path.read_text()))
         capsys.readouterr()

@@ -107,7 +107,8 @@ def _fuzz(reader: str, original, tmp_path) -> list[dict]:
     out = tmp_path / f"{reader}.jsonl"
     env = dict(os.environ, PYTHONPATH=ROOT)
     if reader == "index_cache":
-        env["FUZZ_CACHE_KEY"] = json.dumps(json.loads(original.read_text())["key"])
+        body = original.read_text().partition("\n")[2]  # after the digest line
+        env["FUZZ_CACHE_KEY"] = json.dumps(json.loads(body)["key"])
     done = subprocess.run([sys.executable, WORKER, reader, str(original), str(MUTATIONS), str(SEED), str(out)],
                           capture_output=True, text=True, timeout=600, env=env)
     records = [json.loads(line) for line in out.read_text().splitlines()] if out.is_file() else []

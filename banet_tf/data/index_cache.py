@@ -86,12 +86,21 @@ def trusted(files: list, written_ns: int) -> bool:
 
 
 def load(path: str, key: dict) -> tuple[dict, int]:
-    """`({sample name: entry}, written_ns)` of a cache file; `({}, 0)` if absent, corrupt or foreign."""
+    """`({sample name: entry}, written_ns)` of a cache file; `({}, 0)` if absent, corrupt or foreign.
+
+    The file is the SHA-256 of its JSON on the first line, then the JSON: the digest is checked on the bytes
+    before they are parsed, so a changed value that still parses is not trusted.
+    """
     if not os.path.isfile(path):
         return {}, 0
     try:
-        with open(path, encoding="utf-8") as f:
-            content = json.load(f)
+        with open(path, "rb") as f:
+            digest, _, body = f.read().partition(b"\n")
+        if hashlib.sha256(body).hexdigest().encode() != digest:
+            _warn(path, "its content does not match the digest it was written with (damaged, changed, or an "
+                        "older version's)")
+            return {}, 0
+        content = json.loads(body)
         if not isinstance(content, dict) or "version" not in content:
             raise ValueError("not an index cache")
         if content["version"] != VERSION:
@@ -103,9 +112,6 @@ def load(path: str, key: dict) -> tuple[dict, int]:
         entries, written_ns = content["entries"], content["written_ns"]
         if not isinstance(entries, dict) or not isinstance(written_ns, int):
             raise ValueError("entries is not a mapping, or written_ns not an integer")
-        if content.get("sha256") != _digest(key, written_ns, entries):
-            _warn(path, "its content does not match the digest it was written with (damaged or changed)")
-            return {}, 0
         return entries, written_ns
     except (OSError, ValueError, KeyError, TypeError, RecursionError) as error:  # JSONDecodeError: a ValueError
         _warn(path, f"unreadable ({type(error).__name__}: {error})")
@@ -113,16 +119,9 @@ def load(path: str, key: dict) -> tuple[dict, int]:
 
 
 def save(path: str, key: dict, entries: dict) -> None:
-    written_ns = time.time_ns()
-    content = {"version": VERSION, "key": key, "written_ns": written_ns, "entries": entries,
-               "sha256": _digest(key, written_ns, entries)}
-    fileio.write_text(path, json.dumps(content, separators=(",", ":")) + "\n")
-
-
-def _digest(key: dict, written_ns: int, entries: dict) -> str:
-    """The SHA-256 of what a cache file says, in one canonical form, so that a changed value is not trusted."""
-    canonical = json.dumps([key, written_ns, entries], sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(canonical.encode()).hexdigest()
+    content = {"version": VERSION, "key": key, "written_ns": time.time_ns(), "entries": entries}
+    body = (json.dumps(content, separators=(",", ":")) + "\n").encode()
+    fileio.write_bytes(path, hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
 
 
 def as_json(value):
