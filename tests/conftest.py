@@ -1,6 +1,11 @@
 import os
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+# With several test processes on the machine's cores (pytest-xdist), each one's TensorFlow ops run on one
+# thread, and so do the processes it starts: the processes fill the cores, where each one's own pool of a
+# thread per core would spin and wait beside the others'. Alone (`-n 0`), TensorFlow takes every core.
+if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) > 1:
+    os.environ.setdefault("TF_NUM_INTRAOP_THREADS", "1")
 
 import numpy as np
 import pytest
