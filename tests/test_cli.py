@@ -107,6 +107,10 @@ def test_hostile_files_get_one_line_naming_the_file_and_what_is_wrong(kitti_root
     _one_error_line(_python(["deploy/infer_tflite.py", str(model), str(huge), "--out", str(tmp_path / "out")]),
                     f"error: {huge}: 60000 x 60000 pixels (3600.0 MP) is over the 100 MP limit")
     assert not (tmp_path / "out").exists()
+    small = tmp_path / "small.png"
+    small.write_bytes(png_claiming(40, 30))
+    _one_error_line(_python(["deploy/infer_tflite.py", str(model), str(small), "--max-pixels", "1000", "--out",
+                             str(tmp_path / "out")]), f"error: {small}: 40 x 30 pixels (0.0 MP) is over the 0.001 MP")
     config = tmp_path / "bad.yaml"
     config.write_text("data:\n  data_root: /data/kitti\nmodel: [unclosed\n")
     _one_error_line(_python(["training/fit.py", "--config", str(config)]), f"error: {config}:4:1: not valid YAML: ")
