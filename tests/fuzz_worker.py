@@ -135,9 +135,9 @@ def _jpeg_with_size(content: bytes, width: int, height: int) -> bytes:
 def _npy_with_shape(content: bytes, shape: str) -> bytes:
     header_length = struct.unpack("<H", content[8:10])[0]
     header = content[10:10 + header_length].decode("latin1")
-    changed = re.sub(r"'shape': \([^)]*\)", f"'shape': {shape}", header)
-    changed = changed.rstrip("\n").rstrip() + " " * max(0, header_length - len(changed.rstrip("\n").rstrip()) - 1)
-    return content[:10] + (changed + "\n").encode("latin1")[:header_length] + content[10 + header_length:]
+    changed = re.sub(r"'shape': \([^)]*\)", f"'shape': {shape}", header).rstrip()
+    changed = changed.ljust(header_length - 1)[:header_length - 1] + "\n"  # the header keeps its length
+    return content[:10] + changed.encode("latin1") + content[10 + header_length:]
 
 
 def _number_changed(content: bytes, rng, value: bytes) -> bytes:

@@ -45,15 +45,21 @@ def png_header(path: str) -> tuple[int, int, int, int]:
         ValueError: not a PNG, or truncated (no IEND chunk at the end).
     """
     with open(path, "rb") as f:
-        head = f.read(33)
-        if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
-            raise ValueError("not a PNG file (bad signature or header)")
-        width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
-        f.seek(0, os.SEEK_END)
-        size = f.tell()
-        f.seek(max(0, size - 12))
-        if not f.read(12).endswith(_PNG_IEND):
-            raise ValueError(f"truncated PNG: no IEND chunk at the end of its {size} bytes")
+        return png_header_of(f)
+
+
+def png_header_of(f) -> tuple[int, int, int, int]:
+    """`png_header` of a file already open (binary), read from its start and its end."""
+    f.seek(0)
+    head = f.read(33)
+    if len(head) < 33 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise ValueError("not a PNG file (bad signature or header)")
+    width, height, bit_depth, colour_type = struct.unpack(">IIBB", head[16:26])
+    f.seek(0, os.SEEK_END)
+    size = f.tell()
+    f.seek(max(0, size - 12))
+    if not f.read(12).endswith(_PNG_IEND):
+        raise ValueError(f"truncated PNG: no IEND chunk at the end of its {size} bytes")
     return height, width, bit_depth, colour_type
 
 

@@ -19,7 +19,7 @@ import dataclasses
 import os
 import struct
 
-from banet_tf.data.headers import png_header
+from banet_tf.data.headers import png_header_of
 from banet_tf.errors import InputError
 
 DEFAULT_MAX_PIXELS = 100_000_000
@@ -71,9 +71,9 @@ def max_pixels() -> int:
     return value
 
 
-def check_size(height: int, width: int, source: str, limit: int | None = None) -> None:
+def check_size(height: int, width: int, source: str) -> None:
     """Refuses an image of `height` x `width` that is empty or over the pixel limit, naming `source`."""
-    limit = max_pixels() if limit is None else limit
+    limit = max_pixels()
     if height < 1 or width < 1:
         raise InputError(f"{source}: its header says {width} x {height} pixels; an image cannot be empty")
     if height * width > limit:
@@ -81,7 +81,7 @@ def check_size(height: int, width: int, source: str, limit: int | None = None) -
                          f"{limit / 1e6:g} MP limit ({MAX_PIXELS_VARIABLE} sets another); refused before decoding")
 
 
-def image_header(path: str, limit: int | None = None) -> ImageHeader:
+def image_header(path: str) -> ImageHeader:
     """The header of the image at `path`, checked: a known format, a size within the pixel limit, known channels.
 
     Raises:
@@ -94,12 +94,12 @@ def image_header(path: str, limit: int | None = None) -> ImageHeader:
             head = f.read(64)
             f.seek(0, os.SEEK_END)
             size = f.tell()
-            header = _parse(path, f, head, size)
+            header = _parse(path, f, head, size)  # one open: the index reads tens of thousands
     except InputError:
         raise
     except (OSError, ValueError, struct.error) as error:
         raise InputError(f"{path}: not a readable image: {error}") from None
-    check_size(header.height, header.width, path, limit)
+    check_size(header.height, header.width, path)
     if header.channels not in (1, 2, 3, 4) or header.bit_depth not in (1, 2, 4, 8, 16):
         raise InputError(f"{path}: a {header.format} of {header.channels} channel(s) at {header.bit_depth} bits; "
                          "1 to 4 channels of up to 16 bits are read")
@@ -108,7 +108,7 @@ def image_header(path: str, limit: int | None = None) -> ImageHeader:
 
 def _parse(path: str, f, head: bytes, size: int) -> ImageHeader:
     if head.startswith(b"\x89PNG"):
-        height, width, bit_depth, colour = png_header(path)
+        height, width, bit_depth, colour = png_header_of(f)
         if colour not in _PNG_CHANNELS:
             raise ValueError(f"unknown PNG colour type {colour}")
         return ImageHeader("PNG", height, width, _PNG_CHANNELS[colour], bit_depth)
