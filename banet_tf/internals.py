@@ -12,6 +12,9 @@ library: each function takes the library's object, so the TensorFlow-free runtim
 - `tf_keras_consumers`: tf_keras's `Layer._outbound_nodes`: which layers read a layer's output.
 - `rerun_quantization_debugger`: TF's `QuantizationDebugger._quant_interpreter` and `_initialize_stats`. The
   debugger takes no quantized model but its own.
+- `tf_function_memory_optimizer_off`: the Grappler options of TF's eager function calls
+  (`context.function_call_options`). `tf.config.optimizer.set_experimental_options` has no toggle for the
+  memory optimizer, whose AddN rewrite makes gradients differ from run to run (`banet_tf.determinism`).
 """
 
 from __future__ import annotations
@@ -49,3 +52,17 @@ def rerun_quantization_debugger(debugger, interpreter_class, quantized_model: by
     debugger._quant_interpreter = interpreter_class(model_content=quantized_model)
     debugger._initialize_stats()
     debugger.run()
+
+
+def tf_function_memory_optimizer_off(eager_context) -> None:
+    """Turns Grappler's memory optimizer off for the `tf.function` calls this thread makes from now on.
+
+    `eager_context` is `tensorflow.python.eager.context.context()`. A function is optimized on its first call,
+    so this holds for the functions first called after it.
+    """
+    from tensorflow.core.protobuf import config_pb2, rewriter_config_pb2
+
+    options = eager_context.function_call_options
+    config = config_pb2.ConfigProto.FromString(options.config_proto_serialized)
+    config.graph_options.rewrite_options.memory_optimization = rewriter_config_pb2.RewriterConfig.NO_MEM_OPT
+    options.config_proto_serialized = config

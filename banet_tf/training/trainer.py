@@ -14,7 +14,10 @@ A run folder `<out_dir>/<name>/` holds:
 - `best.keras`: the model with the best validation score so far;
 - `tensorboard/`: losses, learning rate and validation metrics;
 - `metrics.json`: the validation table of the best model, the constant-median
-  baseline on the same split, and training throughput and peak memory;
+  baseline on the same split, and the steps and epochs trained: with
+  `--deterministic`, the same bytes on every run of one command;
+- `throughput.json`: this process's images per second, peak memory and
+  seconds (a resumed run counts its own part);
 - `train_log.jsonl`: one line per step (step, epoch, loss, learning rate);
 - `bad_samples_<split>.jsonl`: samples skipped with `skip_bad`.
 
@@ -31,6 +34,7 @@ import resource
 import shutil
 import signal
 import time
+import zipfile
 
 import keras
 import tensorflow as tf
@@ -40,6 +44,7 @@ from banet_tf.config import DataConfig, ModelConfig, TrainConfig
 from banet_tf.data.camera import CAMERA_FILE, describe_camera, training_camera
 from banet_tf.data.pipeline import build_dataset, naming_bad_files
 from banet_tf.data.registry import index_dataset
+from banet_tf.determinism import enable_determinism
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import format_metrics_table
@@ -49,6 +54,8 @@ from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, make_eval_step, median_depth
 from banet_tf.training.run_folder import check_resume_config, config_dict, holds_run, resolve_run_dir, truncate_log
 from banet_tf.training.state import TrainingState, variables_by_name
+
+THROUGHPUT_FILE = "throughput.json"
 
 
 class TrainingDiverged(RuntimeError):
@@ -75,6 +82,24 @@ def _save_keras(model: keras.Model, path: str) -> None:
     # training settings, and a loaded model is for one device.
     with fileio.atomic_path(path) as tmp:
         model.save(tmp)
+        _without_timestamps(tmp)
+
+
+def _without_timestamps(path: str) -> None:
+    """Rewrites a `.keras` archive without the times Keras puts in it, so that the same weights give the same
+    bytes: the entries' modification times, and `metadata.json`'s `date_saved` (which Keras' loader never reads).
+    """
+    with zipfile.ZipFile(path) as source:
+        entries = [(info, source.read(info)) for info in source.infolist()]
+    with zipfile.ZipFile(path, "w") as target:
+        for info, data in entries:
+            if info.filename == "metadata.json":
+                metadata = json.loads(data)
+                metadata.pop("date_saved", None)
+                data = json.dumps(metadata).encode()
+            fixed = zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0))
+            fixed.compress_type, fixed.external_attr = info.compress_type, info.external_attr
+            target.writestr(fixed, data)
 
 
 def _peak_memory_mb() -> float:
@@ -97,7 +122,7 @@ class Trainer:
         self.losses: list[float] = []  # this process's training losses, step by step
         self.batch_names: list[list[str]] = []  # the samples of each of those steps
         if data.deterministic:
-            tf.config.experimental.enable_op_determinism()
+            enable_determinism()
 
     # --- set-up -----------------------------------------------------------------------------------
 
@@ -116,7 +141,7 @@ class Trainer:
             os.makedirs(self.run_dir, exist_ok=True)
             if not self.train_config.resume:
                 # A run that died before its first checkpoint leaves nothing to continue: start clean.
-                for stale in ("train_log.jsonl", "best.keras", "best_epoch.json", "metrics.json"):
+                for stale in ("train_log.jsonl", "best.keras", "best_epoch.json", "metrics.json", THROUGHPUT_FILE):
                     if os.path.exists(os.path.join(self.run_dir, stale)):
                         os.remove(os.path.join(self.run_dir, stale))
                 shutil.rmtree(os.path.join(self.run_dir, "tensorboard"), ignore_errors=True)
@@ -340,19 +365,19 @@ class Trainer:
                                   {"epoch": epoch + 1, "step": state.value("step"), "val": metrics})
 
     def _finish(self, val_ds, baseline_m, images, train_seconds, wall_seconds, state) -> dict:
+        # What the run did, the same on every run of one command (metrics.json), apart from what this
+        # process measured of the machine (throughput.json: a resumed run counts its own part only).
+        done = {"steps": state.value("step"), "epochs": state.value("epoch"),
+                "replicas": self.strategy.num_replicas_in_sync, "strategy": type(self.strategy).__name__}
         throughput = {
             "images_per_s": images / train_seconds if train_seconds else None,
             "peak_memory_mb": _peak_memory_mb(),
             "images": images,
-            "steps": state.value("step"),
-            "epochs": state.value("epoch"),
             "train_seconds": train_seconds,
             "wall_seconds": wall_seconds,
-            "replicas": self.strategy.num_replicas_in_sync,
-            "strategy": type(self.strategy).__name__,
         }
         if not self.chief:
-            return {"train": throughput}
+            return {"train": done, "throughput": throughput}
         best_path = os.path.join(self.run_dir, "best.keras")
         best = read_json(os.path.join(self.run_dir, "best_epoch.json"))
         # The table is the best model's, evaluated again from the saved file.
@@ -365,17 +390,18 @@ class Trainer:
             "val_split": self.train_config.val_split,
             "best_epoch": best["epoch"],
             "baseline_depth_m": baseline_m,
-            "train": throughput,
-            "model": best_path,
+            "train": done,
+            "model": os.path.basename(best_path),  # beside metrics.json: the run folder may move
         }
         fileio.write_json(os.path.join(self.run_dir, "metrics.json"), summary)
+        fileio.write_json(os.path.join(self.run_dir, THROUGHPUT_FILE), throughput)
         self.log(format_metrics_table({"BANet": summary["val"], "baseline": summary["baseline"]}))
         self.log(f"AbsRel {100 * summary['relative_absrel_improvement']:.1f} % below the constant baseline; "
                  f"{throughput['images_per_s']:.1f} images/s, peak memory "
                  f"{throughput['peak_memory_mb']:.0f} MB; run folder {self.run_dir}")
-        return summary
+        return {**summary, "throughput": throughput}
 
 
 def train(data: DataConfig, model: ModelConfig, train_config: TrainConfig, log=print) -> dict:
-    """Trains and evaluates; returns what `metrics.json` holds."""
+    """Trains and evaluates; returns what `metrics.json` holds, with `throughput.json`'s as `"throughput"`."""
     return Trainer(data, model, train_config, log=log).run()
