@@ -12,6 +12,9 @@ library: each function takes the library's object, so the TensorFlow-free runtim
 - `tf_keras_consumers`: tf_keras's `Layer._outbound_nodes`: which layers read a layer's output.
 - `rerun_quantization_debugger`: TF's `QuantizationDebugger._quant_interpreter` and `_initialize_stats`. The
   debugger takes no quantized model but its own.
+- `keras_ordered_export_archive`: Keras 3's `ExportArchive._filter_and_track_resources` and the archive's
+  `_tf_trackable._all_variables`. The archive lists the variables its endpoints capture in an order that
+  changes from process to process, and a SavedModel's bytes with it; there is no public way to order them.
 - `tf_function_memory_optimizer_off`: the Grappler options of TF's eager function calls
   (`context.function_call_options`). `tf.config.optimizer.set_experimental_options` has no toggle for the
   memory optimizer, whose AddN rewrite makes gradients differ from run to run (`banet_tf.determinism`).
@@ -66,3 +69,19 @@ def tf_function_memory_optimizer_off(eager_context) -> None:
     config = config_pb2.ConfigProto.FromString(options.config_proto_serialized)
     config.graph_options.rewrite_options.memory_optimization = rewriter_config_pb2.RewriterConfig.NO_MEM_OPT
     options.config_proto_serialized = config
+
+
+def keras_ordered_export_archive(archive_class, model):
+    """A `keras.export.ExportArchive` (`archive_class`) whose SavedModel lists the variables `model`'s endpoints
+    use in `model.variables`' order (variables of no layer of `model` last, as captured)."""
+    rank = {id(variable.value): i for i, variable in enumerate(model.variables)}
+    # `ExportArchive()` makes an archive of the backend's own class (its `__new__`): that class is the one to extend.
+
+    class OrderedExportArchive(type(archive_class())):
+        def _filter_and_track_resources(self):
+            super()._filter_and_track_resources()
+            captured = list(enumerate(self._tf_trackable._all_variables))
+            captured.sort(key=lambda item: (rank.get(id(item[1]), len(rank)), item[0]))
+            self._tf_trackable._all_variables = [variable for _, variable in captured]
+
+    return OrderedExportArchive()

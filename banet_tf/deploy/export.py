@@ -24,6 +24,7 @@ int8 and the float model's accuracy: `banet_tf.deploy.int8`.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 import shutil
@@ -33,6 +34,7 @@ import keras
 import tensorflow as tf
 
 import banet_tf
+from banet_tf import internals
 from banet_tf.deploy.conversion import converted, make_converter
 from banet_tf.deploy.forms import apply_forms, differ
 from banet_tf.deploy.int8 import INT8_TARGET, Int8Report, convert_int8
@@ -65,7 +67,9 @@ def export_saved_model(model, path: str) -> str:
     the complete export or absent.
     """
     h, w = input_size_of(model)
-    archive = keras.export.ExportArchive()
+    # The variables in the model's own order: the archive's own is that of their capture, which changes
+    # from process to process, and the bytes of the SavedModel with it.
+    archive = internals.keras_ordered_export_archive(keras.export.ExportArchive, model)
     archive.track(model)
     archive.add_endpoint(
         name="serving_default",
@@ -78,6 +82,7 @@ def export_saved_model(model, path: str) -> str:
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             archive.write_out(tmp)
+        _content_uuid(os.path.join(tmp, "fingerprint.pb"))
         if os.path.exists(path):
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -85,6 +90,23 @@ def export_saved_model(model, path: str) -> str:
         if os.path.exists(tmp):
             shutil.rmtree(tmp)
     return path
+
+
+def _content_uuid(fingerprint_path: str) -> None:
+    """Gives a SavedModel's fingerprint a UUID drawn from its content hashes, where TensorFlow draws one at random
+    on every save: the same model then writes the same bytes. (The UUID names a save; the hashes beside it,
+    which TensorFlow computes from the graph, the signatures, the objects and the checkpoint, stay as they are.)
+    """
+    from tensorflow.core.protobuf import fingerprint_pb2
+
+    fingerprint = fingerprint_pb2.FingerprintDef()
+    with open(fingerprint_path, "rb") as f:
+        fingerprint.ParseFromString(f.read())
+    fingerprint.uuid = ""
+    hashes = fingerprint.SerializeToString(deterministic=True)
+    fingerprint.uuid = str(int.from_bytes(hashlib.sha256(hashes).digest()[:16], "big"))
+    with open(fingerprint_path, "wb") as f:
+        f.write(fingerprint.SerializeToString(deterministic=True))
 
 
 def export_saved_models(model, out: str, forms: dict, scratch: str) -> dict[str, str]:

@@ -95,6 +95,12 @@ def parse_args(argv=None):
                              "headless Chromium (the page in banet_tf/web needs Chromium, Node and `npm ci` there; "
                              "where they are absent export.json says placement was not measured); off: do not "
                              "measure")
+    parser.add_argument("--head-forms", choices=("timed", "fixed"), default=None,
+                        help="timed: time each LiteRT form of the head's small convolutions here and keep the "
+                             "fastest (timings move between runs, and with them the files' bytes); fixed: the forms "
+                             "measured fastest on this kind of CPU (with or without int8 dot products), untimed, so "
+                             "that two exports of one model write the same bytes (default: fixed for a run trained "
+                             "with --deterministic, as the sample recipe is, else timed)")
     _add_quantization_arguments(parser)
     args = parser.parse_args(argv)
     # float32 first: int8 needs it, and parity compares against it; int8_gpu's forms come from int8's timings.
@@ -119,7 +125,8 @@ def export_options(args) -> dict:
     return {"formats": tuple(args.formats), "calibration_samples": args.calibration_samples, "threads": args.threads,
             "all_int8": args.all_int8, "int8_target": args.int8_target / 100.0,
             "depth_scale_samples": args.depth_scale_samples, "gpu_placement": args.gpu_placement, "qat": args.qat,
-            "qat_steps": args.qat_steps, "qat_flags": tuple(qat_options.forwarded(args, prefix="qat-"))}
+            "qat_steps": args.qat_steps, "qat_flags": tuple(qat_options.forwarded(args, prefix="qat-")),
+            "head_forms": args.head_forms or "timed"}
 
 
 def parity_options(args) -> dict:
@@ -157,6 +164,8 @@ def main(argv=None) -> int:
             parser.error(f"model file not found: {args.model}")
     else:
         model_path, data, train_split, val_split, out, loss = _run_folder(parser, args)
+        if args.head_forms is None:  # a reproducible run exports reproducibly
+            args.head_forms = "fixed" if data.deterministic else "timed"
 
     # TensorFlow loads here, once the arguments are checked, so that `--help` and argument errors are immediate.
     from banet_tf.data.pipeline import naming_bad_files

@@ -60,6 +60,7 @@ class ExportOptions:
     qat: bool = False
     qat_steps: int = 100
     qat_flags: tuple[str, ...] = ()
+    head_forms: str = "timed"  # or "fixed": `forms.FIXED_FORMS`, untimed, for files that reproduce bit for bit
 
 
 @dataclasses.dataclass
@@ -179,12 +180,13 @@ class _Export:
         folded = fold.fold_output_batchnorms(self.model)
         print(f"  output BNs, {fold.describe(folded)}")
         self.forms, formats = choose_export_forms(self.model, list(self.options.formats), self.options.threads,
-                                                  self.options.qat)
+                                                  self.options.qat, self.options.head_forms)
         self.saved_models = export_saved_models(self.model, self.out, self.forms, self.scratch)
         self._print_saved_models()
         self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
             if {*INTEGER, "integer"} & set(formats) else None
-        self.report = {"model": os.path.abspath(self.model_path), "input_size": list(input_size_of(self.model)),
+        # The model beside the export (`../best.keras` in a run folder): the same report wherever the run lies.
+        self.report = {"model": os.path.relpath(os.path.abspath(self.model_path), os.path.abspath(self.out)), "input_size": list(input_size_of(self.model)),
                        "output_batchnorms": folded, "forms": self.forms, "files": {}}
         self.integer_reports: dict[str, Int8Report] = {}  # the conversion's report of each integer format
         for fmt in (fmt for fmt in formats if fmt != "integer"):

@@ -31,6 +31,15 @@ invocation of each form in turn, and keeps the faster of each;
 `export.json` records the timings and the forms kept (`forms`). A form
 changes how a layer computes, not what (tests/test_blocks.py).
 
+Timings move by a few percent from run to run, and two forms often lie
+within that of each other, so a timed choice can differ between two
+exports of one model, and so can the files' bytes. A reproducible export
+(`--head-forms fixed`, the default for a run trained with
+`--deterministic`) times nothing and takes `FIXED_FORMS`: the forms the
+benchmarks measured fastest on the CPU's kind, with int8 dot products or
+without (`banet_tf.runtime.litert.cpu_description`), as cuDNN's autotuning
+gives way to its heuristics where PyTorch is asked for deterministic runs.
+
 The float32 and float16 files are the ones a GPU runs, so their choice is
 among the forms a GPU delegate takes whole (`gpu_runs`): the attention's
 grouped and split forms stack the maps' planes into 6-D blocks, which
@@ -54,7 +63,7 @@ from banet_tf.fast.planes import from_planes, to_planes
 from banet_tf.layers import BlockConvolution, DirectionalAttention
 from banet_tf.models import names
 from banet_tf.quiet import native_output
-from banet_tf.runtime.litert import interleaved_times_ms, interpreter_of
+from banet_tf.runtime.litert import cpu_description, interleaved_times_ms, interpreter_of
 
 FUSION_LAYER = names.FUSION_LOGITS
 # name -> the layers' attributes; a (1, 1) block is the plain convolution.
@@ -77,6 +86,17 @@ TIMED_RUNS = 100  # interleaved rounds of one invocation of each form
 PRECISIONS = {"int8": ("int8", "dynamic"), "float32": ("float32", "float16")}
 # The precisions whose files must run whole on a GPU: their forms are chosen among `gpu_runs` ones.
 GPU_PRECISIONS = ("float32",)
+HEAD_FORMS = ("timed", "fixed")
+# `--head-forms fixed`: {int8 dot products (VNNI, dotprod): {precision: {group: form}}}, what the export timed
+# fastest on each kind of CPU (benchmarks/README.md: 2-core AMD EPYCs, Zen 3 without VNNI, Zen 4 and 5 with it).
+# A group the table does not name ("stage i 1x1 convs") is plain; a form a GPU must run whole falls back to
+# the first of its group's forms that it does (`gpu_runs`).
+FIXED_FORMS = {
+    True: {"int8": {"fusion": "1x2 blocks", "attention": "4x4 blocks"},
+           "float32": {"fusion": "1x2 blocks", "attention": "4x4 blocks, one convolution"}},
+    False: {"int8": {"fusion": "plain", "attention": "2x4 blocks"},
+            "float32": {"fusion": "plain", "attention": "2x4 blocks, one convolution"}},
+}
 
 
 def gpu_runs(form: dict) -> bool:
@@ -175,6 +195,24 @@ def _choose(layers, forms, timing, threads, runs, precision, gpu: bool) -> dict 
     return report
 
 
+def _fixed_form(what: str, forms: dict, precision: str, gpu: bool, dot_product: bool) -> str:
+    """The form `FIXED_FORMS` gives group `what` (of `forms`, those it offers), a GPU's if `gpu`: the
+    precision's own where a GPU runs it whole, else float32's, else the first of `forms` that a GPU runs."""
+    named = [FIXED_FORMS[dot_product][p].get(what, "plain") for p in (precision, "float32")]
+    allowed = [name for name in forms if not gpu or gpu_runs(forms[name])] or list(forms)
+    return next((name for name in named if name in allowed), allowed[0])
+
+
+def _fix(what, layers, forms, precision, gpu: bool, dot_product: bool) -> dict | None:
+    """Sets on `layers` the form `FIXED_FORMS` names for this kind of CPU, untimed."""
+    if not layers:
+        return None
+    kept = _fixed_form(what, forms, precision, gpu, dot_product)
+    _set(layers, forms[kept])
+    return {"kept": kept, "fixed": {"int8_dot_product": dot_product, "forms": list(forms)},
+            "layers": [layer.name for layer in layers]}
+
+
 def _gpu_choice(timings: dict[str, float], forms: dict) -> tuple[str, dict]:
     """The fastest of `timings`' forms that a GPU runs whole, and what it costs on this CPU against the fastest."""
     fastest = min(timings, key=timings.get)
@@ -206,13 +244,15 @@ def _groups(model) -> dict:
     return groups
 
 
-def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "int8", gpu: bool = False) -> dict:
+def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "int8", gpu: bool = False,
+                 head_forms: str = "timed") -> dict:
     """Sets `model`'s fusion, attention and few-output stage convolutions to their fastest forms here.
 
     Each form is timed in `precision` (one of `PRECISIONS`) under LiteRT;
     with `gpu`, the fastest of those a GPU delegate runs whole is kept
-    (`gpu_runs`). Returns what was timed and kept; `apply_forms` sets a
-    choice again.
+    (`gpu_runs`). With `head_forms="fixed"` nothing is timed: each group
+    takes `FIXED_FORMS`' form for this CPU's kind. Returns what was timed
+    and kept; `apply_forms` sets a choice again.
 
     Returns:
         `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
@@ -220,10 +260,17 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "
         model has no such layer (vanilla), else `{"kept": form,
         "<precision>_ms": {form: median ms}, "layers": [names], "threads":
         threads}`, with `gpu`: `"gpu": {"fastest": form, "cost": kept's
-        time / fastest's}` too.
+        time / fastest's}` too; fixed: `{"kept": form, "fixed":
+        {"int8_dot_product": bool, "forms": [offered]}, "layers": [names]}`.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(PRECISIONS)}.")
+    if head_forms not in HEAD_FORMS:
+        raise ValueError(f"Unknown head forms {head_forms!r}. Valid: {', '.join(HEAD_FORMS)}.")
+    if head_forms == "fixed":
+        dot_product = cpu_description()["int8_dot_product"] is not None
+        return {what: _fix(what, layers, forms, precision, gpu, dot_product)
+                for what, (layers, forms, _) in _groups(model).items()}
     return {what: _choose(layers, forms, timing, threads, runs, precision, gpu)
             for what, (layers, forms, timing) in _groups(model).items()}
 
@@ -244,6 +291,11 @@ def for_gpu(chosen: dict) -> dict:
     for what, report in chosen.items():
         if not report:
             result[what] = report
+            continue
+        if "fixed" in report:  # untimed: the table's GPU form
+            offered = {name: _forms_of(what)[name] for name in report["fixed"]["forms"]}
+            kept = _fixed_form(what, offered, "int8", True, report["fixed"]["int8_dot_product"])
+            result[what] = {**report, "kept": kept}
             continue
         (timings,) = (value for key, value in report.items() if key.endswith("_ms"))
         kept, gpu = _gpu_choice(timings, _forms_of(what))
@@ -317,7 +369,10 @@ def describe(forms: dict) -> str:
     """One line: each kept form with the timings it was chosen on."""
     parts = []
     for what, report in forms.items():
-        if report:
+        if report and "fixed" in report:
+            kind = "with" if report["fixed"]["int8_dot_product"] else "without"
+            parts.append(f"{what}: {report['kept']} (fixed, untimed: the CPU kind {kind} int8 dot products)")
+        elif report:
             (key, timings), = ((k, v) for k, v in report.items() if k.endswith("_ms"))
             timed = ", ".join(f"{name} {ms:.2f} ms" for name, ms in timings.items())
             gpu = report.get("gpu")
@@ -332,7 +387,8 @@ def differ(a: dict, b: dict) -> bool:
     return any((a[what] or {}).get("kept") != (b[what] or {}).get("kept") for what in a)
 
 
-def choose_export_forms(model, formats: list[str], threads: int, qat: bool) -> tuple[dict, list[str]]:
+def choose_export_forms(model, formats: list[str], threads: int, qat: bool,
+                        head_forms: str = "timed") -> tuple[dict, list[str]]:
     """Each form choice the export's `formats` need, timed here: `({choice: {"formats", "chosen"}}, formats)`.
 
     float32's choice (the float32 and float16 files) is among the forms a
@@ -351,7 +407,7 @@ def choose_export_forms(model, formats: list[str], threads: int, qat: bool) -> t
         if taking:
             forms[precision] = {"formats": [fmt for fmt in taking if fmt in members],
                                 "chosen": choose_forms(model, threads, precision=precision,
-                                                       gpu=precision in GPU_PRECISIONS)}
+                                                       gpu=precision in GPU_PRECISIONS, head_forms=head_forms)}
             print(f"  head forms for {', '.join(taking)}, {describe(forms[precision]['chosen'])}")
     if "integer" in formats:  # an accelerator's file: int8's fastest forms within 4-D, as a GPU's
         forms["integer"] = {"formats": [], "chosen": for_gpu(forms["int8"]["chosen"])}
