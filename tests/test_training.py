@@ -127,8 +127,9 @@ def test_run_folder_contents(reference_run):
     metrics = json.loads((run_dir / "metrics.json").read_text())
     assert set(metrics["val"]) == set(metrics["baseline"]) == {
         "silog", "sqrel", "absrel", "mae", "rmse", "irmse", "d25", "d56", "d95"}
-    assert metrics["train"]["steps"] == 6 and metrics["train"]["epochs"] == 2
-    assert metrics["train"]["images_per_s"] > 0 and metrics["train"]["peak_memory_mb"] > 100
+    assert metrics["train"]["steps"] == 6 and metrics["train"]["epochs"] == 2 and metrics["model"] == "best.keras"
+    throughput = json.loads((run_dir / "throughput.json").read_text())
+    assert throughput["images_per_s"] > 0 and throughput["peak_memory_mb"] > 100 and throughput["images"] == 12
     config = json.loads((run_dir / "config.json").read_text())
     assert config["model"]["backbone"] == "mobilenet_v2" and config["train"]["steps_per_epoch"] == 3
     assert (run_dir / "best.keras").is_file() and os.listdir(run_dir / "tensorboard")
@@ -169,15 +170,18 @@ def test_sigkill_then_resume_continues_the_same_run(reference_run, kitti_root, t
     assert f"resumed from step {killed_at}" in resumed.stdout
     metrics = json.loads((tmp_path / "killed" / "metrics.json").read_text())
     assert metrics["train"]["steps"] == 6
-    # The resumed steps carry on from the restored weights and optimizer: their losses follow the
-    # uninterrupted run's (CPU float reductions are not bit-reproducible, so up to rounding drift).
     log = [json.loads(line) for line in (tmp_path / "killed" / "train_log.jsonl").read_text().splitlines()]
-    reference_log = [json.loads(line) for line in (reference_run[0] / "train_log.jsonl").read_text().splitlines()]
     assert [entry["step"] for entry in log] == list(range(1, 7))  # steps redone after the kill logged once
-    resumed_steps = {entry["step"]: entry["loss"] for entry in log if entry["step"] > killed_at}
-    for entry in reference_log:
-        if entry["step"] in resumed_steps:
-            assert resumed_steps[entry["step"]] == pytest.approx(entry["loss"], rel=0.02)
+    # With --deterministic, the same bytes as the run that never stopped: the killed process was a second run
+    # of the same command up to its checkpoint of step 3, and the resumed one ends with the same weights,
+    # optimizer slots, best model, metrics and losses. (`checkpoints/checkpoint`, TF's list of the
+    # checkpoints, records when each was saved, and TensorBoard's events their wall times.)
+    assert _checkpoint_steps(tmp_path / "killed") == _checkpoint_steps(reference_run[0]) == [4, 5, 6]
+    for name in (f"ckpt-{step}.{part}" for step in (4, 5, 6) for part in ("index", "data-00000-of-00001")):
+        assert (tmp_path / "killed" / "checkpoints" / name).read_bytes() == \
+            (reference_run[0] / "checkpoints" / name).read_bytes(), name
+    for name in ("metrics.json", "best.keras", "best_epoch.json", "train_log.jsonl", "camera.json"):
+        assert (tmp_path / "killed" / name).read_bytes() == (reference_run[0] / name).read_bytes(), name
 
 
 @pytest.mark.slow
@@ -242,7 +246,10 @@ def test_resume_restores_state_and_data_order(kitti_root, tmp_path, monkeypatch)
     assert learning_rate == pytest.approx(float(live_state["learning_rate"]), rel=1e-7)
     assert interrupted.batch_names + resumed.batch_names == reference.batch_names
     assert len(resumed.batch_names) == 1
-    assert resumed.losses[0] == pytest.approx(reference.losses[3], rel=0.02)
+    # Deterministic: the resumed step is the uninterrupted run's fourth, to the bit, and so are the weights.
+    assert interrupted.losses + resumed.losses == reference.losses
+    for resumed_weight, reference_weight in zip(resumed.model.weights, reference.model.weights, strict=True):
+        np.testing.assert_array_equal(resumed_weight.numpy(), reference_weight.numpy(), err_msg=resumed_weight.path)
     metrics = json.loads((tmp_path / "cut" / "metrics.json").read_text())
     assert metrics["train"]["steps"] == 4 and metrics["train"]["epochs"] == 2
 
