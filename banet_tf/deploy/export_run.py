@@ -186,7 +186,8 @@ class _Export:
         self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
             if {*INTEGER, "integer"} & set(formats) else None
         # The model beside the export (`../best.keras` in a run folder): the same report wherever the run lies.
-        self.report = {"model": os.path.relpath(os.path.abspath(self.model_path), os.path.abspath(self.out)), "input_size": list(input_size_of(self.model)),
+        self.report = {"model": os.path.relpath(os.path.abspath(self.model_path), os.path.abspath(self.out)),
+                       "input_size": list(input_size_of(self.model)),
                        "output_batchnorms": folded, "forms": self.forms, "files": {}}
         self.integer_reports: dict[str, Int8Report] = {}  # the conversion's report of each integer format
         for fmt in (fmt for fmt in formats if fmt != "integer"):

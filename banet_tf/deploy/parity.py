@@ -177,7 +177,8 @@ def _score(options: ParityOptions, model, model_path, dataset, data_name, files,
 
     out = os.path.dirname(os.path.abspath(next(iter(files.values()))))
     # Files named from the export folder, as export.json names them: the same report wherever the run lies.
-    rows = {"keras": {"file": os.path.relpath(os.path.abspath(model_path), out), "size_mb": os.path.getsize(model_path) / 1e6,
+    rows = {"keras": {"file": os.path.relpath(os.path.abspath(model_path), out),
+                      "size_mb": os.path.getsize(model_path) / 1e6,
                       "latency_ms": None,
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
                                   "middlebury": middlebury_metrics(middlebury_depth_of(keras_predict, input_size))}}}
@@ -195,7 +196,8 @@ def _score(options: ParityOptions, model, model_path, dataset, data_name, files,
         return predict
 
     for label, runtime in runtimes.items():
-        rows[label] = {"file": os.path.relpath(os.path.abspath(runtime.path), out), "size_mb": os.path.getsize(runtime.path) / 1e6,
+        rows[label] = {"file": os.path.relpath(os.path.abspath(runtime.path), out),
+                       "size_mb": os.path.getsize(runtime.path) / 1e6,
                        "kernels": "builtin" if label.endswith(BUILTIN) else "xnnpack",
                        "latency_ms": runtime.benchmark(options.latency_runs)["median_ms"],
                        "middlebury_vs_float32": 100.0 * relative_difference([middlebury_depth[label]],
