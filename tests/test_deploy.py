@@ -39,7 +39,7 @@ def exported(trained_run):
     result = subprocess.run(
         [sys.executable, EXPORT, "--run", str(trained_run), "--formats", "float32", "int8", "integer",
          "--calibration-samples", "8", "--depth-scale-samples", "6", "--qat", "--qat-steps", "2",
-         "--qat-batch-size", "2"],
+         "--qat-batch-size", "2", "--head-forms", "timed"],
         capture_output=True, text=True, timeout=1200, cwd=ROOT)
     return trained_run / "export", result
 

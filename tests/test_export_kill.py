@@ -1,4 +1,5 @@
-"""An export killed outright (SIGKILL) leaves only whole files under their final names, and the next one finishes."""
+"""An export killed outright (SIGKILL) leaves only whole files under their final names, and the next one finishes
+with the same bytes."""
 
 from __future__ import annotations
 
@@ -14,6 +15,17 @@ EXPORT = os.path.join(ROOT, "deploy", "export_tflite.py")
 KILL_WORKER = os.path.join(ROOT, "tests", "kill_worker.py")
 # Where the export is killed, in the order it reaches them: inside the SavedModel, a .tflite, the parity report.
 KILL_POINTS = ("saved_model", "banet_float32.tflite", "parity.json")
+
+
+MODEL_FILES = ("saved_model", "banet_float32.tflite")
+
+
+def _digests(path) -> dict[str, str]:
+    """The SHA-256 of a file, or of each file of a folder, by its path inside."""
+    import hashlib
+
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    return {str(p.relative_to(path.parent)): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
 def _whole(out) -> set[str]:
@@ -45,9 +57,9 @@ def test_a_killed_export_leaves_whole_files_and_the_next_export_finishes(kitti_r
     build_banet("vanilla", "mobilenet_v2", (64, 160)).save(str(model))
     out = tmp_path / "export"
     args = ["--model", str(model), "--dataset", "kitti", "--data-root", str(kitti_root[0]), "--out", str(out),
-            "--formats", "float32", "--parity-samples", "2", "--gpu-placement", "off"]
+            "--formats", "float32", "--parity-samples", "2", "--gpu-placement", "off", "--head-forms", "fixed"]
     env = {**os.environ, "PYTHONPATH": ROOT}
-    seen = set()
+    seen, written = set(), {}  # each model file that a killed export left whole: its bytes' digests
     for point in KILL_POINTS:
         killed = subprocess.run([sys.executable, KILL_WORKER, point, "--", *args], capture_output=True, text=True,
                                 timeout=600, cwd=ROOT, env=env)
@@ -58,6 +70,7 @@ def test_a_killed_export_leaves_whole_files_and_the_next_export_finishes(kitti_r
         names = _whole(out)
         assert point not in names or point in seen, (point, names)
         seen |= names
+        written.update({name: _digests(out / name) for name in names if name in MODEL_FILES})
     finished = subprocess.run([sys.executable, EXPORT, *args], capture_output=True, text=True, timeout=600, cwd=ROOT,
                               env=env)
     assert finished.returncode == 0, finished.stdout[-3000:] + finished.stderr[-3000:]
@@ -65,3 +78,8 @@ def test_a_killed_export_leaves_whole_files_and_the_next_export_finishes(kitti_r
     assert sorted(os.listdir(out)) == ["banet_float32.tflite", "export.json", "parity.json", "parity.md",
                                        "saved_model"]
     assert _whole(out) == set(os.listdir(out))
+    # Every export of one model writes the same bytes (with --head-forms fixed, as for a deterministic run):
+    # the SavedModel and the .tflite that the killed exports finished are the final export's, to the bit.
+    assert set(written) == set(MODEL_FILES)
+    for name, digests in written.items():
+        assert _digests(out / name) == digests, name

@@ -183,6 +183,39 @@ def test_the_export_keeps_the_forms_that_run_faster_here(monkeypatch):
                                                                                               "attention": None}
 
 
+@pytest.mark.parametrize("dot_product", [True, False])
+def test_fixed_forms_are_untimed_and_the_cpu_kinds_own(monkeypatch, dot_product):
+    """`--head-forms fixed`: nothing timed, `FIXED_FORMS` of the CPU's kind, a GPU's within what it runs whole."""
+    from banet_tf import build_banet
+    from banet_tf.deploy import forms
+    from banet_tf.layers import DirectionalAttention
+
+    def untimed(*args):
+        raise AssertionError("fixed forms are not timed")
+
+    monkeypatch.setattr(forms, "_time_forms", untimed)
+    monkeypatch.setattr(forms, "cpu_description",
+                        lambda: {"name": "a CPU", "int8_dot_product": "avx512_vnni" if dot_product else None})
+    model = build_banet("full", "mobilenet_v2", (H, W))
+    attention = [layer for layer in model.layers if isinstance(layer, DirectionalAttention)]
+    table = forms.FIXED_FORMS[dot_product]
+    int8 = forms.choose_forms(model, threads=1, head_forms="fixed")
+    assert (int8["fusion"]["kept"], int8["attention"]["kept"]) == (table["int8"]["fusion"], table["int8"]["attention"])
+    assert int8["stage 1 1x1 convs"]["kept"] == "plain" and int8["fusion"]["fixed"]["int8_dot_product"] == dot_product
+    kept = forms.ATTENTION_FORMS[table["int8"]["attention"]]
+    assert {(layer.block, layer.grouped, layer.split) for layer in attention} == {
+        (kept["block"], kept["grouped"], kept["split"])}
+    assert "fixed, untimed" in forms.describe(int8)
+    float32 = forms.choose_forms(model, threads=1, precision="float32", gpu=True, head_forms="fixed")
+    assert float32["attention"]["kept"] == table["float32"]["attention"] and forms.runs_whole_on_gpu(float32)
+    # int8's forms for a GPU (int8_gpu, the integer-only file): the table's, within the forms a GPU runs whole.
+    assert forms.runs_whole_on_gpu(forms.for_gpu(int8)) and not forms.differ(forms.for_gpu(int8), float32)
+    # The same choice on every call: two exports of one model take the same forms.
+    assert forms.choose_forms(model, threads=1, head_forms="fixed") == int8
+    with pytest.raises(ValueError, match="Unknown head forms 'fast'"):
+        forms.choose_forms(model, threads=1, head_forms="fast")
+
+
 def test_each_precision_keeps_its_own_forms_and_either_is_set_again(monkeypatch):
     """float32 and int8 are timed apart (as on the AVX2 EPYCs, where float32 runs the attention unsplit)."""
     from banet_tf import build_banet
