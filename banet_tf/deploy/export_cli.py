@@ -193,8 +193,9 @@ def main(argv=None) -> int:
                                          train_split, train_index, loss, out)
         if args.no_parity:
             return 0
-        failed = parity.write_parity(parity.ParityOptions(**parity_options(args)), model, model_path, data,
-                                     val_index, result, input_size, out)
+        with export_run.timed_step("parity report"):
+            failed = parity.write_parity(parity.ParityOptions(**parity_options(args)), model, model_path, data,
+                                         val_index, result, input_size, out)
     for line in failed:
         print(f"parity breach: {line}", file=sys.stderr)
     return 1 if failed else 0

@@ -12,11 +12,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import subprocess
 import tempfile
+import time
 
 import numpy as np
 
@@ -158,6 +160,14 @@ def export_model(options: ExportOptions, model, model_path: str, data, train_spl
         return _Export(options, model, model_path, data, train_split, train_index, loss, out, scratch).run()
 
 
+@contextlib.contextmanager
+def timed_step(name: str):
+    """Prints how long the export's step `name` took, once it is done: where an export's minutes go."""
+    start = time.perf_counter()
+    yield
+    print(f"  [{time.perf_counter() - start:6.1f} s] {name}", flush=True)
+
+
 class _Export:
     """One export's state between its steps: the forms, the SavedModels, the float32 content that the integer
     formats are measured against, the training images of the depth scale correction, `export.json`."""
@@ -179,23 +189,29 @@ class _Export:
                   f"{', '.join(left)}")
         folded = fold.fold_output_batchnorms(self.model)
         print(f"  output BNs, {fold.describe(folded)}")
-        self.forms, formats = choose_export_forms(self.model, list(self.options.formats), self.options.threads,
-                                                  self.options.qat, self.options.head_forms)
-        self.saved_models = export_saved_models(self.model, self.out, self.forms, self.scratch)
+        with timed_step(f"head forms ({self.options.head_forms})"):
+            self.forms, formats = choose_export_forms(self.model, list(self.options.formats), self.options.threads,
+                                                      self.options.qat, self.options.head_forms)
+        with timed_step("SavedModels"):
+            self.saved_models = export_saved_models(self.model, self.out, self.forms, self.scratch)
         self._print_saved_models()
-        self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
-            if {*INTEGER, "integer"} & set(formats) else None
+        with timed_step("calibration images"):
+            self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
+                if {*INTEGER, "integer"} & set(formats) else None
         # The model beside the export (`../best.keras` in a run folder): the same report wherever the run lies.
         self.report = {"model": os.path.relpath(os.path.abspath(self.model_path), os.path.abspath(self.out)),
                        "input_size": list(input_size_of(self.model)),
                        "output_batchnorms": folded, "forms": self.forms, "files": {}}
         self.integer_reports: dict[str, Int8Report] = {}  # the conversion's report of each integer format
         for fmt in (fmt for fmt in formats if fmt != "integer"):
-            self._convert(fmt)
+            with timed_step(f"banet_{fmt}.tflite"):
+                self._convert(fmt)
         if "integer" in formats:
-            self._write_integer()
+            with timed_step("banet_integer.tflite"):
+                self._write_integer()
         if self.options.qat:
-            self._write_qat()
+            with timed_step("banet_qat_int8.tflite (QAT)"):
+                self._write_qat()
         return self._finish()
 
     def _print_saved_models(self) -> None:
@@ -276,7 +292,8 @@ class _Export:
                                              own_ranges=integer.own_ranges)
         for fmt, scale in self.depth_scales.items():
             self.report["files"][fmt]["depth_scale"] = scale
-        self.report["webgpu"] = gpu_placement(self.options.gpu_placement, self.out, self.files,
-                                              self.report["files"])
+        with timed_step("WebGPU placement"):
+            self.report["webgpu"] = gpu_placement(self.options.gpu_placement, self.out, self.files,
+                                                  self.report["files"])
         fileio.write_json(os.path.join(self.out, "export.json"), self.report)
         return ExportResult(self.files, self.integer_reports.get("int8"), all_int8, self.depth_scales)
