@@ -20,6 +20,7 @@ from banet_tf.deploy.qat import rewrite
 from banet_tf.deploy.qat.convert import convert_qat
 from banet_tf.deploy.qat.schemes import quantize_model
 from banet_tf.deploy.qat.tuning import align_input_grid, difference_from_float, fine_tune, initialise_ranges, range_pins
+from banet_tf.determinism import enable_determinism
 from banet_tf.errors import run
 from banet_tf.losses import get_loss
 from banet_tf.models.estimator import load_model
@@ -136,6 +137,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
 
     data = from_dict(DataConfig, args.data)
+    if data.deterministic:  # a reproducible run's fine-tune reproduces too (`banet_tf.determinism`)
+        enable_determinism()
     index = index_dataset(data, args.split, progress=False)
     with naming_bad_files(index):
         tk_model, input_size, calibration, report = _rebuild(args, index, data)
