@@ -11,7 +11,9 @@ functions first called after they are set), in turn, `--rounds` times:
 - `op determinism`: `tf.config.experimental.enable_op_determinism()` alone,
   what `--deterministic` did before;
 - `deterministic`: `banet_tf.determinism.enable_determinism()`, what
-  `--deterministic` does now (op determinism and the memory optimizer off).
+  `--deterministic` does now (op determinism and the memory optimizer off);
+- `one inter-op thread`, `Grappler off`: op determinism with one of the
+  two other settings that also reproduced, tried and not kept.
 
 A process builds the model from seed 0, then runs `--steps` training steps
 (forward, backward and Adam, as `banet_tf.training.trainer` runs them) on
@@ -36,7 +38,7 @@ from banet_tf import fileio  # noqa: E402
 from banet_tf.errors import run  # noqa: E402
 from banet_tf.runtime.litert import cpu_description  # noqa: E402
 
-SETTINGS = ("default", "op determinism", "deterministic")
+SETTINGS = ("default", "op determinism", "deterministic", "one inter-op thread", "Grappler off")
 
 # One process's steps: the settings first, then the model, the optimizer and the step as the trainer has them.
 _STEPS = """
@@ -49,6 +51,12 @@ if setting == "op determinism":
 elif setting == "deterministic":
     from banet_tf.determinism import enable_determinism
     enable_determinism()
+elif setting == "one inter-op thread":
+    tf.config.experimental.enable_op_determinism()
+    tf.config.threading.set_inter_op_parallelism_threads(1)
+elif setting == "Grappler off":
+    tf.config.experimental.enable_op_determinism()
+    tf.config.optimizer.set_experimental_options({"disable_meta_optimizer": True})
 from banet_tf.config import ModelConfig
 from banet_tf.losses import get_loss
 from banet_tf.models.estimator import build_banet_from_config
