@@ -88,3 +88,42 @@ def test_the_quantization_debugger_compares_against_a_given_model():
     own = debugger.quant_model
     internals.rerun_quantization_debugger(debugger, tf.lite.Interpreter, own)
     assert debugger.quant_model is own and debugger.layer_statistics
+
+
+def test_the_memory_optimizer_is_off_for_the_function_calls_that_follow():
+    import tensorflow as tf
+    from tensorflow.core.protobuf import config_pb2, rewriter_config_pb2
+    from tensorflow.python.eager import context
+
+    internals.tf_function_memory_optimizer_off(context.context())
+    config = config_pb2.ConfigProto.FromString(context.context().function_call_options.config_proto_serialized)
+    assert config.graph_options.rewrite_options.memory_optimization == rewriter_config_pb2.RewriterConfig.NO_MEM_OPT
+    x = tf.Variable(np.arange(4, dtype=np.float32))
+
+    @tf.function
+    def gradient():  # x read three times: its gradient is an AddN of three, the optimizer's case
+        with tf.GradientTape() as tape:
+            y = tf.reduce_sum(x * 2.0) + tf.reduce_sum(x * 3.0) + tf.reduce_sum(x * 4.0)
+        return tape.gradient(y, x)
+
+    np.testing.assert_array_equal(gradient().numpy(), np.full(4, 9.0, np.float32))
+
+
+def test_the_ordered_export_archive_lists_the_variables_in_the_models_order(tmp_path):
+    import keras
+    import tensorflow as tf
+    from tensorflow.core.protobuf import saved_model_pb2
+
+    x = keras.Input((4, 4, 3))
+    y = keras.layers.BatchNormalization(name="bn")(keras.layers.Conv2D(2, 1, name="conv")(x))
+    model = keras.Model(x, keras.layers.Dense(3, name="dense")(y))
+    archive = internals.keras_ordered_export_archive(keras.export.ExportArchive, model)
+    archive.track(model)
+    archive.add_endpoint(name="serve", fn=lambda images: model(images, training=False),
+                         input_signature=[tf.TensorSpec((1, 4, 4, 3), tf.float32)])
+    archive.write_out(str(tmp_path / "saved"))
+    saved = saved_model_pb2.SavedModel.FromString((tmp_path / "saved" / "saved_model.pb").read_bytes())
+    graph = saved.meta_graphs[0].object_graph_def
+    (listed,) = (child.node_id for child in graph.nodes[0].children if child.local_name == "_all_variables")
+    names = [graph.nodes[child.node_id].variable.name for child in graph.nodes[listed].children]
+    assert names == [variable.path for variable in model.variables]
