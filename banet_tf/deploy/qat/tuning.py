@@ -206,9 +206,21 @@ def distillation_loss(depth, teacher_depth):
 
 
 def difference_from_float(qat_model, teacher, images) -> float:
-    """Median relative difference of the fake-quantized model's depth from the float model's on `images`."""
-    return relative_difference([qat_model(tf.constant(x), training=False).numpy() for x in images],
-                               [teacher(tf.constant(x), training=False).numpy() for x in images])
+    """Median relative difference of the fake-quantized model's depth from the float model's on `images`.
+
+    Both models run as one traced graph, traced once per pair and kept for the pair's next call (the
+    measure before the fine-tune and after it): called eagerly, a tf_keras functional model walks its 300
+    layers in Python on every image (0.6 s an image for the two, 30 s of a two-step QAT's 130).
+    """
+    both = _PAIRS.get((id(qat_model), id(teacher)))
+    if both is None or both[0] is not qat_model or both[1] is not teacher:
+        traced = tf.function(lambda x: (qat_model(x, training=False), teacher(x, training=False)), autograph=False)
+        both = _PAIRS[(id(qat_model), id(teacher))] = (qat_model, teacher, traced)
+    depths = [[t.numpy() for t in both[2](tf.constant(x))] for x in images]
+    return relative_difference([d[0] for d in depths], [d[1] for d in depths])
+
+
+_PAIRS: dict = {}  # (id(qat_model), id(teacher)) -> (qat_model, teacher, their traced forward pass)
 
 
 def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
