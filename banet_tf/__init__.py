@@ -18,6 +18,7 @@ _EXPORTS = {
     "build_banet_head": "banet_tf.models.estimator",
     "expose_intermediates": "banet_tf.models.estimator",
     "load_model": "banet_tf.models.estimator",
+    "save_model": "banet_tf.models.estimator",
     "build_backbone": "banet_tf.models.backbones",
     "BackboneWeightsError": "banet_tf.models.backbones",
     "ModelConfig": "banet_tf.config",

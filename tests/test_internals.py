@@ -109,21 +109,40 @@ def test_the_memory_optimizer_is_off_for_the_function_calls_that_follow():
     np.testing.assert_array_equal(gradient().numpy(), np.full(4, 9.0, np.float32))
 
 
+def _variables_of_saved_archive(folder) -> list[str]:
+    from tensorflow.core.protobuf import saved_model_pb2
+
+    saved = saved_model_pb2.SavedModel.FromString((folder / "saved_model.pb").read_bytes())
+    graph = saved.meta_graphs[0].object_graph_def
+    (listed,) = (child.node_id for child in graph.nodes[0].children if child.local_name == "_all_variables")
+    return [graph.nodes[child.node_id].variable.name for child in graph.nodes[listed].children]
+
+
 def test_the_ordered_export_archive_lists_the_variables_in_the_models_order(tmp_path):
     import keras
     import tensorflow as tf
-    from tensorflow.core.protobuf import saved_model_pb2
+
+    class ReadsBackwards(keras.layers.Layer):  # its second weight read first: captured out of the model's order
+        def build(self, input_shape):
+            self.first = self.add_weight(shape=(input_shape[-1],), initializer="ones", name="first")
+            self.second = self.add_weight(shape=(input_shape[-1],), initializer="zeros", name="second")
+
+        def call(self, x):
+            return (x + self.second) * self.first
 
     x = keras.Input((4, 4, 3))
-    y = keras.layers.BatchNormalization(name="bn")(keras.layers.Conv2D(2, 1, name="conv")(x))
+    y = ReadsBackwards(name="backwards")(keras.layers.Conv2D(2, 1, name="conv")(x))
     model = keras.Model(x, keras.layers.Dense(3, name="dense")(y))
-    archive = internals.keras_ordered_export_archive(keras.export.ExportArchive, model)
-    archive.track(model)
-    archive.add_endpoint(name="serve", fn=lambda images: model(images, training=False),
-                         input_signature=[tf.TensorSpec((1, 4, 4, 3), tf.float32)])
-    archive.write_out(str(tmp_path / "saved"))
-    saved = saved_model_pb2.SavedModel.FromString((tmp_path / "saved" / "saved_model.pb").read_bytes())
-    graph = saved.meta_graphs[0].object_graph_def
-    (listed,) = (child.node_id for child in graph.nodes[0].children if child.local_name == "_all_variables")
-    names = [graph.nodes[child.node_id].variable.name for child in graph.nodes[listed].children]
-    assert names == [variable.path for variable in model.variables]
+    signature = [tf.TensorSpec((1, 4, 4, 3), tf.float32)]
+    listed = {}
+    for name, archive in (("plain", keras.export.ExportArchive()),
+                          ("ordered", internals.keras_ordered_export_archive(keras.export.ExportArchive, model))):
+        archive.track(model)
+        archive.add_endpoint(name="serve", fn=lambda images: model(images, training=False), input_signature=signature)
+        archive.write_out(str(tmp_path / name))
+        listed[name] = _variables_of_saved_archive(tmp_path / name)
+    in_order = [variable.path for variable in model.variables]
+    # Keras' own archive lists them as the endpoint read them (the second weight first); the wrapper, as the
+    # model holds them.
+    assert listed["plain"] != in_order and sorted(listed["plain"]) == sorted(in_order)
+    assert listed["ordered"] == in_order

@@ -126,7 +126,7 @@ def export_options(args) -> dict:
             "all_int8": args.all_int8, "int8_target": args.int8_target / 100.0,
             "depth_scale_samples": args.depth_scale_samples, "gpu_placement": args.gpu_placement, "qat": args.qat,
             "qat_steps": args.qat_steps, "qat_flags": tuple(qat_options.forwarded(args, prefix="qat-")),
-            "head_forms": args.head_forms or "timed"}
+            "head_forms": args.head_forms}
 
 
 def parity_options(args) -> dict:
@@ -164,8 +164,6 @@ def main(argv=None) -> int:
             parser.error(f"model file not found: {args.model}")
     else:
         model_path, data, train_split, val_split, out, loss = _run_folder(parser, args)
-        if args.head_forms is None:  # a reproducible run exports reproducibly
-            args.head_forms = "fixed" if data.deterministic else "timed"
 
     # TensorFlow loads here, once the arguments are checked, so that `--help` and argument errors are immediate.
     from banet_tf.data.pipeline import naming_bad_files
@@ -183,6 +181,8 @@ def main(argv=None) -> int:
         loss = {"loss": "silog" if args.dataset == "kitti" else "l1", "variance_focus": 0.85}
     else:
         model = load_model(model_path)
+    if args.head_forms is None:  # a reproducible run exports reproducibly
+        args.head_forms = "fixed" if data.deterministic else "timed"
     input_size = input_size_of(model)
     print(f"exporting {model_path} ({model.name}, {input_size[0]}x{input_size[1]}) to {out}")
     # Calibration, the depth scale and the parity report read these splits' files.

@@ -195,13 +195,12 @@ class _Export:
         with timed_step("SavedModels"):
             self.saved_models = export_saved_models(self.model, self.out, self.forms, self.scratch)
         self._print_saved_models()
-        with timed_step("calibration images"):
-            self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
-                if {*INTEGER, "integer"} & set(formats) else None
+        self.calibration = calibration_images(self.train_index, self.data, self.options.calibration_samples) \
+            if {*INTEGER, "integer"} & set(formats) else None
         # The model beside the export (`../best.keras` in a run folder): the same report wherever the run lies.
-        self.report = {"model": os.path.relpath(os.path.abspath(self.model_path), os.path.abspath(self.out)),
-                       "input_size": list(input_size_of(self.model)),
-                       "output_batchnorms": folded, "forms": self.forms, "files": {}}
+        self.report = {"model": os.path.relpath(self.model_path, self.out),
+                       "input_size": list(input_size_of(self.model)), "output_batchnorms": folded,
+                       "forms": self.forms, "files": {}}
         self.integer_reports: dict[str, Int8Report] = {}  # the conversion's report of each integer format
         for fmt in (fmt for fmt in formats if fmt != "integer"):
             with timed_step(f"banet_{fmt}.tflite"):

@@ -31,14 +31,11 @@ invocation of each form in turn, and keeps the faster of each;
 `export.json` records the timings and the forms kept (`forms`). A form
 changes how a layer computes, not what (tests/test_blocks.py).
 
-Timings move by a few percent from run to run, and two forms often lie
-within that of each other, so a timed choice can differ between two
-exports of one model, and so can the files' bytes. A reproducible export
-(`--head-forms fixed`, the default for a run trained with
-`--deterministic`) times nothing and takes `FIXED_FORMS`: the forms the
-benchmarks measured fastest on the CPU's kind, with int8 dot products or
-without (`banet_tf.runtime.litert.cpu_description`), as cuDNN's autotuning
-gives way to its heuristics where PyTorch is asked for deterministic runs.
+Timings move by a few percent, and forms often lie within that of each
+other, so two timed exports of one model can keep different forms and
+write different bytes. `--head-forms fixed` (the default for a run trained
+with `--deterministic`) times nothing: it takes `FIXED_FORMS` for the CPU's
+kind, with int8 dot products or without.
 
 The float32 and float16 files are the ones a GPU runs, so their choice is
 among the forms a GPU delegate takes whole (`gpu_runs`): the attention's
@@ -87,10 +84,8 @@ PRECISIONS = {"int8": ("int8", "dynamic"), "float32": ("float32", "float16")}
 # The precisions whose files must run whole on a GPU: their forms are chosen among `gpu_runs` ones.
 GPU_PRECISIONS = ("float32",)
 HEAD_FORMS = ("timed", "fixed")
-# `--head-forms fixed`: {int8 dot products (VNNI, dotprod): {precision: {group: form}}}, what the export timed
-# fastest on each kind of CPU (benchmarks/README.md: 2-core AMD EPYCs, Zen 3 without VNNI, Zen 4 and 5 with it).
-# A group the table does not name ("stage i 1x1 convs") is plain; a form a GPU must run whole falls back to
-# the first of its group's forms that it does (`gpu_runs`).
+# `--head-forms fixed`: {int8 dot products: {precision: {group: form}}}, the forms timed fastest on AMD EPYC Zen 3
+# (no VNNI) and Zen 5 (VNNI) (benchmarks/README.md); a group not named here ("stage i 1x1 convs") is plain.
 FIXED_FORMS = {
     True: {"int8": {"fusion": "1x2 blocks", "attention": "4x4 blocks"},
            "float32": {"fusion": "1x2 blocks", "attention": "4x4 blocks, one convolution"}},
@@ -100,14 +95,8 @@ FIXED_FORMS = {
 
 
 def gpu_runs(form: dict) -> bool:
-    """Whether LiteRT's GPU delegate runs a form whole.
-
-    The attention's grouped and split forms go through `planes_to_blocks`,
-    a reshape and transpose of 6-D tensors, which the GPU delegate does not
-    take ("bad input dims size: 6"); its one-convolution forms and the
-    convolutions on blocks (`to_blocks`: `space_to_depth` and 4-D reshapes)
-    stay within 4-D.
-    """
+    """Whether LiteRT's GPU delegate runs a form whole: the attention's grouped and split forms reshape and
+    transpose 6-D tensors (`planes_to_blocks`; "bad input dims size: 6"), the other forms stay within 4-D."""
     return not form.get("grouped", False) and not form.get("split", False)
 
 
@@ -159,12 +148,9 @@ def _convolution_timing(layers):
 
 
 def _attention_timing(layers):
-    """`(input shapes, compute(form))` of the attention layers' convolutions with constant weights of their shapes.
-
-    On the maps' planes in and out, as in the model (`banet_tf.fast.planes`): there the stacking, the
-    context and the map addition give the attention planes, and the fusion's stacking takes planes, so the
-    converter cancels the transposes that each form begins or ends with, and keeps those it needs.
-    """
+    """`(input shapes, compute(form))` of the attention layers' convolutions with constant weights of their shapes,
+    on the maps' planes in and out as in the model, where the converter cancels the transposes each form begins
+    or ends with (`banet_tf.fast.planes`)."""
     maps = [tuple(int(d) for d in layer.input.shape[1:]) for layer in layers]
     weights = [(_constants([tuple(k.shape) for k in layer.kernels]), _constants([(1,)] * len(layer.biases)))
                for layer in layers]
@@ -196,8 +182,8 @@ def _choose(layers, forms, timing, threads, runs, precision, gpu: bool) -> dict 
 
 
 def _fixed_form(what: str, forms: dict, precision: str, gpu: bool, dot_product: bool) -> str:
-    """The form `FIXED_FORMS` gives group `what` (of `forms`, those it offers), a GPU's if `gpu`: the
-    precision's own where a GPU runs it whole, else float32's, else the first of `forms` that a GPU runs."""
+    """`FIXED_FORMS`' form of group `what` among `forms`; with `gpu`, the precision's, float32's or the first
+    of `forms` that a GPU runs whole."""
     named = [FIXED_FORMS[dot_product][p].get(what, "plain") for p in (precision, "float32")]
     allowed = [name for name in forms if not gpu or gpu_runs(forms[name])] or list(forms)
     return next((name for name in named if name in allowed), allowed[0])
@@ -250,18 +236,14 @@ def choose_forms(model, threads: int, runs: int = TIMED_RUNS, precision: str = "
 
     Each form is timed in `precision` (one of `PRECISIONS`) under LiteRT;
     with `gpu`, the fastest of those a GPU delegate runs whole is kept
-    (`gpu_runs`). With `head_forms="fixed"` nothing is timed: each group
-    takes `FIXED_FORMS`' form for this CPU's kind. Returns what was timed
-    and kept; `apply_forms` sets a choice again.
+    (`gpu_runs`); `head_forms="fixed"` times nothing (`FIXED_FORMS`).
+    Returns what was timed and kept; `apply_forms` sets a choice again.
 
     Returns:
-        `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the
-        stages whose convolutions have few outputs), each None where the
-        model has no such layer (vanilla), else `{"kept": form,
-        "<precision>_ms": {form: median ms}, "layers": [names], "threads":
-        threads}`, with `gpu`: `"gpu": {"fastest": form, "cost": kept's
-        time / fastest's}` too; fixed: `{"kept": form, "fixed":
-        {"int8_dot_product": bool, "forms": [offered]}, "layers": [names]}`.
+        `{"fusion": ..., "attention": ..., "stage i 1x1 convs": ...}` (the stages whose convolutions have few
+        outputs), each None where the model has no such layer (vanilla), else `{"kept": form, "<precision>_ms":
+        {form: median ms}, "layers": [names], "threads": threads}`, with `gpu` also `"gpu": {"fastest": form,
+        "cost": kept's time / fastest's}`; fixed: `{"kept", "fixed": {"int8_dot_product", "forms"}, "layers"}`.
     """
     if precision not in PRECISIONS:
         raise ValueError(f"Unknown precision {precision!r}. Valid precisions: {', '.join(PRECISIONS)}.")
@@ -281,12 +263,9 @@ def runs_whole_on_gpu(chosen: dict) -> bool:
 
 
 def for_gpu(chosen: dict) -> dict:
-    """`chosen` (a `choose_forms` report) with each group's fastest `gpu_runs` form kept instead, from its timings.
-
-    What the int8 GPU file takes: int8's timings, no new ones; each group
-    also says what the change costs on this CPU (`"gpu"`, as `choose_forms`
-    with `gpu` does).
-    """
+    """`chosen` (a `choose_forms` report) with each group's fastest `gpu_runs` form kept instead, from its timings
+    (or `FIXED_FORMS`): the int8 GPU file's, no new timing; each timed group also says what the change costs on
+    this CPU (`"gpu"`, as `choose_forms` with `gpu` does)."""
     result = {}
     for what, report in chosen.items():
         if not report:

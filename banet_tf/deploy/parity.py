@@ -169,15 +169,14 @@ def parity_markdown(rows: dict) -> str:
     return "\n".join(lines)
 
 
-def _score(options: ParityOptions, model, model_path, dataset, data_name, files, input_size) -> dict:
+def _score(options: ParityOptions, model, model_path, dataset, data_name, files, input_size, out) -> dict:
     """Each model's row: its file, size, LiteRT latency, metrics on the split and Middlebury, and its
     median relative difference from the float32 `.tflite`'s depth on both."""
     def keras_predict(image):
         return keras.ops.convert_to_numpy(model(image[None], training=False))[0, ..., 0]
 
-    out = os.path.dirname(os.path.abspath(next(iter(files.values()))))
-    # Files named from the export folder, as export.json names them: the same report wherever the run lies.
-    rows = {"keras": {"file": os.path.relpath(os.path.abspath(model_path), out),
+    # Files named from the export folder `out`, as export.json names them: the same report wherever the run lies.
+    rows = {"keras": {"file": os.path.relpath(model_path, out),
                       "size_mb": os.path.getsize(model_path) / 1e6,
                       "latency_ms": None,
                       "metrics": {data_name: evaluate(model, dataset)["metrics"],
@@ -196,7 +195,7 @@ def _score(options: ParityOptions, model, model_path, dataset, data_name, files,
         return predict
 
     for label, runtime in runtimes.items():
-        rows[label] = {"file": os.path.relpath(os.path.abspath(runtime.path), out),
+        rows[label] = {"file": os.path.relpath(runtime.path, out),
                        "size_mb": os.path.getsize(runtime.path) / 1e6,
                        "kernels": "builtin" if label.endswith(BUILTIN) else "xnnpack",
                        "latency_ms": runtime.benchmark(options.latency_runs)["median_ms"],
@@ -226,7 +225,8 @@ def write_parity(options: ParityOptions, model, model_path, data, index, export,
     index = index.head(options.samples)
     data_name = f"{data.dataset} {index.split} ({len(index)} images)"
     print(f"parity on {data_name} and the Middlebury scene")
-    rows = _score(options, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size)
+    rows = _score(options, model, model_path, build_dataset(index, data, "eval", 1), data_name, files, input_size,
+                  out)
     limits = dict(options.limits)
     gated = [data_name, "middlebury"] if options.gate_on == "all" else [data_name]
     # The gate holds on XNNPACK's rows; the builtin kernels' rows are measured against the same limits.

@@ -19,6 +19,7 @@ import zipfile
 
 import keras
 
+from banet_tf import fileio
 from banet_tf.config import MIXED_PRECISION, ModelConfig
 from banet_tf.errors import ConfigError, ModelFileError
 from banet_tf.layers import PACKAGE, ImagePreprocessing
@@ -227,6 +228,25 @@ def expose_intermediates(model: BanetDepthEstimator) -> keras.Model:
 
 # The name `BanetDepthEstimator` gives a model, and gave the plain functional models of earlier files.
 _MODEL_NAME = re.compile(r"banet_(?P<variant>[a-z]+)_(?P<backbone>[a-z0-9_]+)")
+
+
+def save_model(model: keras.Model, path: str) -> None:
+    """Saves `model` as a `.keras` file, atomically, and the same weights as the same bytes.
+
+    Keras stamps each archive with the entries' modification times and `metadata.json`'s `date_saved`
+    (which its loader never reads); both are left out, so that a reproducible run's best model is too.
+    """
+    with fileio.atomic_path(path) as tmp:
+        model.save(tmp)
+        with zipfile.ZipFile(tmp) as source:
+            entries = [(info, source.read(info)) for info in source.infolist()]
+        with zipfile.ZipFile(tmp, "w") as target:
+            for info, data in entries:
+                if info.filename == "metadata.json":
+                    data = json.dumps({k: v for k, v in json.loads(data).items() if k != "date_saved"}).encode()
+                fixed = zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0))
+                fixed.compress_type, fixed.external_attr = info.compress_type, info.external_attr
+                target.writestr(fixed, data)
 
 
 def load_model(path: str) -> BanetDepthEstimator:

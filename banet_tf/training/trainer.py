@@ -34,7 +34,6 @@ import resource
 import shutil
 import signal
 import time
-import zipfile
 
 import keras
 import tensorflow as tf
@@ -48,7 +47,7 @@ from banet_tf.determinism import enable_determinism
 from banet_tf.errors import ConfigError, MissingFileError
 from banet_tf.losses import get_loss
 from banet_tf.metrics import format_metrics_table
-from banet_tf.models.estimator import build_banet_from_config, load_model
+from banet_tf.models.estimator import build_banet_from_config, load_model, save_model
 from banet_tf.textfiles import read_json
 from banet_tf.training.distribute import is_chief, make_strategy, task
 from banet_tf.training.evaluation import evaluate, make_eval_step, median_depth
@@ -75,31 +74,6 @@ def _all_layers(model):
 
 def _batchnorm_layers(model):
     return [layer for layer in _all_layers(model) if isinstance(layer, keras.layers.BatchNormalization)]
-
-
-def _save_keras(model: keras.Model, path: str) -> None:
-    # The file's config is the model's arguments: the BN momentum and cross-replica BN set here are
-    # training settings, and a loaded model is for one device.
-    with fileio.atomic_path(path) as tmp:
-        model.save(tmp)
-        _without_timestamps(tmp)
-
-
-def _without_timestamps(path: str) -> None:
-    """Rewrites a `.keras` archive without the times Keras puts in it, so that the same weights give the same
-    bytes: the entries' modification times, and `metadata.json`'s `date_saved` (which Keras' loader never reads).
-    """
-    with zipfile.ZipFile(path) as source:
-        entries = [(info, source.read(info)) for info in source.infolist()]
-    with zipfile.ZipFile(path, "w") as target:
-        for info, data in entries:
-            if info.filename == "metadata.json":
-                metadata = json.loads(data)
-                metadata.pop("date_saved", None)
-                data = json.dumps(metadata).encode()
-            fixed = zipfile.ZipInfo(info.filename, date_time=(1980, 1, 1, 0, 0, 0))
-            fixed.compress_type, fixed.external_attr = info.compress_type, info.external_attr
-            target.writestr(fixed, data)
 
 
 def _peak_memory_mb() -> float:
@@ -360,7 +334,9 @@ class Trainer:
         if value < state.value("best_monitor"):
             state.best_monitor.assign(value)
             if self.chief:
-                _save_keras(model, os.path.join(self.run_dir, "best.keras"))
+                # The file's config is the model's arguments: the BN momentum and cross-replica BN set here
+                # are training settings, and a loaded model is for one device.
+                save_model(model, os.path.join(self.run_dir, "best.keras"))
                 fileio.write_json(os.path.join(self.run_dir, "best_epoch.json"),
                                   {"epoch": epoch + 1, "step": state.value("step"), "val": metrics})
 

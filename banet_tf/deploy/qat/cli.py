@@ -110,7 +110,8 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
         args.calibration_samples:] or calibration
     start_weights = qat_model.get_weights()
     trainable = [(variable, variable.numpy()) for variable in qat_model.trainable_variables]
-    before = difference_from_float(qat_model, tk_model, held_out)
+    difference = difference_from_float(qat_model, tk_model)
+    before = difference(held_out)
     start = time.perf_counter()
     losses = fine_tune(qat_model, build_dataset(index, data, "train", args.batch_size, repeat=None),
                        get_loss(args.loss, args.variance_focus), args.steps, args.learning_rate,
@@ -119,7 +120,7 @@ def _tune(args, qat_model, tk_model, index, data, calibration, fixed_ranges=()) 
     # What the fine-tune moved, of what it trains (the ranges, the BN statistics and tfmot's own state
     # are not trained).
     changes = [float(np.max(np.abs(variable.numpy() - start), initial=0.0)) for variable, start in trainable]
-    after = difference_from_float(qat_model, tk_model, held_out)
+    after = difference(held_out)
     kept = after <= before
     if not kept:
         qat_model.set_weights(start_weights)

@@ -205,22 +205,21 @@ def distillation_loss(depth, teacher_depth):
     return tf.reduce_mean(tf.abs(tf.math.log(tf.maximum(depth, floor)) - tf.math.log(tf.maximum(teacher_depth, floor))))
 
 
-def difference_from_float(qat_model, teacher, images) -> float:
-    """Median relative difference of the fake-quantized model's depth from the float model's on `images`.
+def difference_from_float(qat_model, teacher):
+    """A measure of the fake-quantized model's depth against the float model's: `measure(images)` is the
+    median relative difference on `images`.
 
-    Both models run as one traced graph, traced once per pair and kept for the pair's next call (the
-    measure before the fine-tune and after it): called eagerly, a tf_keras functional model walks its 300
-    layers in Python on every image (0.6 s an image for the two, 30 s of a two-step QAT's 130).
+    Both models run as one graph, traced on the first call and run again on the next (the measure before the
+    fine-tune and after it): called eagerly, a tf_keras functional model walks its 300 layers in Python on
+    every image (0.6 s an image for the two, 30 s of a two-step QAT's 90).
     """
-    both = _PAIRS.get((id(qat_model), id(teacher)))
-    if both is None or both[0] is not qat_model or both[1] is not teacher:
-        traced = tf.function(lambda x: (qat_model(x, training=False), teacher(x, training=False)), autograph=False)
-        both = _PAIRS[(id(qat_model), id(teacher))] = (qat_model, teacher, traced)
-    depths = [[t.numpy() for t in both[2](tf.constant(x))] for x in images]
-    return relative_difference([d[0] for d in depths], [d[1] for d in depths])
+    both = tf.function(lambda x: (qat_model(x, training=False), teacher(x, training=False)), autograph=False)
 
+    def measure(images) -> float:
+        depths = [[t.numpy() for t in both(tf.constant(x))] for x in images]
+        return relative_difference([d[0] for d in depths], [d[1] for d in depths])
 
-_PAIRS: dict = {}  # (id(qat_model), id(teacher)) -> (qat_model, teacher, their traced forward pass)
+    return measure
 
 
 def fine_tune(qat_model, dataset, loss_fn, steps: int, learning_rate: float, log_every: int = 10,
